@@ -1,0 +1,163 @@
+"""ControlSet: boxes U(x, t) = [lo, hi] ⊇ {pi(x + e) : |e| <= ebar(t)} on a grid.
+
+Shapes: ``lo``, ``hi`` are (n_times, *grid.shape, m) at the forward sample times
+``times`` (s, from 0 at the start of the horizon). Between two samples the set is
+the union of the two adjacent slices, which is sound when ebar(t) between the
+samples is no larger than the larger of the two endpoint boxes (true for constant
+and growing bounds; checked at build time on midpoints).
+
+``exact`` is True when each box is exactly the range of the (clamped) controller
+over the error box and the control is scalar (then the Hamiltonian's minimum over
+U is the true minimum over errors); otherwise the set is a sound over-approximation
+("conservative").
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import as_error, error_bound
+from ..grid import Grid
+
+__all__ = ["ControlSet", "control_set", "corner_range", "box_min"]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ControlSet:
+    """Control boxes on a grid at forward times.
+
+    Attributes:
+        lo, hi: (n_times, *grid.shape, m) bounds (control units).
+        times: (n_times,) forward sample times (s).
+        exact: True for an exact range with a scalar control (see module docstring).
+        method: how it was computed ("corners", ...).
+        provenance: optional pytree telling which estimate produced each extreme.
+    """
+
+    lo: Any
+    hi: Any
+    times: Any
+    exact: bool = field(default=False, metadata=dict(static=True))
+    method: str = field(default="", metadata=dict(static=True))
+    provenance: Any = None
+
+    @property
+    def m(self) -> int:
+        return self.lo.shape[-1]
+
+    def at(self, t):
+        """(lo, hi) of shape (*grid.shape, m) at forward time t (traceable): the union of
+        the two slices around t (a single slice when there is one)."""
+        if self.lo.shape[0] == 1:
+            return self.lo[0], self.hi[0]
+        times = self.times
+        k = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, times.shape[0] - 2)
+        lo = jnp.minimum(self.lo[k], self.lo[k + 1])
+        hi = jnp.maximum(self.hi[k], self.hi[k + 1])
+        return lo, hi
+
+    def describe(self) -> dict:
+        return {"method": self.method, "exact": self.exact, "n_times": int(self.lo.shape[0]),
+                "times": np.asarray(self.times).tolist() if self.lo.shape[0] <= 200 else "many",
+                "m": self.m}
+
+
+def box_min(c, lo, hi):
+    """min over u in [lo, hi] of c * u, elementwise (the support function of a box)."""
+    return jnp.minimum(c * lo, c * hi)
+
+
+def corner_range(fn, x, ebar, u_lo, u_hi):
+    """Exact range of a componentwise-monotone law over x + [-ebar, ebar] at every node.
+
+    Args:
+        fn: one-estimate law (n,) -> (m,).
+        x: tuple of n node-coordinate arrays (*shape).
+        ebar: (n,) half-widths (may be traced).
+        u_lo, u_hi: (m,) actuator limits; the law is clamped to them (clamping is
+            monotone, so the clamped range is the clamp of the range).
+
+    Returns:
+        lo, hi of shape (*shape, m), and the corner index (int) attaining each.
+    """
+    n = len(x)
+    shape = x[0].shape
+    flat = jnp.stack([c.reshape(-1) for c in x], axis=-1)  # (N, n)
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=n)), dtype=np.float32)  # (2^n, n)
+    law = jax.vmap(lambda s: jnp.clip(jnp.atleast_1d(fn(s)), u_lo, u_hi))
+    outs = jnp.stack([law(flat + jnp.asarray(sg) * ebar) for sg in signs], axis=0)  # (K, N, m)
+    lo, hi = outs.min(0), outs.max(0)
+    arg_lo, arg_hi = outs.argmin(0).astype(jnp.int8), outs.argmax(0).astype(jnp.int8)
+    m = outs.shape[-1]
+    return (lo.reshape(shape + (m,)), hi.reshape(shape + (m,)),
+            arg_lo.reshape(shape + (m,)), arg_hi.reshape(shape + (m,)))
+
+
+def _check_between_samples(error, times, n) -> None:
+    """Soundness of the union rule: ebar at midpoints must not exceed the larger endpoint."""
+    for t0, t1 in zip(times[:-1], times[1:]):
+        b0, b1 = error_bound(error, t0, n), error_bound(error, t1, n)
+        for s in (0.25, 0.5, 0.75):
+            bm = error_bound(error, t0 + s * (t1 - t0), n)
+            if np.any(bm > np.maximum(b0, b1) + 1e-9):
+                raise ValueError(
+                    f"the error bound is larger between the samples {t0} and {t1} s than at both ends "
+                    f"({bm.tolist()} vs {b0.tolist()}, {b1.tolist()}): the control set would be unsound "
+                    "there; pass finer control-set times")
+
+
+def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> ControlSet:
+    """Compute U(x, t) for a controller and an error bound on a grid.
+
+    Args:
+        controller: an AnalyticController (monotone=True uses exact corners).
+        error: a BoxError, GrowingBoxError or callable bound(t) -> (n,).
+        grid: the state grid.
+        times: forward sample times (s); default (0,) for a constant box.
+        dynamics: optional ControlAffineDynamics whose control limits clamp the law.
+
+    Returns:
+        ControlSet with lo, hi (n_times, *grid.shape, m).
+    """
+    from ..controllers.analytic import AnalyticController
+
+    err = as_error(error)
+    if times is None:
+        if not err.time_invariant:
+            raise ValueError("a time-varying error bound needs control-set times (forward, in s)")
+        times = np.zeros(1)
+    times = np.atleast_1d(np.asarray(times, dtype=float))
+    if times.ndim != 1 or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
+        raise ValueError(f"control-set times must be finite and strictly increasing, got {times.tolist()}")
+    if len(times) > 1:
+        _check_between_samples(err, times, grid.ndim)
+    ebars = np.stack([error_bound(err, t, grid.ndim) for t in times])
+    u_lo, u_hi = _limits(dynamics, controller, grid)
+    if isinstance(controller, AnalyticController):
+        if not controller.monotone:
+            raise NotImplementedError(
+                "control sets of non-monotone analytic laws need an interval inclusion, which is not "
+                "implemented yet; declare monotone=True only if the law is monotone in each estimate")
+        x = grid.coordinates(jnp.float32)
+        outs = [corner_range(controller.one, x, jnp.asarray(e, jnp.float32), u_lo, u_hi) for e in ebars]
+        lo = jnp.stack([o[0] for o in outs])
+        hi = jnp.stack([o[1] for o in outs])
+        prov = {"corner_lo": jnp.stack([o[2] for o in outs]), "corner_hi": jnp.stack([o[3] for o in outs]),
+                "ebar": jnp.asarray(ebars, jnp.float32)}
+        return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=lo.shape[-1] == 1,
+                          method="corners (monotone law)", provenance=prov)
+    raise TypeError(f"no control-set method for {type(controller).__name__}")
+
+
+def _limits(dynamics, controller, grid):
+    if dynamics is None:
+        m = int(np.asarray(controller(jnp.zeros((1, grid.ndim), jnp.float32))).shape[-1])
+        return jnp.full((m,), -jnp.inf), jnp.full((m,), jnp.inf)
+    return jnp.asarray(dynamics.u_lo, jnp.float32), jnp.asarray(dynamics.u_hi, jnp.float32)

@@ -1,0 +1,1 @@
+"""Case studies: typed configs with the paper's values as defaults, and a run()."""

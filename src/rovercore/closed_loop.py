@@ -1,0 +1,139 @@
+"""The closed-loop Hamiltonian of a fixed controller under perception error, and verify().
+
+With u = pi(x + e), |e| <= ebar(t), and control-affine dynamics, the adversarial
+inputs are e and d, and
+
+    H(x, t, p) = p . f0(x) + min_{u in U(x, t)} p . G(x) u + min_d p . Gd(x) d,
+
+U(x, t) ⊇ {pi(x + e)} the control set. The min over a box U is its support function,
+elementwise per control component; for a scalar control with an exact range it is
+the exact minimum over errors, otherwise a sound lower bound (so the BRT errs
+towards "unsafe").
+
+Times: the solver integrates backward from s = 0 (terminal, V = l) to s = -T; the
+forward time since the start is t = T + s, at which the error bound is evaluated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .bounds.control_set import ControlSet, box_min, corner_range
+from .dynamics import ControlAffineDynamics, box_support
+from .hj.hamiltonian import Hamiltonian
+
+__all__ = ["closed_loop_hamiltonian", "ClosedLoopParams"]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class ClosedLoopParams:
+    """Traced inputs of the closed-loop Hamiltonian.
+
+    Exactly one of ``control_set`` (precomputed boxes) and ``controller`` (a monotone
+    analytic law whose corners are evaluated in the solve, so gains and error scales
+    stay traced) is used.
+    """
+
+    dynamics: ControlAffineDynamics
+    horizon: Any
+    control_set: ControlSet | None = None
+    controller: Any = None
+    error: Any = None
+    time_invariant_error: bool = field(default=True, metadata=dict(static=True))
+    time_invariant_dynamics: bool = field(default=True, metadata=dict(static=True))
+
+
+def _u_limits(dyn):
+    return jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
+
+
+def _control_box(t, x, P: ClosedLoopParams):
+    """(lo, hi) as tuples of m arrays (*shape) at solver time t."""
+    if P.control_set is not None:
+        lo, hi = P.control_set.at(P.horizon + t)
+    else:
+        u_lo, u_hi = _u_limits(P.dynamics)
+        ebar = jnp.asarray(P.error(P.horizon + t), x[0].dtype)
+        lo, hi, _, _ = corner_range(P.controller.one, x, ebar, u_lo, u_hi)
+    m = lo.shape[-1]
+    return tuple(lo[..., j] for j in range(m)), tuple(hi[..., j] for j in range(m))
+
+
+def _precompute(x, P: ClosedLoopParams):
+    pre = {}
+    if P.time_invariant_dynamics:
+        pre["fields"] = P.dynamics.fields(x, 0.0)
+    if P.control_set is None and P.time_invariant_error or (
+            P.control_set is not None and P.control_set.lo.shape[0] == 1):
+        pre["U"] = _control_box(jnp.zeros((), x[0].dtype), x, P)
+    return pre
+
+
+def _coefficients(t, x, P: ClosedLoopParams, pre):
+    fields = pre["fields"] if "fields" in pre else P.dynamics.fields(x, t)
+    U = pre["U"] if "U" in pre else _control_box(t, x, P)
+    return {"fields": fields, "U": U}
+
+
+def _value(c, p, P: ClosedLoopParams):
+    f = c["fields"]
+    lo, hi = c["U"]
+    h = sum(pi * fi for pi, fi in zip(p, f["f0"]))
+    for j in range(len(lo)):
+        h = h + box_min(sum(pi * gi for pi, gi in zip(p, f["G"][:, j])), lo[j], hi[j])
+    dyn = P.dynamics
+    if dyn.Gd is not None:
+        for k in range(f["Gd"].shape[1]):
+            h = h + box_support(sum(pi * gi for pi, gi in zip(p, f["Gd"][:, k])),
+                                dyn.d_lo[k], dyn.d_hi[k], dyn.disturbance)
+    return h
+
+
+def _dissipation(c, P: ClosedLoopParams):
+    """alpha_i = |f0_i| + sum_j |G_ij| max(|lo_j|, |hi_j|) + sum_k |Gd_ik| max|d_k| at each node."""
+    f = c["fields"]
+    lo, hi = c["U"]
+    dyn = P.dynamics
+    alpha = []
+    for i in range(f["f0"].shape[0]):
+        a = jnp.abs(f["f0"][i])
+        for j in range(len(lo)):
+            a = a + jnp.abs(f["G"][i, j]) * jnp.maximum(jnp.abs(lo[j]), jnp.abs(hi[j]))
+        if dyn.Gd is not None:
+            dmax = jnp.maximum(jnp.abs(dyn.d_lo), jnp.abs(dyn.d_hi))
+            for k in range(f["Gd"].shape[1]):
+                a = a + jnp.abs(f["Gd"][i, k]) * dmax[k]
+        alpha.append(a)
+    return tuple(alpha)
+
+
+def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control_set: ControlSet | None = None,
+                            controller=None, error=None, n: int) -> Hamiltonian:
+    """The closed-loop Hamiltonian for a solve over [-horizon, 0] (solver time).
+
+    Give either a precomputed ``control_set`` or a monotone analytic ``controller``
+    with its ``error`` bound (corners evaluated inside the solve, all traced).
+    """
+    if (control_set is None) == (controller is None):
+        raise ValueError("give exactly one of control_set and controller")
+    if controller is not None:
+        from .errors import as_error
+        if not getattr(controller, "monotone", False):
+            raise ValueError("only monotone analytic laws have their control set evaluated in the solve; "
+                             "compute a ControlSet first for other controllers")
+        error = as_error(error)
+        ti_err = bool(error.time_invariant)
+    else:
+        ti_err = control_set.lo.shape[0] == 1
+    ti_dyn = dynamics.time_invariant(n)
+    P = ClosedLoopParams(dynamics, jnp.asarray(horizon, jnp.float32), control_set, controller, error, ti_err,
+                         ti_dyn)
+    time_invariant = ti_dyn and ti_err
+    return Hamiltonian(_coefficients, _value, _dissipation, params=P, time_invariant=time_invariant,
+                       name="closed loop (perception error)", precompute=_precompute)

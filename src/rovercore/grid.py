@@ -1,0 +1,226 @@
+"""Uniform Cartesian grids: axes, spacing, periodic axes, multilinear interpolation.
+
+A `Grid` is a static description (plain Python tuples, hashable) so that it can be
+a static argument of jitted functions; the arrays it produces are built on demand.
+
+Conventions
+-----------
+* A non-periodic axis has nodes lo, lo + dx, ..., hi with dx = (hi - lo) / (n - 1).
+* A periodic axis excludes its upper bound: nodes lo, ..., hi - dx with
+  dx = (hi - lo) / n, and ``hi`` wraps onto ``lo``.
+* Values on the grid have shape ``grid.shape`` (or ``(..., *grid.shape)``); states
+  have their components last, ``(..., ndim)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Grid"]
+
+
+def _is_tracer(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+@dataclass(frozen=True, init=False)
+class Grid:
+    """A uniform Cartesian grid.
+
+    Args:
+        lo: lower bounds, one per axis (state units, e.g. m or rad).
+        hi: upper bounds, one per axis; on a periodic axis ``hi`` is the image of ``lo``.
+        shape: number of nodes per axis (>= 2).
+        periodic_dims: indices of the periodic axes.
+    """
+
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    shape: tuple[int, ...]
+    periodic_dims: tuple[int, ...]
+
+    def __init__(self, lo: Sequence[float], hi: Sequence[float], shape: Sequence[int],
+                 periodic_dims: Sequence[int] | int = ()):
+        lo_t = tuple(float(v) for v in np.atleast_1d(np.asarray(lo, dtype=float)))
+        hi_t = tuple(float(v) for v in np.atleast_1d(np.asarray(hi, dtype=float)))
+        try:
+            shape_t = tuple(int(s) for s in np.atleast_1d(shape))
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"Grid shape must be a sequence of integers, got {shape!r}") from exc
+        if isinstance(periodic_dims, (int, np.integer)):
+            periodic_dims = (int(periodic_dims),)
+        per = tuple(sorted(set(int(d) for d in periodic_dims)))
+        n = len(lo_t)
+        if not (len(hi_t) == n == len(shape_t)):
+            raise ValueError(
+                f"Grid lo, hi and shape must have the same length; got {len(lo_t)}, "
+                f"{len(hi_t)} and {len(shape_t)}")
+        if n == 0:
+            raise ValueError("Grid needs at least one axis")
+        for i in range(n):
+            if not (math.isfinite(lo_t[i]) and math.isfinite(hi_t[i])):
+                raise ValueError(f"Grid axis {i}: bounds must be finite, got lo={lo_t[i]}, hi={hi_t[i]}")
+            if not lo_t[i] < hi_t[i]:
+                raise ValueError(
+                    f"Grid axis {i}: lo must be < hi, got lo={lo_t[i]}, hi={hi_t[i]}; swap them")
+            if shape_t[i] < 2:
+                raise ValueError(f"Grid axis {i}: needs at least 2 nodes, got {shape_t[i]}")
+        for d in per:
+            if not 0 <= d < n:
+                raise ValueError(f"periodic_dims has axis {d}, but the grid has {n} axes")
+        object.__setattr__(self, "lo", lo_t)
+        object.__setattr__(self, "hi", hi_t)
+        object.__setattr__(self, "shape", shape_t)
+        object.__setattr__(self, "periodic_dims", per)
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape))
+
+    def is_periodic(self, axis: int) -> bool:
+        return axis in self.periodic_dims
+
+    @property
+    def spacing(self) -> tuple[float, ...]:
+        """Node spacing per axis (state units)."""
+        return tuple(
+            (h - l) / (n if self.is_periodic(i) else n - 1)
+            for i, (l, h, n) in enumerate(zip(self.lo, self.hi, self.shape)))
+
+    @property
+    def cell_volume(self) -> float:
+        """Volume of one cell (product of the spacings), e.g. m^2 rad."""
+        return float(np.prod(self.spacing))
+
+    @property
+    def axes(self) -> tuple[np.ndarray, ...]:
+        """Node coordinates per axis, each of shape (shape[i],), float64."""
+        return tuple(l + d * np.arange(n) for l, d, n in zip(self.lo, self.spacing, self.shape))
+
+    def states(self, dtype=np.float64) -> np.ndarray:
+        """All nodes, shape (*shape, ndim)."""
+        mesh = np.meshgrid(*self.axes, indexing="ij")
+        return np.stack(mesh, axis=-1).astype(dtype)
+
+    def coordinates(self, dtype=jnp.float32) -> tuple[jax.Array, ...]:
+        """Node coordinates as ndim arrays of shape ``shape`` each (component first)."""
+        return tuple(
+            jnp.asarray(a, dtype).reshape([-1 if j == i else 1 for j in range(self.ndim)])
+            * jnp.ones(self.shape, dtype)
+            for i, a in enumerate(self.axes))
+
+    def with_shape(self, shape: Sequence[int]) -> "Grid":
+        return Grid(self.lo, self.hi, shape, self.periodic_dims)
+
+    def describe(self) -> dict:
+        """JSON-ready description."""
+        return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape),
+                "periodic_dims": list(self.periodic_dims), "spacing": list(self.spacing)}
+
+    # --------------------------------------------------------------- positions
+    def _check_states(self, x) -> jax.Array:
+        x = jnp.asarray(x)
+        if x.ndim == 0 or x.shape[-1] != self.ndim:
+            raise ValueError(
+                f"states must have shape (..., {self.ndim}) for this {self.ndim}-D grid, got {x.shape}")
+        return x
+
+    def _position(self, x: jax.Array) -> jax.Array:
+        """Fractional node index per axis, periodic axes wrapped into [0, n)."""
+        lo = jnp.asarray(self.lo, x.dtype if jnp.issubdtype(x.dtype, jnp.floating) else jnp.float32)
+        pos = (x - lo) / jnp.asarray(self.spacing, lo.dtype)
+        per = np.array([self.is_periodic(i) for i in range(self.ndim)])
+        if per.any():
+            pos = jnp.where(per, jnp.mod(pos, jnp.asarray(self.shape, pos.dtype)), pos)
+        return pos
+
+    def in_domain(self, x) -> jax.Array:
+        """True where every non-periodic component lies in [lo, hi]. Shape (...)."""
+        x = self._check_states(x)
+        ok = jnp.ones(x.shape[:-1], bool)
+        for i in range(self.ndim):
+            if not self.is_periodic(i):
+                ok = ok & (x[..., i] >= self.lo[i]) & (x[..., i] <= self.hi[i])
+        return ok
+
+    def _raise_outside(self, x) -> None:
+        if _is_tracer(x):
+            raise TypeError(
+                "out_of_bounds='raise' needs concrete states; inside jit/vmap use out_of_bounds='nan'")
+        inside = np.asarray(self.in_domain(x))
+        if not inside.all():
+            bad = np.asarray(x).reshape(-1, self.ndim)[~inside.reshape(-1)][0]
+            raise ValueError(
+                f"state {bad.tolist()} lies outside the grid domain lo={list(self.lo)}, "
+                f"hi={list(self.hi)} (non-periodic axes are not extended); enlarge the grid "
+                "or pass out_of_bounds='nan'")
+
+    def nearest_index(self, x, out_of_bounds: str = "raise") -> jax.Array:
+        """Index of the nearest node, shape (..., ndim) int32 (a lookup, not an interpolation)."""
+        x = self._check_states(x)
+        if out_of_bounds == "raise":
+            self._raise_outside(x)
+        idx = jnp.round(self._position(x)).astype(jnp.int32)
+        shape = jnp.asarray(self.shape, jnp.int32)
+        per = np.array([self.is_periodic(i) for i in range(self.ndim)])
+        return jnp.where(per, jnp.mod(idx, shape), jnp.clip(idx, 0, shape - 1))
+
+    def interpolate(self, values, x, out_of_bounds: str = "raise") -> jax.Array:
+        """Multilinear interpolation of node values at states x.
+
+        Args:
+            values: (*shape, ...) node values; trailing dims are carried along.
+            x: (..., ndim) states.
+            out_of_bounds: "raise" (default) raises a ValueError for a state outside the
+                domain on a non-periodic axis; "nan" returns NaN there. Never clamps.
+
+        Returns:
+            (..., *values.shape[ndim:]) interpolated values.
+        """
+        if out_of_bounds not in ("raise", "nan"):
+            raise ValueError(f"out_of_bounds must be 'raise' or 'nan', got {out_of_bounds!r}")
+        values = jnp.asarray(values)
+        if values.shape[: self.ndim] != self.shape:
+            raise ValueError(
+                f"values must have leading shape {self.shape} (the grid's), got {values.shape}")
+        x = self._check_states(x)
+        if out_of_bounds == "raise":
+            self._raise_outside(x)
+        dtype = jnp.result_type(values.dtype, jnp.float32)
+        pos = self._position(x.astype(dtype))
+        base = jnp.floor(pos)
+        frac = pos - base
+        base = base.astype(jnp.int32)
+        trailing = values.shape[self.ndim:]
+        out = jnp.zeros(x.shape[:-1] + trailing, dtype)
+        for corner in np.ndindex(*([2] * self.ndim)):
+            idx = []
+            w = jnp.ones(x.shape[:-1], dtype)
+            for i, c in enumerate(corner):
+                n = self.shape[i]
+                j = base[..., i] + c
+                if self.is_periodic(i):
+                    j = jnp.mod(j, n)
+                else:
+                    # A state exactly on hi has frac 0 at base n-1; clip only the
+                    # index whose weight is zero there (and the weights of NaN states).
+                    j = jnp.clip(j, 0, n - 1)
+                idx.append(j)
+                w = w * (frac[..., i] if c else 1.0 - frac[..., i])
+            w = w.reshape(w.shape + (1,) * len(trailing))
+            out = out + w * values[tuple(idx)]
+        if out_of_bounds == "nan":
+            inside = self.in_domain(x).reshape(x.shape[:-1] + (1,) * len(trailing))
+            out = jnp.where(inside, out, jnp.nan)
+        return out

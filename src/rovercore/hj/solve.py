@@ -1,0 +1,380 @@
+"""Time integration of the HJ PDE: TVD Runge-Kutta, CFL step, BRS/BRT modes, saving.
+
+The PDE is dV/dt + H(x, t, grad V) = 0, solved from ``times[0]`` (where the initial
+values hold) through the requested output times; a decreasing time sequence solves
+backward in time (the usual reachability setting, e.g. times = (0, -T)).
+
+Modes
+-----
+* ``"brs"``: the plain PDE (backward reachable *set*).
+* ``"brt"``: the update is restricted so that V never increases in the direction of
+  integration (min(H_num, 0) on the signed numerical Hamiltonian), which gives the
+  backward reachable *tube* min{dV/dt + H, l - V} = 0.
+* ``obstacle`` (either mode): after every step V <- max(V, obstacle), so states with
+  obstacle > 0 can never be entered on the way (reach-avoid).
+
+Implementation notes (why it is fast): each axis is padded once and its WENO
+stencil is a handful of whole-array slices; the Hamiltonian's coefficients (drift,
+control bounds) and alpha are computed once when the Hamiltonian is time invariant,
+and so is the CFL step; the time loop is one ``lax.while_loop`` per output interval,
+compiled once for all parameter values.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..grid import Grid
+from . import boundary as bc
+from .hamiltonian import Hamiltonian, global_alpha, lax_friedrichs
+from .upwind import MIN_NODES, SCHEMES
+
+__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance"]
+
+ACCURACY = {
+    "low": ("first_order", 1),
+    "medium": ("eno2", 2),
+    "high": ("weno3", 3),
+    "very_high": ("weno5", 3),
+}
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Numerical choices of a solve (all static).
+
+    Args:
+        upwind: "first_order", "eno2", "weno3" or "weno5".
+        rk_order: TVD Runge-Kutta order 1, 2 or 3.
+        cfl: CFL number (default 0.75).
+        dissipation: "local" (alpha_i(x, t) at each node, as supplied) or "global"
+            (the grid-wide maximum of alpha_i).
+        boundary: per-axis boundary condition names, or None for the defaults
+            (periodic on periodic axes, extrapolate_away_from_zero elsewhere).
+        mode: "brt" or "brs".
+        dtype: "float32" (default) or "float64" (needs jax_enable_x64).
+        max_step: largest time step (s). None: unlimited for time-invariant
+            Hamiltonians; 1/50 of each output interval for time-varying ones, whose
+            coefficients can switch on between steps (the CFL step is then also checked
+            at the end of the step).
+    """
+
+    upwind: str = "weno5"
+    rk_order: int = 3
+    cfl: float = 0.75
+    dissipation: str = "local"
+    boundary: tuple[str, ...] | None = None
+    mode: str = "brt"
+    dtype: str = "float32"
+    max_step: float | None = None
+
+    @classmethod
+    def with_accuracy(cls, accuracy: str = "very_high", **kwargs) -> "SolverSettings":
+        if accuracy not in ACCURACY:
+            raise ValueError(f"accuracy must be one of {sorted(ACCURACY)}, got {accuracy!r}")
+        upwind, rk = ACCURACY[accuracy]
+        return cls(upwind=upwind, rk_order=rk, **kwargs)
+
+    def validate(self, grid: Grid) -> None:
+        if self.upwind not in SCHEMES:
+            raise ValueError(f"upwind scheme must be one of {sorted(SCHEMES)}, got {self.upwind!r}")
+        if self.rk_order not in (1, 2, 3):
+            raise ValueError(f"rk_order must be 1, 2 or 3, got {self.rk_order}")
+        if not (0.0 < self.cfl <= 1.0):
+            raise ValueError(f"cfl must be in (0, 1], got {self.cfl}")
+        if self.dissipation not in ("local", "global"):
+            raise ValueError(f"dissipation must be 'local' or 'global', got {self.dissipation!r}")
+        if self.mode not in ("brt", "brs"):
+            raise ValueError(f"mode must be 'brt' or 'brs', got {self.mode!r}")
+        if self.max_step is not None and not (self.max_step > 0 and math.isfinite(self.max_step)):
+            raise ValueError(f"max_step must be a positive finite time (s), got {self.max_step}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise ValueError("dtype='float64' needs 64-bit JAX: call "
+                             "jax.config.update('jax_enable_x64', True) first")
+        need = MIN_NODES[self.upwind]
+        for i, n in enumerate(grid.shape):
+            if n < need:
+                raise ValueError(f"grid axis {i} has {n} nodes; the {self.upwind} scheme needs >= {need}")
+        if self.boundary is not None:
+            if len(self.boundary) != grid.ndim:
+                raise ValueError(f"boundary needs one condition per axis ({grid.ndim}), got {self.boundary}")
+            for i, b in enumerate(self.boundary):
+                if b not in bc.BOUNDARY_CONDITIONS:
+                    raise ValueError(f"boundary {b!r} on axis {i}: use one of {sorted(bc.BOUNDARY_CONDITIONS)}")
+                if (b == "periodic") != grid.is_periodic(i):
+                    raise ValueError(f"axis {i}: boundary {b!r} disagrees with the grid's periodic_dims "
+                                     f"{grid.periodic_dims}")
+
+    def boundaries(self, grid: Grid):
+        if self.boundary is None:
+            names = tuple("periodic" if grid.is_periodic(i) else "extrapolate_away_from_zero"
+                          for i in range(grid.ndim))
+        else:
+            names = self.boundary
+        return tuple(bc.BOUNDARY_CONDITIONS[b] for b in names)
+
+    def describe(self) -> dict:
+        return {"upwind": self.upwind, "time_integrator": f"TVD-RK{self.rk_order}", "cfl": self.cfl,
+                "dissipation": f"{self.dissipation} Lax-Friedrichs", "mode": self.mode, "dtype": self.dtype,
+                "boundary": list(self.boundary) if self.boundary else "periodic / extrapolate_away_from_zero"}
+
+
+# --------------------------------------------------------------------------- core
+def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha, values, direction):
+    """Time derivative of V from the numerical Hamiltonian (one Euler stage)."""
+    scheme = SCHEMES[settings.upwind]
+    left, right = [], []
+    for axis, (dx, pad) in enumerate(zip(grid.spacing, settings.boundaries(grid))):
+        l, r = scheme(values, dx, axis, pad)
+        left.append(l)
+        right.append(r)
+    hnum = lax_friedrichs(lambda p: ham.value(coeffs, p, ham.params), left, right, alpha, direction)
+    # hnum is the LF flux of the signed Hamiltonian; direction * hnum is the rate of
+    # change of V per unit of |t| integrated, whose sign the BRT restricts.
+    rate = direction * hnum
+    if settings.mode == "brt":
+        rate = jnp.minimum(rate, 0.0)
+    return -rate
+
+
+def _alpha(settings, ham, coeffs):
+    alpha = tuple(jnp.abs(a) for a in ham.dissipation(coeffs, ham.params))
+    if settings.dissipation == "global":
+        alpha = global_alpha(alpha)
+    return alpha
+
+
+def _max_step(grid: Grid, alpha, cfl):
+    rate = 0.0
+    for a, dx in zip(alpha, grid.spacing):
+        rate = rate + a / dx
+    rate = jnp.max(rate)
+    # A Hamiltonian with zero alpha everywhere does not move V: any step is stable.
+    return jnp.where(rate > 0, cfl / jnp.maximum(rate, 1e-30), jnp.inf)
+
+
+def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t0, t1,
+            obstacle=None, fixed=None, progress: bool = False):
+    """Integrate V from t0 to t1 (t1 < t0 integrates backward). Traceable.
+
+    ``fixed`` is (coeffs, alpha, max_step) precomputed for time-invariant
+    Hamiltonians, or (None, None, None, pre) with the state-only precomputation; ``progress`` reports each step to the open progress bar.
+    """
+    direction = jnp.sign(t1 - t0).astype(values.dtype)
+    rk = settings.rk_order
+
+    pre = None
+    if fixed is not None and len(fixed) == 4:
+        pre, fixed = fixed[3], None
+
+    def terms(t):
+        if fixed is not None:
+            return fixed
+        coeffs = ham.coefficients(t, x, ham.params, pre)
+        alpha = _alpha(settings, ham, coeffs)
+        return coeffs, alpha, _max_step(grid, alpha, settings.cfl)
+
+    def stage(t, v, h):
+        coeffs, alpha, _ = terms(t)
+        return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction)
+
+    if settings.max_step is not None:
+        cap = jnp.asarray(settings.max_step, values.dtype)
+    elif fixed is None:
+        cap = jnp.abs(t1 - t0) / 50.0
+    else:
+        cap = jnp.asarray(jnp.inf, values.dtype)
+
+    def body(carry):
+        t, v, k = carry
+        _, _, dt_max = terms(t)
+        h = jnp.minimum(jnp.minimum(dt_max, cap), jnp.abs(t1 - t))  # step length, >= 0
+        if fixed is None:
+            # time-varying: the CFL step must also hold at the end of the step
+            _, _, dt_end = terms(t + direction * h)
+            h = jnp.minimum(h, dt_end)
+        t_next = t + direction * h
+        # The last step lands exactly on t1 (no drift from accumulated rounding).
+        t_next = jnp.where(h >= jnp.abs(t1 - t), t1, t_next)
+        v1 = stage(t, v, h)
+        if rk == 1:
+            v_new = v1
+        elif rk == 2:
+            v2 = stage(t_next, v1, h)
+            v_new = 0.5 * (v + v2)
+        else:
+            v2 = stage(t_next, v1, h)
+            v_half = 0.75 * v + 0.25 * v2
+            v3 = stage(t + direction * 0.5 * h, v_half, h)
+            v_new = (1.0 / 3.0) * v + (2.0 / 3.0) * v3
+        if obstacle is not None:
+            v_new = jnp.maximum(v_new, obstacle)
+        if progress:
+            jax.debug.callback(_progress_hook, t_next)
+        return t_next, v_new, k + 1
+
+    def cond(carry):
+        t, _, _ = carry
+        return jnp.abs(t1 - t) > 0
+
+    t0 = jnp.asarray(t0, values.dtype)
+    t1 = jnp.asarray(t1, values.dtype)
+    _, v, steps = jax.lax.while_loop(cond, body, (t0, values, jnp.asarray(0, jnp.int32)))
+    return v, steps
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "grid", "progress"))
+def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial_values, times,
+                 obstacle=None, progress: bool = False):
+    """Values at every time in ``times`` (shape (len(times), *grid.shape)) and the step count.
+
+    Pure and jitted: the Hamiltonian's params and the times are traced, so new values
+    reuse the compiled program, and ``jax.vmap`` over params works.
+    """
+    dtype = jnp.dtype(settings.dtype)
+    values = jnp.asarray(initial_values, dtype)
+    times = jnp.asarray(times, dtype)
+    x = grid.coordinates(dtype)
+    pre = None if ham.precompute is None else ham.precompute(x, ham.params)
+    if ham.time_invariant:
+        coeffs = ham.coefficients(times[0], x, ham.params, pre)
+        alpha = _alpha(settings, ham, coeffs)
+        fixed = (coeffs, alpha, _max_step(grid, alpha, settings.cfl))
+    else:
+        fixed = (None, None, None, pre)  # only the state-only part is fixed
+    obst = None if obstacle is None else jnp.asarray(obstacle, dtype)
+    if obst is not None:
+        values = jnp.maximum(values, obst)
+
+    def one_interval(carry, t_pair):
+        v, steps = carry
+        v, k = advance(settings, grid, ham, x, v, t_pair[0], t_pair[1], obst, fixed, progress)
+        return (v, steps + k), v
+
+    pairs = jnp.stack([times[:-1], times[1:]], axis=-1)
+    (_, steps), out = jax.lax.scan(one_interval, (values, jnp.asarray(0, jnp.int32)), pairs)
+    return jnp.concatenate([values[None], out], axis=0), steps
+
+
+def check_times(times) -> np.ndarray:
+    t = np.asarray(times, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"times must be a 1-D sequence of at least 2 times (the first is where the "
+                         f"initial values hold), got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError("times must be finite")
+    d = np.diff(t)
+    if not (np.all(d > 0) or np.all(d < 0)):
+        raise ValueError(f"times must be strictly monotone (all increasing or all decreasing), got {t.tolist()}")
+    return t
+
+
+# The compiled solver calls one module-level hook (a static function, so opening a
+# bar never recompiles); the hook forwards to whichever bar is open.
+_ACTIVE_BARS: list = []
+
+
+def _progress_hook(t) -> None:
+    if _ACTIVE_BARS:
+        _ACTIVE_BARS[-1](np.asarray(t))
+
+
+@contextlib.contextmanager
+def progress_bar(t0: float, t1: float, enabled: bool, desc: str = "HJ solve"):
+    """A tqdm bar over |t - t0| that appears only for solves longer than ~2 s."""
+    if not enabled:
+        yield False
+        return
+    from tqdm.auto import tqdm
+
+    total = abs(t1 - t0)
+    bar = tqdm(total=total, desc=desc, unit="s", delay=2.0, leave=False,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} s simulated "
+                          "[{elapsed}<{remaining}]")
+
+    def update(t):
+        # Under vmap t is a batch; the slowest member sets the pace.
+        done = float(np.min(np.abs(np.asarray(t, float) - t0)))
+        bar.update(max(min(done, total) - bar.n, 0.0))
+
+    _ACTIVE_BARS.append(update)
+    try:
+        yield True
+    finally:
+        _ACTIVE_BARS.remove(update)
+        bar.close()
+
+
+def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: str = "brt",
+          accuracy: str = "very_high", *, obstacle=None, settings: SolverSettings | None = None,
+          dtype: str = "float32", cfl: float = 0.75, dissipation: str = "local",
+          progress: bool = True):
+    """Solve the HJ PDE and return a ValueFunction.
+
+    Args:
+        dynamics: a ``ControlAffineDynamics`` or a lower-level ``Hamiltonian``.
+        grid: the Grid.
+        initial_values: (*grid.shape) values at ``times[0]`` (e.g. l(x), l <= 0 failure).
+        times: output times (s), starting where the initial values hold; decreasing
+            (0, -1, ..., -T) solves backward in time.
+        mode: "brt" (tube) or "brs" (set).
+        accuracy: "low" (1st order + RK1), "medium" (ENO2 + RK2), "high" (WENO3 + RK3),
+            "very_high" (WENO5 + RK3).
+        obstacle: optional (*grid.shape) array; states with obstacle > 0 are avoided.
+        settings: a full SolverSettings (overrides accuracy, mode, dtype, cfl, dissipation).
+        progress: show a progress bar for solves longer than ~2 s.
+
+    Returns:
+        ValueFunction with values (len(times), *grid.shape).
+    """
+    from ..value import ValueFunction
+
+    if not isinstance(grid, Grid):
+        raise TypeError(f"grid must be a rovercore.Grid, got {type(grid).__name__}")
+    if settings is None:
+        settings = SolverSettings.with_accuracy(accuracy, mode=mode, dtype=dtype, cfl=cfl,
+                                                dissipation=dissipation)
+    settings.validate(grid)
+    t = check_times(times)
+    ham = dynamics if isinstance(dynamics, Hamiltonian) else dynamics.hamiltonian(grid.ndim)
+    v0 = check_grid_array(initial_values, grid, "initial_values")
+    obst = None if obstacle is None else check_grid_array(obstacle, grid, "obstacle")
+    traced = isinstance(v0, jax.core.Tracer)
+    with progress_bar(float(t[0]), float(t[-1]), progress and not traced) as on:
+        values, steps = solve_values(settings, grid, ham, v0, t, obst, progress=bool(on))
+        values = jax.block_until_ready(values)
+    meta = {"grid": grid.describe(), "scheme": settings.describe(), "accuracy": _accuracy_name(settings), "hamiltonian": ham.name,
+            "time_invariant_hamiltonian": bool(ham.time_invariant), "steps": int(steps) if not traced else None,
+            "obstacle": obstacle is not None}
+    return ValueFunction(values, t, grid, meta)
+
+
+def _accuracy_name(settings: SolverSettings) -> str:
+    for name, (up, rk) in ACCURACY.items():
+        if (up, rk) == (settings.upwind, settings.rk_order):
+            return name
+    return f"{settings.upwind}+RK{settings.rk_order}"
+
+
+def check_grid_array(a, grid: Grid, name: str):
+    if isinstance(a, jax.core.Tracer):
+        if tuple(a.shape) != grid.shape:
+            raise ValueError(f"{name} must have the grid's shape {grid.shape}, got {tuple(a.shape)}")
+        return a
+    arr = np.asarray(a)
+    if arr.shape != grid.shape:
+        raise ValueError(f"{name} must have the grid's shape {grid.shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = int((~np.isfinite(arr)).sum())
+        raise ValueError(f"{name} has {bad} non-finite entries (NaN or inf); give finite values everywhere")
+    return jnp.asarray(arr)

@@ -1,0 +1,105 @@
+"""One-sided (upwind) first derivatives: first order, ENO2, WENO3, WENO5.
+
+Every scheme has one signature, ``scheme(values, spacing, axis, boundary) ->
+(left, right)``: the left-biased (D^-) and right-biased (D^+) approximations of
+dV/dx_axis at every node, each of the shape of ``values``. A scheme pads the array
+once along ``axis`` and works with whole-array slices, so XLA fuses the stencil into
+a few loops over the grid.
+
+WENO weights are those of Jiang and Shu (1996) / Jiang and Peng (2000) with a fixed
+epsilon of 1e-6 on the smoothness indicators, computed from divided differences.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from .boundary import take
+
+__all__ = ["first_order", "eno2", "weno3", "weno5", "SCHEMES", "STENCIL_WIDTH"]
+
+WENO_EPS = 1e-6
+
+
+def _differences(values, spacing, axis, boundary, width):
+    """Padded divided differences D_j = (v_{j+1} - v_j) / dx, length n + 2 width - 1."""
+    v = boundary(values, width, axis)
+    m = v.shape[axis]
+    return (take(v, 1, m, axis) - take(v, 0, m - 1, axis)) * (1.0 / spacing), v
+
+
+def first_order(values, spacing, axis, boundary):
+    n = values.shape[axis]
+    d, _ = _differences(values, spacing, axis, boundary, 1)
+    return take(d, 0, n, axis), take(d, 1, n + 1, axis)
+
+
+def _minmod_select(a, b):
+    """The one of a, b with the smaller magnitude (ENO stencil choice)."""
+    import jax.numpy as jnp
+    return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
+
+
+def eno2(values, spacing, axis, boundary):
+    n = values.shape[axis]
+    d, _ = _differences(values, spacing, axis, boundary, 2)
+    # d has n + 3 entries; node i (original) sits between d[i+1] (left) and d[i+2] (right).
+    dm, dc, dp = take(d, 0, n, axis), take(d, 1, n + 1, axis), take(d, 2, n + 2, axis)
+    dpp = take(d, 3, n + 3, axis)
+    # Second differences (times dx) centred at i-1, i, i+1.
+    s_left, s_mid, s_right = dc - dm, dp - dc, dpp - dp
+    left = dc + 0.5 * _minmod_select(s_left, s_mid)
+    right = dp - 0.5 * _minmod_select(s_mid, s_right)
+    return left, right
+
+
+def _weno3_combine(v1, v2, v3):
+    import jax.numpy as jnp
+    p0 = 0.5 * (3.0 * v2 - v1)
+    p1 = 0.5 * (v2 + v3)
+    a0 = (1.0 / 3.0) / jnp.square(jnp.square(v2 - v1) + WENO_EPS)
+    a1 = (2.0 / 3.0) / jnp.square(jnp.square(v3 - v2) + WENO_EPS)
+    return (a0 * p0 + a1 * p1) / (a0 + a1)
+
+
+def weno3(values, spacing, axis, boundary):
+    n = values.shape[axis]
+    d, _ = _differences(values, spacing, axis, boundary, 2)
+    s = [take(d, k, n + k, axis) for k in range(4)]  # D_{i-2}, D_{i-1}, D_i, D_{i+1} (padded indexing)
+    # Left derivative at i uses D^-_{i-1}, D^-_i, D^+_i = s0, s1, s2; right mirrors: s3, s2, s1.
+    return _weno3_combine(s[0], s[1], s[2]), _weno3_combine(s[3], s[2], s[1])
+
+
+def _weno5_combine(v1, v2, v3, v4, v5):
+    import jax.numpy as jnp
+    p1 = v1 * (1.0 / 3.0) - v2 * (7.0 / 6.0) + v3 * (11.0 / 6.0)
+    p2 = v2 * (-1.0 / 6.0) + v3 * (5.0 / 6.0) + v4 * (1.0 / 3.0)
+    p3 = v3 * (1.0 / 3.0) + v4 * (5.0 / 6.0) - v5 * (1.0 / 6.0)
+    s1 = (13.0 / 12.0) * jnp.square(v1 - 2.0 * v2 + v3) + 0.25 * jnp.square(v1 - 4.0 * v2 + 3.0 * v3)
+    s2 = (13.0 / 12.0) * jnp.square(v2 - 2.0 * v3 + v4) + 0.25 * jnp.square(v2 - v4)
+    s3 = (13.0 / 12.0) * jnp.square(v3 - 2.0 * v4 + v5) + 0.25 * jnp.square(3.0 * v3 - 4.0 * v4 + v5)
+    a1 = 0.1 / jnp.square(s1 + WENO_EPS)
+    a2 = 0.6 / jnp.square(s2 + WENO_EPS)
+    a3 = 0.3 / jnp.square(s3 + WENO_EPS)
+    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+
+
+def weno5(values, spacing, axis, boundary):
+    n = values.shape[axis]
+    d, _ = _differences(values, spacing, axis, boundary, 3)
+    s = [take(d, k, n + k, axis) for k in range(6)]  # D_{i-3} ... D_{i+2}
+    left = _weno5_combine(s[0], s[1], s[2], s[3], s[4])
+    right = _weno5_combine(s[5], s[4], s[3], s[2], s[1])
+    return left, right
+
+
+SCHEMES: dict[str, Callable] = {
+    "first_order": first_order,
+    "eno2": eno2,
+    "weno3": weno3,
+    "weno5": weno5,
+}
+
+# Nodes needed per axis (ghost width drives the minimum grid size).
+STENCIL_WIDTH = {"first_order": 1, "eno2": 2, "weno3": 2, "weno5": 3}
+MIN_NODES = {"first_order": 2, "eno2": 3, "weno3": 3, "weno5": 5}

@@ -1,0 +1,56 @@
+"""Standard systems of the case studies, as ControlAffineDynamics.
+
+Parameters are traced (``params``), so a new speed neither recompiles nor stops vmap.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .dynamics import ControlAffineDynamics
+
+__all__ = ["taxiing_aircraft", "taxiing_aircraft_2d", "dubins_car"]
+
+
+def _taxi_f0(x, t, p):
+    return jnp.stack([p["v"] * jnp.sin(x[2]), p["v"] * jnp.cos(x[2]), jnp.zeros_like(x[0])])
+
+
+def _taxi_G(x, t, p):
+    return jnp.array([[0.0], [0.0], [1.0]], dtype=x.dtype)
+
+
+def _taxi2_f0(x, t, p):
+    return jnp.stack([p["v"] * jnp.sin(x[1]), jnp.zeros_like(x[0])])
+
+
+def _taxi2_G(x, t, p):
+    return jnp.array([[0.0], [1.0]], dtype=x.dtype)
+
+
+def taxiing_aircraft(v: float = 5.0, u_max: float = 10.0) -> ControlAffineDynamics:
+    """Aircraft taxiing: state (p_x [m] crosstrack, p_y [m] downtrack, theta [rad] heading error).
+
+    p_x' = v sin(theta), p_y' = v cos(theta), theta' = u, |u| <= u_max (rad/s). The
+    default u_max = 10 rad/s never binds for the paper's gains and error bounds; it
+    only keeps the actuator range finite.
+    """
+    return ControlAffineDynamics(_taxi_f0, _taxi_G, [-u_max], [u_max], params={"v": jnp.float32(v)})
+
+
+def taxiing_aircraft_2d(v: float = 5.0, u_max: float = 10.0) -> ControlAffineDynamics:
+    """The exact reduction of ``taxiing_aircraft`` to (p_x, theta): nothing depends on p_y."""
+    return ControlAffineDynamics(_taxi2_f0, _taxi2_G, [-u_max], [u_max], params={"v": jnp.float32(v)})
+
+
+def _dubins_f0(x, t, p):
+    return jnp.stack([p["v"] * jnp.cos(x[2]), p["v"] * jnp.sin(x[2]), jnp.zeros_like(x[0])])
+
+
+def _dubins_G(x, t, p):
+    return jnp.array([[0.0], [0.0], [1.0]], dtype=x.dtype)
+
+
+def dubins_car(v: float = 1.0, w_max: float = 1.0) -> ControlAffineDynamics:
+    """Dubins car: (p_x [m], p_y [m], theta [rad]); p_x' = v cos, p_y' = v sin, theta' = w, |w| <= w_max."""
+    return ControlAffineDynamics(_dubins_f0, _dubins_G, [-w_max], [w_max], params={"v": jnp.float32(v)})

@@ -1,0 +1,163 @@
+"""ValueFunction: values on a grid at saved times, queries, BRT masks, volumes, saving.
+
+Sign convention: V <= 0 is the backward reachable set/tube (failure reachable), V > 0
+safe. ``times`` are the solver's times (for a backward solve they decrease, e.g.
+0, -1, ..., -T); ``time_to_go(t)`` relates them to a horizon.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .grid import Grid
+
+__all__ = ["ValueFunction", "atomic_write_dir", "atomic_path"]
+
+
+@dataclass(frozen=True)
+class ValueFunction:
+    """V at the saved times.
+
+    Attributes:
+        values: (len(times), *grid.shape) array.
+        times: (len(times),) solver times (s), in integration order.
+        grid: the Grid.
+        metadata: what was computed (scheme, mode, Hamiltonian, ...), JSON-ready.
+    """
+
+    values: Any
+    times: np.ndarray
+    grid: Grid
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        v = np.asarray(self.values) if not hasattr(self.values, "shape") else self.values
+        if tuple(v.shape) != (len(self.times),) + self.grid.shape:
+            raise ValueError(f"values must have shape {(len(self.times),) + self.grid.shape}, got {v.shape}")
+
+    def _slice(self, t) -> Any:
+        """Values at solver time t: a saved slice, or linear in time between two."""
+        times = np.asarray(self.times, float)
+        t = float(t)
+        lo, hi = min(times[0], times[-1]), max(times[0], times[-1])
+        tol = 1e-9 * max(1.0, abs(lo), abs(hi))
+        if not (lo - tol <= t <= hi + tol):
+            raise ValueError(f"t = {t} lies outside the saved times [{lo}, {hi}]")
+        order = np.argsort(times)
+        ts = times[order]
+        k = int(np.clip(np.searchsorted(ts, t), 1, len(ts) - 1))
+        t0, t1 = ts[k - 1], ts[k]
+        w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+        w = float(np.clip(w, 0.0, 1.0))
+        i0, i1 = order[k - 1], order[k]
+        if w <= 1e-12:
+            return self.values[i0]
+        if w >= 1 - 1e-12:
+            return self.values[i1]
+        return (1 - w) * self.values[i0] + w * self.values[i1]
+
+    def at(self, x, t: float | None = None, out_of_bounds: str = "raise"):
+        """V(x, t) by multilinear interpolation (x of shape (..., ndim)); t defaults to the last time."""
+        t = self.times[-1] if t is None else t
+        return self.grid.interpolate(self._slice(t), x, out_of_bounds=out_of_bounds)
+
+    def brt(self, t: float | None = None) -> np.ndarray:
+        """Boolean mask of nodes with V <= 0 at solver time t (default: the last time)."""
+        t = self.times[-1] if t is None else t
+        return np.asarray(self._slice(t) <= 0)
+
+    def volume(self, t: float | None = None) -> float:
+        """Number of BRT nodes times the cell volume (state units, e.g. m^2 rad)."""
+        return float(self.brt(t).sum()) * self.grid.cell_volume
+
+    # ---------------------------------------------------------------- storage
+    def to_xarray(self, name: str = "value"):
+        import xarray as xr
+
+        dims = ("time",) + tuple(f"x{i}" for i in range(self.grid.ndim))
+        coords = {"time": np.asarray(self.times, float)}
+        coords.update({f"x{i}": a for i, a in enumerate(self.grid.axes)})
+        ds = xr.Dataset({name: (dims, np.asarray(self.values))}, coords=coords)
+        ds.attrs["grid"] = json.dumps(self.grid.describe())
+        ds.attrs["metadata"] = json.dumps(self.metadata, default=_json_default)
+        return ds
+
+    @classmethod
+    def from_xarray(cls, ds, name: str = "value") -> "ValueFunction":
+        g = json.loads(ds.attrs["grid"])
+        grid = Grid(g["lo"], g["hi"], g["shape"], g["periodic_dims"])
+        return cls(np.asarray(ds[name].values), np.asarray(ds["time"].values), grid,
+                   json.loads(ds.attrs.get("metadata", "{}")))
+
+    def save(self, path: str | os.PathLike) -> str:
+        """Write to netCDF (.nc) or zarr (.zarr), atomically (temporary name, then rename)."""
+        return save_dataset(self.to_xarray(), path)
+
+
+def load_value_function(path) -> ValueFunction:
+    return ValueFunction.from_xarray(open_dataset(path))
+
+
+def _json_default(o):
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if hasattr(o, "tolist"):
+        return np.asarray(o).tolist()
+    return str(o)
+
+
+def atomic_path(path: str | os.PathLike) -> tuple[str, str]:
+    """(final, temporary) paths in the same folder, for write-then-rename."""
+    final = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(final))
+    os.makedirs(folder, exist_ok=True)
+    tmp = tempfile.mktemp(prefix="." + os.path.basename(final) + ".", suffix=".tmp", dir=folder)
+    return final, tmp
+
+
+def atomic_write_dir(tmp: str, final: str) -> None:
+    import shutil
+
+    if os.path.isdir(final):
+        shutil.rmtree(final)
+    elif os.path.exists(final):
+        os.remove(final)
+    os.replace(tmp, final)
+
+
+def save_dataset(ds, path) -> str:
+    final, tmp = atomic_path(path)
+    try:
+        if final.endswith(".zarr"):
+            ds.to_zarr(tmp, mode="w")
+            atomic_write_dir(tmp, final)
+        elif final.endswith(".nc"):
+            ds.to_netcdf(tmp, engine="h5netcdf")
+            os.replace(tmp, final)
+        else:
+            raise ValueError(f"unknown result format for {final!r}: use a .nc (netCDF) or .zarr path")
+    finally:
+        if os.path.exists(tmp):
+            import shutil
+            shutil.rmtree(tmp, ignore_errors=True) if os.path.isdir(tmp) else os.remove(tmp)
+    return final
+
+
+def open_dataset(path):
+    import xarray as xr
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no saved result at {path!r}")
+    if path.endswith(".zarr"):
+        return xr.open_zarr(path).load()
+    return xr.load_dataset(path, engine="h5netcdf")

@@ -1,0 +1,80 @@
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from rovercore import Grid
+
+
+def test_axes_spacing_periodic():
+    g = Grid([0, -1, -np.pi], [20, 1, np.pi], [11, 5, 8], periodic_dims=2)
+    assert g.spacing == pytest.approx((2.0, 0.5, 2 * np.pi / 8))
+    assert g.axes[2][-1] == pytest.approx(np.pi - 2 * np.pi / 8)  # hi excluded on a periodic axis
+    assert g.axes[0][-1] == pytest.approx(20.0)
+    assert g.states().shape == (11, 5, 8, 3)
+    assert g.cell_volume == pytest.approx(2.0 * 0.5 * 2 * np.pi / 8)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(lo=[1], hi=[0], shape=[5]), "lo must be < hi"),
+    (dict(lo=[0], hi=[1], shape=[1]), "at least 2 nodes"),
+    (dict(lo=[0, 0], hi=[1], shape=[5, 5]), "same length"),
+    (dict(lo=[np.nan], hi=[1], shape=[5]), "finite"),
+    (dict(lo=[0], hi=[1], shape=[5], periodic_dims=[3]), "periodic_dims"),
+])
+def test_bad_grids_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        Grid(**kwargs)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 3), st.integers(0, 10_000), st.floats(-3, 3), st.floats(-3, 3), st.floats(-3, 3))
+def test_interpolation_reproduces_affine(ndim, seed, c0, c1, c2):
+    rng = np.random.default_rng(seed)
+    lo = rng.uniform(-5, 0, ndim)
+    hi = lo + rng.uniform(0.5, 5, ndim)
+    g = Grid(lo, hi, rng.integers(2, 9, ndim))
+    coef = np.array([c0, c1, c2])[:ndim]
+    f = lambda x: x @ coef + 0.7
+    vals = f(g.states())
+    x = rng.uniform(lo, hi, (50, ndim))
+    got = np.asarray(g.interpolate(jnp.asarray(vals, jnp.float32), jnp.asarray(x, jnp.float32)))
+    assert np.all(np.abs(got - f(x)) <= 2e-4 * (1 + np.abs(f(x))))
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.integers(-3, 3))
+def test_interpolation_wraps_periodic_axis(seed, turns):
+    rng = np.random.default_rng(seed)
+    g = Grid([0.0, -np.pi], [1.0, np.pi], [5, 16], periodic_dims=1)
+    vals = np.sin(g.states()[..., 1]) + g.states()[..., 0]
+    x = np.stack([rng.uniform(0, 1, 20), rng.uniform(-np.pi, np.pi, 20)], -1)
+    shifted = x + np.array([0.0, 2 * np.pi * turns])
+    a = np.asarray(g.interpolate(vals, x))
+    b = np.asarray(g.interpolate(vals, shifted))
+    np.testing.assert_allclose(a, b, atol=1e-4)
+    # between the last node and hi the interpolant blends the last node with the first
+    last = g.axes[1][-1]
+    mid = np.array([[0.0, (last + np.pi) / 2]])
+    assert float(g.interpolate(vals, mid)[0]) == pytest.approx((vals[0, -1] + vals[0, 0]) / 2, abs=1e-5)
+
+
+def test_out_of_domain_raises_or_nan_never_clamps():
+    g = Grid([0, 0], [1, 1], [3, 3])
+    vals = np.ones((3, 3))
+    with pytest.raises(ValueError, match="outside the grid"):
+        g.interpolate(vals, np.array([1.5, 0.5]))
+    out = np.asarray(g.interpolate(vals, np.array([[1.5, 0.5], [0.5, 0.5]]), out_of_bounds="nan"))
+    assert np.isnan(out[0]) and out[1] == pytest.approx(1.0)
+    # the upper bound itself is inside
+    assert float(g.interpolate(vals, np.array([1.0, 1.0]))) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="shape"):
+        g.interpolate(np.ones((2, 3)), np.array([0.5, 0.5]))
+    with pytest.raises(ValueError, match="states must have shape"):
+        g.interpolate(vals, np.array([0.5, 0.5, 0.5]))
+
+
+def test_nearest_index_is_a_lookup():
+    g = Grid([0, -np.pi], [1, np.pi], [11, 8], periodic_dims=1)
+    idx = np.asarray(g.nearest_index(np.array([[0.26, np.pi - 0.01]])))
+    assert idx.tolist() == [[3, 0]]  # theta near pi wraps to the node at -pi

@@ -1,0 +1,129 @@
+"""Solver properties: monotone BRT, traced parameters, vmap, bad inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import rovercore as rc
+from rovercore.hj.solve import solve_values
+
+
+def dubins_params(x, t, p):
+    return jnp.stack([p["v"] * jnp.cos(x[2]), p["v"] * jnp.sin(x[2]), 0.0 * x[0]])
+
+
+def dubins_G(x, t, p):
+    return jnp.array([[0.0], [0.0], [1.0]])
+
+
+GRID = rc.Grid([-3, -3, -np.pi], [3, 3, np.pi], [21, 21, 16], periodic_dims=2)
+L0 = np.hypot(GRID.states()[..., 0], GRID.states()[..., 1]) - 1.0
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.floats(0.2, 2.0), st.floats(0.1, 1.5), st.sampled_from(["low", "medium", "very_high"]))
+def test_brt_values_never_increase_with_horizon(v, w, accuracy):
+    dyn = rc.ControlAffineDynamics(dubins_params, dubins_G, [-w], [w], params={"v": jnp.float32(v)})
+    vf = rc.solve(dyn, GRID, L0, [0.0, -0.25, -0.5, -1.0], accuracy=accuracy, progress=False)
+    vals = np.asarray(vf.values)
+    assert np.all(np.diff(vals, axis=0) <= 1e-6)
+    assert np.all(vals[-1] <= L0 + 1e-6)
+
+
+def test_new_parameter_values_do_not_recompile_and_vmap_works():
+    dyn = rc.ControlAffineDynamics(dubins_params, dubins_G, [-1.0], [1.0], params={"v": jnp.float32(1.0)})
+    rc.solve(dyn, GRID, L0, [0.0, -0.5], progress=False)
+    n_compiled = solve_values._cache_size()
+    dyn2 = rc.ControlAffineDynamics(dubins_params, dubins_G, [-0.5], [0.5], params={"v": jnp.float32(1.7)})
+    vf2 = rc.solve(dyn2, GRID, L0, [0.0, -0.5], progress=False)
+    assert solve_values._cache_size() == n_compiled  # same functions, new numbers: no recompile
+
+    ham = dyn.hamiltonian(3)
+    settings_ = rc.SolverSettings.with_accuracy("very_high")
+
+    def brt_for_speed(v):
+        h = ham.__class__(ham.coefficients, ham.value, ham.dissipation, params=ham.params.with_params({"v": v}),
+                          time_invariant=ham.time_invariant, name=ham.name, precompute=ham.precompute)
+        return solve_values(settings_, GRID, h, jnp.asarray(L0, jnp.float32), jnp.array([0.0, -0.5]))[0][-1]
+
+    speeds = jnp.array([1.0, 1.7])
+    batched = jax.vmap(brt_for_speed)(speeds)
+    single = rc.solve(dyn.with_params({"v": jnp.float32(1.7)}), GRID, L0, [0.0, -0.5], progress=False)
+    np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(single.values[-1]), atol=1e-5)
+    assert not np.allclose(np.asarray(batched[0]), np.asarray(batched[1]))
+    assert vf2.values.shape == (2,) + GRID.shape
+
+
+def test_time_varying_dynamics_detected_and_solved():
+    # x' = u with |u| <= 1 for t > 0.5 only (solver time runs 0 -> -1 backward: sign flips)
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.where(t < -0.5, 1.0, 0.0) * jnp.eye(1),
+                                   [-1.0], [1.0], control="min")
+    assert not dyn.time_invariant(1)
+    g = rc.Grid([-2], [2], [201])
+    l = np.abs(g.axes[0]) - 0.5
+    vf = rc.solve(dyn, g, l, [0.0, -1.0], progress=False)
+    # moving only during half the horizon at speed 1: reach set grows by 0.5
+    x_edge = g.axes[0][np.asarray(vf.values[-1]) <= 0].max()
+    assert x_edge == pytest.approx(1.0, abs=0.03)
+
+
+def test_obstacle_blocks_reach_avoid():
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-1.0], [1.0], control="min")
+    g = rc.Grid([-3], [3], [301])
+    x = g.axes[0]
+    target = np.abs(x) - 0.2
+    obstacle = 0.1 - np.abs(x - 1.0)  # > 0 on (0.9, 1.1): must be avoided
+    vf = rc.solve(dyn, g, target, [0.0, -2.0], obstacle=obstacle, progress=False)
+    v = np.asarray(vf.values[-1])
+    assert v[np.argmin(np.abs(x - 1.5))] > 0  # behind the obstacle: cannot reach the target
+    assert v[np.argmin(np.abs(x + 1.5))] <= 0  # the free side reaches it
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(times=[0.0]), "at least 2 times"),
+    (dict(times=[0.0, -1.0, -0.5]), "strictly monotone"),
+    (dict(times=[0.0, np.nan]), "finite"),
+    (dict(accuracy="ultra"), "accuracy must be one of"),
+    (dict(mode="forward"), "mode must be"),
+    (dict(initial_values=np.ones((3, 3))), "grid's shape"),
+    (dict(initial_values=np.full(GRID.shape, np.nan)), "non-finite"),
+    (dict(obstacle=np.ones((2,))), "grid's shape"),
+])
+def test_bad_inputs_raise_clear_errors(kwargs, match):
+    dyn = rc.ControlAffineDynamics(dubins_params, dubins_G, [-1.0], [1.0], params={"v": jnp.float32(1.0)})
+    args = dict(initial_values=L0, times=[0.0, -0.5])
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        rc.solve(dyn, GRID, args.pop("initial_values"), args.pop("times"), progress=False, **args)
+
+
+def test_weno5_needs_five_nodes_and_bounds_checked():
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-1.0], [1.0])
+    g = rc.Grid([0], [1], [4])
+    with pytest.raises(ValueError, match="needs >= 5"):
+        rc.solve(dyn, g, np.ones(4), [0, -1], progress=False)
+    rc.solve(dyn, g, np.ones(4), [0, -1], accuracy="low", progress=False)
+    with pytest.raises(ValueError, match="u_lo > u_hi"):
+        rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [1.0], [-1.0])
+    with pytest.raises(ValueError, match="finite"):
+        rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-np.inf], [1.0])
+
+
+def test_value_function_queries_and_save_roundtrip(tmp_path):
+    dyn = rc.ControlAffineDynamics(dubins_params, dubins_G, [-1.0], [1.0], params={"v": jnp.float32(1.0)})
+    vf = rc.solve(dyn, GRID, L0, [0.0, -0.5, -1.0], progress=False)
+    assert vf.brt(-1.0).sum() >= vf.brt(-0.5).sum() >= vf.brt(0.0).sum()
+    assert vf.volume(-1.0) == pytest.approx(vf.brt(-1.0).sum() * GRID.cell_volume)
+    mid = float(vf.at(np.array([2.0, 0.0, 0.0]), -0.75))
+    a, b = float(vf.at(np.array([2.0, 0.0, 0.0]), -0.5)), float(vf.at(np.array([2.0, 0.0, 0.0]), -1.0))
+    assert mid == pytest.approx((a + b) / 2, abs=1e-5)
+    for name in ("v.nc", "v.zarr"):
+        path = vf.save(tmp_path / name)
+        back = rc.value.load_value_function(path)
+        np.testing.assert_array_equal(np.asarray(back.values), np.asarray(vf.values))
+        assert back.grid == vf.grid and back.metadata["scheme"]["upwind"] == "weno5"
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
+    with pytest.raises(ValueError, match="outside the saved times"):
+        vf.at(np.zeros(3), -2.0)
