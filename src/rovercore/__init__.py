@@ -2,10 +2,14 @@
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
+from .bounds import ControlSet, control_set
+from .controllers import AnalyticController
 from .dynamics import ControlAffineDynamics
+from .errors import BoxError, ErrorSamples, GrowingBoxError
 from .grid import Grid
 from .hj import Hamiltonian, SolverSettings, solve
 from .value import ValueFunction
+from .verification import Verification, load, max_safe_scale, verify
 
 try:
     __version__ = _version("rovercore")
@@ -13,4 +17,5 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
 __all__ = ["Grid", "ControlAffineDynamics", "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
-           "__version__"]
+           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "ControlSet", "control_set",
+           "verify", "max_safe_scale", "load", "Verification", "__version__"]

@@ -143,8 +143,8 @@ class ErrorSamples:
 
     ``bound(coverage)`` is the *componentwise* coverage quantile of |e|: for each
     component i the smallest b_i with P(|e_i| <= b_i) >= coverage (the empirical
-    quantile, "higher" interpolation, so that at least that fraction of samples lie
-    inside per component). ``bound(coverage, joint=True)`` is the *joint* definition:
+    quantile with the inverted-CDF definition, so that at least that fraction of the
+    samples lie inside, per component). ``bound(coverage, joint=True)`` is the *joint* definition:
     the smallest scaling s of a reference box r (the componentwise maxima of |e|) such
     that at least ``coverage`` of the samples satisfy |e_i| <= s r_i for all i at once.
     """
@@ -197,8 +197,8 @@ class ErrorSamples:
         c = self._check_coverage(coverage)
         a = np.abs(self.errors)
         if not joint:
-            return np.quantile(a, c, axis=0, method="higher")
+            return np.quantile(a, c, axis=0, method="inverted_cdf")
         ref = a.max(axis=0)
         ref = np.where(ref > 0, ref, 1.0)
         s = np.max(a / ref, axis=1)  # smallest scale that holds each sample
-        return np.quantile(s, c, method="higher") * np.where(a.max(axis=0) > 0, ref, 0.0)
+        return np.quantile(s, c, method="inverted_cdf") * np.where(a.max(axis=0) > 0, ref, 0.0)

@@ -70,26 +70,34 @@ def weno3(values, spacing, axis, boundary):
     return _weno3_combine(s[0], s[1], s[2]), _weno3_combine(s[3], s[2], s[1])
 
 
-def _weno5_combine(v1, v2, v3, v4, v5):
+def _weno5_correction(a, b, c, d):
+    """Shu's WENO5 correction from four second differences (weights of Jiang and Shu).
+
+    IS_k here is 12x the Jiang-Shu smoothness indicator, so epsilon is scaled by 12 to
+    keep the weights identical to the textbook (and hj_reachability) form.
+    """
     import jax.numpy as jnp
-    p1 = v1 * (1.0 / 3.0) - v2 * (7.0 / 6.0) + v3 * (11.0 / 6.0)
-    p2 = v2 * (-1.0 / 6.0) + v3 * (5.0 / 6.0) + v4 * (1.0 / 3.0)
-    p3 = v3 * (1.0 / 3.0) + v4 * (5.0 / 6.0) - v5 * (1.0 / 6.0)
-    s1 = (13.0 / 12.0) * jnp.square(v1 - 2.0 * v2 + v3) + 0.25 * jnp.square(v1 - 4.0 * v2 + 3.0 * v3)
-    s2 = (13.0 / 12.0) * jnp.square(v2 - 2.0 * v3 + v4) + 0.25 * jnp.square(v2 - v4)
-    s3 = (13.0 / 12.0) * jnp.square(v3 - 2.0 * v4 + v5) + 0.25 * jnp.square(3.0 * v3 - 4.0 * v4 + v5)
-    a1 = 0.1 / jnp.square(s1 + WENO_EPS)
-    a2 = 0.6 / jnp.square(s2 + WENO_EPS)
-    a3 = 0.3 / jnp.square(s3 + WENO_EPS)
-    return (a1 * p1 + a2 * p2 + a3 * p3) / (a1 + a2 + a3)
+    eps = 12.0 * WENO_EPS
+    is0 = 13.0 * jnp.square(a - b) + 3.0 * jnp.square(a - 3.0 * b)
+    is1 = 13.0 * jnp.square(b - c) + 3.0 * jnp.square(b + c)
+    is2 = 13.0 * jnp.square(c - d) + 3.0 * jnp.square(3.0 * c - d)
+    a0 = 1.0 / jnp.square(eps + is0)
+    a1 = 6.0 / jnp.square(eps + is1)
+    a2 = 3.0 / jnp.square(eps + is2)
+    inv = 1.0 / (a0 + a1 + a2)
+    return (1.0 / 3.0) * (a0 * inv) * (a - 2.0 * b + c) + (1.0 / 6.0) * (a2 * inv - 0.5) * (b - 2.0 * c + d)
 
 
 def weno5(values, spacing, axis, boundary):
+    """WENO5 in Shu's form: a fourth-order central part shared by both sides plus a
+    one-sided correction (algebraically the Jiang-Peng scheme, fewer operations)."""
     n = values.shape[axis]
     d, _ = _differences(values, spacing, axis, boundary, 3)
-    s = [take(d, k, n + k, axis) for k in range(6)]  # D_{i-3} ... D_{i+2}
-    left = _weno5_combine(s[0], s[1], s[2], s[3], s[4])
-    right = _weno5_combine(s[5], s[4], s[3], s[2], s[1])
+    s = [take(d, k, n + k, axis) for k in range(6)]  # D_{i-3} ... D_{i+2} (first differences)
+    q = [s[k + 1] - s[k] for k in range(5)]  # second differences centred at i-2 ... i+2
+    central = (1.0 / 12.0) * (-s[1] + 7.0 * s[2] + 7.0 * s[3] - s[4])
+    left = central - _weno5_correction(q[0], q[1], q[2], q[3])
+    right = central + _weno5_correction(q[4], q[3], q[2], q[1])
     return left, right
 
 

@@ -1,0 +1,167 @@
+"""Closed-loop simulation of the true and the perceived state under an error policy.
+
+    x' = f0(x) + G(x) u + Gd(x) d,   u = clip(pi(x + e)),   |e| <= ebar(t)
+
+RK4 with a fixed step dt (default 0.01 s); e and d are held over each step (zero-order
+hold, as a perception system updates its estimate). Error policies:
+
+* ``"worst"``: from the value function: e* minimising grad V . G u over the error box
+  (the active corner for monotone laws), and d* minimising grad V . Gd d;
+* ``"random"``: uniform in the box at every step (seeded);
+* ``"zero"``: perfect perception;
+* a callable ``policy(t, x) -> e`` (user-given).
+
+Rollouts return times (K+1,), x (K+1, n), x_hat (K, n), u (K, m), e (K, n), l (K+1,).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import as_error
+from .grid import Grid
+
+__all__ = ["Rollout", "rollout", "counterexample", "value_gradient"]
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A simulated trajectory (see module docstring for shapes); ``collided`` is min l <= 0."""
+
+    times: np.ndarray
+    x: np.ndarray
+    x_hat: np.ndarray
+    u: np.ndarray
+    e: np.ndarray
+    l: np.ndarray
+    policy: str
+
+    @property
+    def collided(self) -> bool:
+        return bool(np.min(self.l) <= 0)
+
+    @property
+    def min_l(self) -> float:
+        return float(np.min(self.l))
+
+    def to_dict(self) -> dict:
+        return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "l")} | {
+            "policy": self.policy, "collided": self.collided}
+
+
+def value_gradient(grid: Grid, values: np.ndarray) -> np.ndarray:
+    """Central-difference gradient of node values, (*shape, ndim); periodic axes wrap."""
+    v = np.asarray(values, float)
+    out = []
+    for i, dx in enumerate(grid.spacing):
+        if grid.is_periodic(i):
+            out.append((np.roll(v, -1, i) - np.roll(v, 1, i)) / (2 * dx))
+        else:
+            out.append(np.gradient(v, dx, axis=i))
+    return np.stack(out, -1)
+
+
+def _rk4(f, x, dt):
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
+            verification=None, dt: float = 0.01, seed: int = 0) -> Rollout:
+    """Simulate from x0 for ``horizon`` s; see the module docstring for the policies."""
+    err = as_error(error)
+    x = np.asarray(x0, float).copy()
+    n = x.size
+    steps = int(round(horizon / dt))
+    if steps <= 0:
+        raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
+    rng = np.random.default_rng(seed)
+    u_lo, u_hi = np.asarray(dynamics.u_lo, float), np.asarray(dynamics.u_hi, float)
+    pi = jax.jit(lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi))
+    f0 = jax.jit(lambda s: dynamics.f0(s, 0.0, *dynamics._args()))
+    G = jax.jit(lambda s: dynamics.G(s, 0.0, *dynamics._args()))
+    Gd = None if dynamics.Gd is None else jax.jit(lambda s: dynamics.Gd(s, 0.0, *dynamics._args()))
+    lf = failure if callable(failure) else None
+    if lf is None:
+        raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
+                         "cannot be evaluated along a trajectory)")
+    grads = None
+    if policy == "worst":
+        if verification is None:
+            raise ValueError("policy='worst' needs the Verification whose value function defines it")
+        vf = verification.value
+        grads = [value_gradient(vf.grid, np.asarray(v)) for v in vf.values]
+        s_times = np.asarray(vf.times, float)
+    ts = np.arange(steps + 1) * dt
+    xs, xhs, us, es, ls = [x.copy()], [], [], [], [float(lf(jnp.asarray(x)))]
+    for k in range(steps):
+        t = ts[k]
+        ebar = np.asarray(err(t), float)
+        d = None
+        if policy == "worst":
+            # slice for the remaining horizon: solver time s = t - T, the saved one at or after it
+            s = t - verification.horizon
+            idx = int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf)))
+            p = np.asarray(vf.grid.interpolate(grads[idx], x, out_of_bounds="nan"), float)
+            if not np.all(np.isfinite(p)):
+                p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
+            Gx = np.asarray(G(jnp.asarray(x)))
+            best, e = np.inf, np.zeros(n)
+            for sg in itertools.product((-1.0, 1.0), repeat=n):
+                cand = np.asarray(sg) * ebar
+                val = float(p @ Gx @ np.asarray(pi(jnp.asarray(x + cand))))
+                if val < best - 1e-12:
+                    best, e = val, cand
+            if Gd is not None:
+                c = p @ np.asarray(Gd(jnp.asarray(x)))
+                d_lo, d_hi = np.asarray(dynamics.d_lo, float), np.asarray(dynamics.d_hi, float)
+                d = np.where(c >= 0, d_lo, d_hi) if dynamics.disturbance == "min" else np.where(c >= 0, d_hi, d_lo)
+        elif policy == "random":
+            e = rng.uniform(-1.0, 1.0, n) * ebar
+        elif policy == "zero":
+            e = np.zeros(n)
+        elif callable(policy):
+            e = np.asarray(policy(t, x), float)
+            if np.any(np.abs(e) > ebar + 1e-9):
+                raise ValueError(f"the error policy returned {e.tolist()} at t={t}, outside the bound "
+                                 f"{ebar.tolist()}")
+        else:
+            raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
+        x_hat = x + e
+        u = np.asarray(pi(jnp.asarray(x_hat)), float)
+
+        def f(s, u=u, d=d):
+            out = np.asarray(f0(jnp.asarray(s))) + np.asarray(G(jnp.asarray(s))) @ u
+            if d is not None:
+                out = out + np.asarray(Gd(jnp.asarray(s))) @ d
+            return out
+
+        x = _rk4(f, x, dt)
+        xhs.append(x_hat)
+        us.append(u)
+        es.append(e)
+        xs.append(x.copy())
+        ls.append(float(lf(jnp.asarray(x))))
+    del u_lo, u_hi
+    return Rollout(ts, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls),
+                   policy if isinstance(policy, str) else "user")
+
+
+def counterexample(verification, x0, dt: float = 0.01):
+    """The worst-case rollout from x0 if it really enters the failure set, else None."""
+    prob = verification.problem
+    if not prob:
+        raise ValueError("this Verification was loaded from disk; counterexamples need the live problem "
+                         "(dynamics, controller, failure function): rerun verify()")
+    r = rollout(prob["dynamics"], prob["controller"], prob["error"], prob["failure"], x0,
+                verification.horizon, policy="worst", verification=verification, dt=dt)
+    return r if r.collided else None

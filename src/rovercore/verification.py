@@ -1,0 +1,237 @@
+"""verify(): a fixed controller under a perception-error bound -> BRT, verdicts, evidence.
+
+Times: ``horizon`` T (s) and forward times t in [0, T] (t = 0 at the start, where the
+error bound is ebar(0)). ``Verification.at(x, t)`` is the value of the closed loop
+started at x at forward time t with T - t to go; V <= 0 means some admissible error
+signal (and disturbance) drives x into the failure set {l <= 0} before T.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .bounds.control_set import ControlSet, control_set
+from .closed_loop import closed_loop_hamiltonian
+from .errors import as_error, describe_error, error_bound
+from .grid import Grid
+from .hj.solve import SolverSettings, check_grid_array, solve, solve_values
+from .value import ValueFunction, open_dataset, save_dataset
+
+__all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid"]
+
+
+def failure_on_grid(failure, grid: Grid) -> np.ndarray:
+    """l on the grid from a JAX function of one state or an array of the grid's shape."""
+    if callable(failure):
+        states = jnp.asarray(grid.states(np.float32)).reshape(-1, grid.ndim)
+        vals = np.asarray(jax.vmap(failure)(states)).reshape(grid.shape)
+    else:
+        vals = np.asarray(failure, dtype=float)
+    return np.asarray(check_grid_array(vals, grid, "failure l"))
+
+
+def _check_horizon(horizon) -> float:
+    try:
+        T = float(horizon)
+    except (TypeError, ValueError):
+        raise ValueError(f"horizon must be a number of seconds, got {horizon!r}")
+    if not np.isfinite(T) or T <= 0:
+        raise ValueError(f"horizon must be a positive, finite time in s, got {horizon}")
+    return T
+
+
+def _forward_times(times, T) -> np.ndarray:
+    if times is None:
+        return np.array([0.0])
+    t = np.atleast_1d(np.asarray(times, dtype=float))
+    if t.ndim != 1 or not np.all(np.isfinite(t)):
+        raise ValueError(f"times must be a 1-D list of finite forward times in [0, {T}] s")
+    if np.any(t < 0) or np.any(t > T):
+        raise ValueError(f"times must lie in [0, horizon] = [0, {T}] s, got {t.tolist()}")
+    return np.unique(t)
+
+
+@dataclass(frozen=True)
+class Verification:
+    """The answer of verify(): a value function of the closed loop and what it means.
+
+    Attributes:
+        value: ValueFunction over solver times s = t - T (0 = end of the horizon).
+        horizon: T (s).
+        exact: True only when the control set was exact (then V is the exact value of
+            the closed loop up to the grid's numerical error); otherwise V is a sound
+            lower bound and the BRT an over-approximation ("conservative").
+        description: JSON-ready account of what was computed.
+    """
+
+    value: ValueFunction
+    horizon: float
+    exact: bool
+    description: dict = field(default_factory=dict)
+    control_set: ControlSet | None = None
+    problem: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def _s(self, t: float) -> float:
+        t = float(t)
+        if not (-1e-9 <= t <= self.horizon + 1e-9):
+            raise ValueError(f"t must be a forward time in [0, {self.horizon}] s, got {t}")
+        return t - self.horizon
+
+    def at(self, x, t: float = 0.0, out_of_bounds: str = "raise"):
+        """V(x, t) (multilinear); x (..., n)."""
+        return self.value.at(x, self._s(t), out_of_bounds=out_of_bounds)
+
+    def is_safe(self, x, t: float = 0.0):
+        """True where V(x, t) > 0: no admissible error signal reaches failure before T."""
+        return np.asarray(self.at(x, t) > 0)
+
+    def brt(self, t: float = 0.0) -> np.ndarray:
+        """Boolean mask of grid nodes in the BRT at forward time t."""
+        return self.value.brt(self._s(t))
+
+    def volume(self, t: float = 0.0) -> float:
+        """BRT node count times the cell volume (state units)."""
+        return self.value.volume(self._s(t))
+
+    @property
+    def grid(self) -> Grid:
+        return self.value.grid
+
+    def save(self, path) -> str:
+        ds = self.value.to_xarray()
+        ds.attrs["verification"] = json.dumps({"horizon": self.horizon, "exact": self.exact,
+                                               "description": self.description}, default=str)
+        return save_dataset(ds, path)
+
+    def counterexample(self, x0, **kwargs):
+        """A worst-case rollout from x0 that really enters the failure set, or None."""
+        from .rollout import counterexample
+
+        return counterexample(self, x0, **kwargs)
+
+
+def load(path) -> Verification:
+    """Reload a saved Verification (netCDF or zarr)."""
+    ds = open_dataset(path)
+    if "verification" not in ds.attrs:
+        raise ValueError(f"{path} holds no rovercore verification (no 'verification' attribute)")
+    meta = json.loads(ds.attrs["verification"])
+    return Verification(ValueFunction.from_xarray(ds), float(meta["horizon"]), bool(meta["exact"]),
+                        meta["description"])
+
+
+def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
+    from .controllers.analytic import AnalyticController
+
+    err = as_error(error)
+    if method not in ("auto", "corners", "control_set"):
+        raise ValueError(f"method must be 'auto', 'corners' or 'control_set', got {method!r}")
+    in_solve = isinstance(controller, AnalyticController) and controller.monotone and method in ("auto", "corners")
+    if method == "corners" and not in_solve:
+        raise ValueError("method='corners' needs an AnalyticController declared monotone")
+    if in_solve:
+        ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err, n=grid.ndim)
+        m = int(np.asarray(controller(jnp.zeros((1, grid.ndim), jnp.float32))).shape[-1])
+        return ham, None, m == 1, "corners of the error box, in the solve (monotone law)"
+    if cs_times is None and not err.time_invariant:
+        cs_times = np.linspace(0.0, T, 101)
+    cs = control_set(controller, err, grid, cs_times, dynamics=dynamics)
+    ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
+    return ham, cs, cs.exact, cs.method
+
+
+def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,
+           accuracy: str = "very_high", method: str = "auto", control_set_times=None,
+           saved_slices: int = 21, progress: bool = True) -> Verification:
+    """Verify a fixed controller under perception error; see the module docstring.
+
+    Args:
+        dynamics: ControlAffineDynamics (its control limits clamp the controller).
+        controller: AnalyticController (TabulatedController and NNs: later issues).
+        error: BoxError, GrowingBoxError or callable bound(t) -> (n,).
+        grid: the state Grid.
+        failure: l(x) as a JAX function of one state, or an array on the grid (l <= 0 failure).
+        horizon: T in s (> 0).
+        times: forward output times in [0, T] (default: 0 only).
+        accuracy: solver preset.
+        method: "auto", "corners" (monotone analytic law, exact) or "control_set".
+        control_set_times: forward sample times of the control set (time-varying errors).
+        saved_slices: evenly spaced forward times also kept (for worst-case error
+            policies along rollouts, which need V at every time to go).
+    """
+    t0 = time.perf_counter()
+    T = _check_horizon(horizon)
+    fwd = _forward_times(times, T)
+    error_bound(error, 0.0, grid.ndim)  # validates shape, finiteness, sign
+    error_bound(error, T, grid.ndim)
+    l = failure_on_grid(failure, grid)
+    ham, cs, exact, how = _hamiltonian(dynamics, controller, error, grid, T, control_set_times, method)
+    extra = np.linspace(0.0, T, max(int(saved_slices), 2))
+    solver_times = np.unique(np.concatenate([[0.0, -T], fwd - T, extra - T]))[::-1]  # 0 down to -T
+    vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, progress=progress)
+    desc = {
+        "answer": "exact" if exact else "conservative (sound over-approximation of the BRT)",
+        "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
+        "error": describe_error(error), "controller": getattr(controller, "describe", lambda: str(controller))(),
+        "method": how, "horizon_s": T, "forward_times_s": fwd.tolist(),
+        "control_set": None if cs is None else cs.describe(), "seconds": time.perf_counter() - t0,
+    }
+    return Verification(vf, T, bool(exact), desc, cs,
+                        problem={"dynamics": dynamics, "controller": controller, "error": error,
+                                 "failure": failure, "l": l, "accuracy": accuracy})
+
+
+def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0, *, tol: float = 1e-3,
+                   s_max: float = 1024.0, accuracy: str = "very_high") -> dict:
+    """The largest s with x0 safe under the error bound scaled by s (bisection).
+
+    The scale is a traced parameter of one compiled solve. Returns a dict with
+    ``scale``, the bracket ``[safe_scale, unsafe_scale]``, and V(x0) at both ends.
+    """
+    from .controllers.analytic import AnalyticController
+
+    T = _check_horizon(horizon)
+    err = as_error(error)
+    if not (isinstance(controller, AnalyticController) and controller.monotone):
+        raise NotImplementedError("max_safe_scale currently needs a monotone AnalyticController "
+                                  "(its control set is evaluated inside the traced solve)")
+    l = jnp.asarray(failure_on_grid(failure, grid), jnp.float32)
+    x0 = np.asarray(x0, float)
+    grid.interpolate(np.zeros(grid.shape), x0)  # raises if x0 is outside the grid
+    settings = SolverSettings.with_accuracy(accuracy)
+    times = jnp.asarray([0.0, -T], jnp.float32)
+
+    @jax.jit
+    def v_x0(s):
+        ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err.scaled(s), n=grid.ndim)
+        vals, _ = solve_values(settings, grid, ham, l, times)
+        return grid.interpolate(vals[-1], jnp.asarray(x0, jnp.float32), out_of_bounds="nan")
+
+    v0 = float(v_x0(jnp.float32(0.0)))
+    if v0 <= 0:
+        return {"scale": 0.0, "bracket": [0.0, 0.0], "value_x0": [v0, v0],
+                "note": "x0 is unsafe even without perception error"}
+    lo, hi, v_lo = 0.0, 1.0, v0
+    v_hi = float(v_x0(jnp.float32(hi)))
+    while v_hi > 0 and hi < s_max:
+        lo, v_lo = hi, v_hi
+        hi *= 2.0
+        v_hi = float(v_x0(jnp.float32(hi)))
+    if v_hi > 0:
+        return {"scale": float("inf"), "bracket": [hi, float("inf")], "value_x0": [v_hi, v_hi],
+                "note": f"x0 stays safe up to scale {s_max}"}
+    while hi - lo > tol * max(1.0, lo):
+        mid = 0.5 * (lo + hi)
+        v_mid = float(v_x0(jnp.float32(mid)))
+        if v_mid > 0:
+            lo, v_lo = mid, v_mid
+        else:
+            hi, v_hi = mid, v_mid
+    return {"scale": lo, "bracket": [lo, hi], "value_x0": [v_lo, v_hi]}

@@ -1,0 +1,131 @@
+"""The closed-loop layer: verify() on closed forms, exact Hamiltonians, budgets, I/O."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rovercore as rc
+from rovercore.cases import taxinet
+from rovercore.closed_loop import closed_loop_hamiltonian
+from test_closed_forms import scalar_loop_exact
+
+
+def integrator():
+    return rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-100.0], [100.0])
+
+
+def linear_law(k=1.0):
+    return rc.AnalyticController(lambda xh: -k * xh, monotone=True, name="u = -k x_hat")
+
+
+@pytest.mark.parametrize("n, tol", [(151, 0.02), (601, 0.005)])
+def test_scalar_loop_through_verify(n, tol):
+    g = rc.Grid([-3], [3], [n])
+    ver = rc.verify(integrator(), linear_law(), rc.BoxError([1.5]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
+                    progress=False)
+    exact = scalar_loop_exact(g.axes[0], 1.0)
+    v = np.asarray(ver.value.values[-1])
+    assert np.abs(v - exact).max() < tol
+    assert ver.exact and "exact" in ver.description["answer"]
+    # BRT {|x| >= max(0, ebar - (ebar - c) e^{kT})} = {|x| >= 0.1408} for k = T = 1, ebar = 1.5, c = 1
+    edge = 1.5 - 0.5 * np.e
+    x = g.axes[0]
+    dx = g.spacing[0]
+    brt = ver.brt(0.0)
+    assert brt[np.abs(x) >= edge + 2 * dx].all() and not brt[np.abs(x) <= edge - 2 * dx].any()
+
+
+def test_taxiing_corner_hamiltonian_equals_brute_force():
+    cfg = taxinet.TaxiNetConfig(grid=(11, 5, 11))
+    dyn, ctrl, grid, _, _ = taxinet.problem(cfg)
+    ebar = np.array([2.0, 0.0, 0.08])
+    ham = closed_loop_hamiltonian(dyn, 20.0, controller=ctrl, error=rc.BoxError(ebar), n=3)
+    rng = np.random.default_rng(1)
+    xs = rng.uniform(grid.lo, grid.hi, (64, 3)).astype(np.float32)
+    ps = rng.standard_normal((64, 3)).astype(np.float32)
+    x = tuple(jnp.asarray(xs[:, i]) for i in range(3))
+    pre = ham.precompute(x, ham.params)
+    c = ham.coefficients(0.0, x, ham.params, pre)
+    H = np.asarray(ham.value(c, tuple(jnp.asarray(ps[:, i]) for i in range(3)), ham.params))
+    e1 = np.linspace(-ebar[0], ebar[0], 201)
+    e2 = np.linspace(-ebar[2], ebar[2], 201)
+    E1, E2 = np.meshgrid(e1, e2)
+    a, b = cfg.gains
+    for k in range(64):
+        px, py, th = xs[k]
+        u = np.tan(a * (px + E1) + b * (th + E2))
+        brute = (ps[k, 0] * 5 * np.sin(th) + ps[k, 1] * 5 * np.cos(th) + ps[k, 2] * u).min()
+        assert H[k] == pytest.approx(brute, abs=1e-4 * (1 + abs(brute)))
+
+
+def test_verify_saves_and_loads(tmp_path):
+    g = rc.Grid([-3], [3], [61])
+    ver = rc.verify(integrator(), linear_law(), rc.BoxError([0.5]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
+                    times=[0.0, 0.5], progress=False)
+    for name in ("ver.nc", "ver.zarr"):
+        back = rc.load(ver.save(tmp_path / name))
+        assert back.exact == ver.exact and back.horizon == 1.0
+        assert float(back.at(np.array([0.3]), 0.5)) == pytest.approx(float(ver.at(np.array([0.3]), 0.5)))
+        assert back.description["error"] == {"type": "BoxError", "bound": [0.5]}
+
+
+def test_max_safe_scale_brackets_the_verdict():
+    g = rc.Grid([-3], [3], [121])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    # closed form: with x0 = 0 the loop stays in |x| <= ebar (1 - e^{-kt}); safe iff ebar (1 - e^{-T}) < 1
+    res = rc.max_safe_scale(integrator(), linear_law(), rc.BoxError([1.0]), g, fail, 1.0, np.array([0.0]))
+    expected = 1.0 / (1.0 - np.exp(-1.0))
+    assert res["scale"] == pytest.approx(expected, rel=0.03)
+    lo, hi = res["bracket"]
+    assert res["value_x0"][0] > 0 >= res["value_x0"][1] and hi - lo <= 2e-3 * hi
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(horizon=0.0), "horizon must be a positive"),
+    (dict(horizon=-1.0), "horizon must be a positive"),
+    (dict(error=rc.BoxError([0.1, 0.1])), "has shape"),
+    (dict(failure=np.ones(5)), "grid's shape"),
+    (dict(times=[2.0]), r"must lie in \[0, horizon\]"),
+])
+def test_verify_bad_inputs(kwargs, match):
+    g = rc.Grid([-3], [3], [31])
+    args = dict(error=rc.BoxError([0.5]), failure=lambda x: 1.0 - jnp.abs(x[0]), horizon=1.0)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        rc.verify(integrator(), linear_law(), args.pop("error"), g, args.pop("failure"), args.pop("horizon"),
+                  progress=False, **args)
+
+
+def test_error_bound_validation():
+    with pytest.raises(ValueError, match=">= 0"):
+        rc.BoxError([-1.0])
+    with pytest.raises(ValueError, match="finite"):
+        rc.GrowingBoxError([np.nan])
+    s = rc.ErrorSamples(np.array([[1.0, -2.0], [-3.0, 0.5], [0.2, 0.1], [0.0, 4.0]]))
+    np.testing.assert_allclose(s.bound(0.5), [0.2, 0.5])
+    np.testing.assert_allclose(s.bound(1.0), [3.0, 4.0])
+    with pytest.raises(ValueError, match="coverage"):
+        s.bound(0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        rc.ErrorSamples(np.array([[np.nan, 1.0]]))
+    # joint: the fraction of samples inside the scaled box is at least the coverage
+    rng = np.random.default_rng(0)
+    big = rc.ErrorSamples(rng.standard_normal((2000, 2)))
+    b = big.bound(0.9, joint=True)
+    assert np.mean(np.all(np.abs(big.errors) <= b, axis=1)) >= 0.9
+
+
+def test_counterexample_really_fails():
+    # u = -k x_hat, k = 1, ebar = 1.5 > c = 1: from x0 = 0 the error drives |x| to 1.5 (1 - e^{-t})
+    g = rc.Grid([-3], [3], [121])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    ver = rc.verify(integrator(), linear_law(), rc.BoxError([1.5]), g, fail, 2.0, progress=False)
+    ce = ver.counterexample(np.array([0.0]))
+    assert ce is not None and ce.collided and ce.min_l <= 0
+    assert np.all(np.abs(ce.e) <= 1.5 + 1e-9)
+    safe = rc.verify(integrator(), linear_law(), rc.BoxError([0.5]), g, fail, 2.0, progress=False)
+    assert safe.is_safe(np.array([0.0]))
+    assert safe.counterexample(np.array([0.0])) is None
