@@ -129,3 +129,18 @@ def test_counterexample_really_fails():
     safe = rc.verify(integrator(), linear_law(), rc.BoxError([0.5]), g, fail, 2.0, progress=False)
     assert safe.is_safe(np.array([0.0]))
     assert safe.counterexample(np.array([0.0])) is None
+
+
+def test_scalar_loop_with_tabulated_controller():
+    # the table of u = -x on a grid wider than the verification grid by the error margin
+    tg = rc.Grid([-4.6], [4.6], [921])
+    table = rc.TabulatedController(tg, -tg.axes[0])
+    g = rc.Grid([-3], [3], [601])
+    ver = rc.verify(integrator(), table, rc.BoxError([1.5]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
+                    progress=False)
+    assert not ver.exact and "conservative" in ver.description["answer"]
+    exact = scalar_loop_exact(g.axes[0], 1.0)
+    assert np.abs(np.asarray(ver.value.values[-1]) - exact).max() < 0.005
+    with pytest.raises(ValueError, match="leaves the table's domain"):
+        rc.verify(integrator(), table, rc.BoxError([1.7]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
+                  progress=False)

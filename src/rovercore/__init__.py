@@ -3,7 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version as _version
 
 from .bounds import ControlSet, control_set
-from .controllers import AnalyticController
+from .controllers import AnalyticController, TabulatedController
 from .dynamics import ControlAffineDynamics
 from .errors import BoxError, ErrorSamples, GrowingBoxError
 from .grid import Grid
@@ -17,5 +17,5 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
 __all__ = ["Grid", "ControlAffineDynamics", "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
-           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "ControlSet", "control_set",
+           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "TabulatedController", "ControlSet", "control_set",
            "verify", "max_safe_scale", "load", "Verification", "__version__"]

@@ -131,6 +131,9 @@ def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control
         ti_err = bool(error.time_invariant)
     else:
         ti_err = control_set.lo.shape[0] == 1
+        # the solver needs the boxes only; provenance stays with the caller's ControlSet
+        control_set = ControlSet(control_set.lo, control_set.hi, control_set.times, control_set.exact,
+                                 control_set.method, None)
     ti_dyn = dynamics.time_invariant(n)
     P = ClosedLoopParams(dynamics, jnp.asarray(horizon, jnp.float32), control_set, controller, error, ti_err,
                          ti_dyn)

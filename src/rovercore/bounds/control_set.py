@@ -14,6 +14,7 @@ U is the true minimum over errors); otherwise the set is a sound over-approximat
 
 from __future__ import annotations
 
+import functools
 import itertools
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,6 +25,7 @@ import numpy as np
 
 from ..errors import as_error, error_bound
 from ..grid import Grid
+from .window import axis_windows, window_extreme_1d
 
 __all__ = ["ControlSet", "control_set", "corner_range", "box_min"]
 
@@ -153,11 +155,81 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> 
                 "ebar": jnp.asarray(ebars, jnp.float32)}
         return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=lo.shape[-1] == 1,
                           method="corners (monotone law)", provenance=prov)
+    from ..controllers.tabulated import TabulatedController
+
+    if isinstance(controller, TabulatedController):
+        slices = [table_range(controller, grid, e, u_lo, u_hi) for e in ebars]
+        lo = jnp.stack([s[0] for s in slices])
+        hi = jnp.stack([s[1] for s in slices])
+        prov = {"node_lo": jnp.stack([s[2] for s in slices]), "node_hi": jnp.stack([s[3] for s in slices]),
+                "table_grid": controller.grid, "ebar": jnp.asarray(ebars, jnp.float32)}
+        return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=False,
+                          method="table: min/max over the nodes of the touched cells (sound for the interpolant)",
+                          provenance=prov)
     raise TypeError(f"no control-set method for {type(controller).__name__}")
 
 
+def table_range(controller, grid: Grid, ebar, u_lo, u_hi):
+    """Bounds of a table's interpolant over x + [-ebar, ebar] at every node of ``grid``.
+
+    Returns lo, hi (*grid.shape, m) clamped to [u_lo, u_hi] and the flat table-node
+    indices attaining them (provenance).
+    """
+    tg = controller.grid
+    if tg.ndim != grid.ndim:
+        raise ValueError(f"the table has {tg.ndim} axes, the verification grid {grid.ndim}")
+    starts, lengths = [], []
+    for k in range(grid.ndim):
+        if grid.is_periodic(k) != tg.is_periodic(k):
+            raise ValueError(f"axis {k} is periodic on one grid and not on the other")
+        if tg.is_periodic(k) and not np.isclose(tg.hi[k] - tg.lo[k], grid.hi[k] - grid.lo[k]):
+            raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
+        st, L = axis_windows(grid.axes[k], tg.lo[k], tg.spacing[k], tg.shape[k], float(ebar[k]),
+                             tg.is_periodic(k), k)
+        if tg.is_periodic(k):
+            L = min(L, tg.shape[k])  # a window wider than the period sees every node
+        starts.append(st)
+        lengths.append(L)
+    spans = tuple(int(st.max() - st.min() + L) for st, L in zip(starts, lengths))
+    lo, hi, ilo, ihi = _extremes(controller.table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
+                                 tuple(int(s.min()) for s in starts), tuple(lengths), spans,
+                                 tuple(tg.is_periodic(k) for k in range(grid.ndim)))
+    lo = jnp.clip(lo, u_lo, u_hi)
+    hi = jnp.clip(hi, u_lo, u_hi)
+    return lo, hi, ilo, ihi
+
+
+@functools.partial(jax.jit, static_argnames=("first", "lengths", "spans", "periodic"))
+def _extremes(table, starts, first, lengths, spans, periodic):
+    """min/max (and flat node index) of ``table`` (*T, m) over per-axis windows.
+
+    starts[k]: (n_query_k,) first table index of each window on axis k (the smallest is
+    ``first[k]``); lengths[k]: the window length; spans[k]: table nodes needed on axis k.
+    Periodic axes wrap by indexing modulo the table size.
+    """
+    T = table.shape[:-1]
+    flat = jnp.arange(int(np.prod(T)), dtype=jnp.int32).reshape(T)
+    idx = jnp.broadcast_to(flat[..., None], table.shape)
+    out = []
+    for kind in ("min", "max"):
+        v, i = table, idx
+        for axis in range(len(T)):
+            need = first[axis] + jnp.arange(spans[axis])
+            if periodic[axis]:
+                need = jnp.mod(need, T[axis])
+            v_ax, i_ax = jnp.take(v, need, axis=axis), jnp.take(i, need, axis=axis)
+            v_w, i_w = window_extreme_1d(v_ax, lengths[axis], axis, kind, i_ax)
+            pick = starts[axis] - first[axis]
+            v, i = jnp.take(v_w, pick, axis=axis), jnp.take(i_w, pick, axis=axis)
+        out.append((v, i))
+    return out[0][0], out[1][0], out[0][1], out[1][1]
+
+
 def _limits(dynamics, controller, grid):
-    if dynamics is None:
+    """Actuator limits (m,) that clamp the controller (infinite without dynamics)."""
+    if dynamics is not None:
+        return jnp.asarray(dynamics.u_lo, jnp.float32), jnp.asarray(dynamics.u_hi, jnp.float32)
+    m = getattr(controller, "m", None)
+    if m is None:
         m = int(np.asarray(controller(jnp.zeros((1, grid.ndim), jnp.float32))).shape[-1])
-        return jnp.full((m,), -jnp.inf), jnp.full((m,), jnp.inf)
-    return jnp.asarray(dynamics.u_lo, jnp.float32), jnp.asarray(dynamics.u_hi, jnp.float32)
+    return jnp.full((m,), -jnp.inf), jnp.full((m,), jnp.inf)

@@ -1,5 +1,6 @@
 """Fixed controllers u = pi(x_hat): analytic laws (tables, MPC and NNs come later)."""
 
 from .analytic import AnalyticController
+from .tabulated import TabulatedController
 
-__all__ = ["AnalyticController"]
+__all__ = ["AnalyticController", "TabulatedController"]

@@ -1,0 +1,108 @@
+"""Separable sliding-window min/max on grids: the workhorse of control sets.
+
+The error box around a grid node touches a block of table cells whose extent along
+each axis depends only on ebar, so "min over the nodes of every touched cell" is a
+separable windowed minimum, one pass per axis. Each pass is van Herk / Gil-Werman:
+cumulative minima forward and backward inside blocks of the window length, so it
+costs O(N) whatever the window size. Written here because no installed package
+offers a JAX (jit-able, GPU-ready) windowed min with argmin provenance and
+periodic wrap; scipy.ndimage.minimum_filter is NumPy-only and has no argmin.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows"]
+
+
+def _cum(x, axis, reverse, op):
+    leaf = jax.tree_util.tree_leaves(x)[0]
+    return jax.lax.associative_scan(op, x, axis=axis % leaf.ndim, reverse=reverse)
+
+
+def window_min_1d(a, length: int, axis: int):
+    """out[j] = min(a[j : j + length]) along axis, for j = 0 .. n - length. O(n)."""
+    return window_extreme_1d(a, length, axis, "min")
+
+
+def window_extreme_1d(a, length: int, axis: int, kind: str, index=None):
+    """Windowed min or max along ``axis`` with windows [j, j + length - 1].
+
+    Args:
+        a: array; ``index`` an optional integer array of the same shape carried along
+            (the provenance of each value), returned for the extreme.
+        length: window length >= 1 (<= a.shape[axis]).
+        kind: "min" or "max".
+
+    Returns:
+        out (and the carried index) with a.shape[axis] - length + 1 entries along axis.
+    """
+    n = a.shape[axis]
+    if not 1 <= length <= n:
+        raise ValueError(f"window length {length} must be in [1, {n}]")
+    if length == 1:
+        return a if index is None else (a, index)
+    better = jnp.less if kind == "min" else jnp.greater
+    fill = jnp.inf if kind == "min" else -jnp.inf
+    blocks = -(-n // length)
+    pad = blocks * length - n
+    a = jnp.moveaxis(a, axis, -1)
+    widths = [(0, 0)] * (a.ndim - 1) + [(0, pad)]
+    ap = jnp.pad(a, widths, constant_values=fill).reshape(a.shape[:-1] + (blocks, length))
+    if index is None:
+        op = jnp.minimum if kind == "min" else jnp.maximum
+        pre = _cum(ap, -1, False, op).reshape(a.shape[:-1] + (-1,))
+        suf = _cum(ap, -1, True, op).reshape(a.shape[:-1] + (-1,))
+        m = n - length + 1
+        out = op(suf[..., :m], pre[..., length - 1:length - 1 + m])
+        return jnp.moveaxis(out, -1, axis)
+    idx = jnp.moveaxis(index, axis, -1)
+    ip = jnp.pad(idx, widths, constant_values=-1).reshape(ap.shape)
+
+    def op2(x, y):
+        (va, ia), (vb, ib) = x, y
+        take_b = better(vb, va)
+        return jnp.where(take_b, vb, va), jnp.where(take_b, ib, ia)
+
+    pv, pi = _cum((ap, ip), -1, False, op2)
+    sv, si = _cum((ap, ip), -1, True, op2)
+    pv, pi = pv.reshape(a.shape[:-1] + (-1,)), pi.reshape(a.shape[:-1] + (-1,))
+    sv, si = sv.reshape(a.shape[:-1] + (-1,)), si.reshape(a.shape[:-1] + (-1,))
+    m = n - length + 1
+    v, i = op2((sv[..., :m], si[..., :m]), (pv[..., length - 1:length - 1 + m], pi[..., length - 1:length - 1 + m]))
+    return jnp.moveaxis(v, -1, axis), jnp.moveaxis(i, -1, axis)
+
+
+def axis_windows(query_axis: np.ndarray, table_lo: float, table_dx: float, n_table: int, ebar: float,
+                 periodic: bool, axis: int):
+    """Per query node, the first table node of its window and the common window length.
+
+    The box [x - ebar, x + ebar] touches the table cells whose nodes run from
+    floor((x - ebar - lo) / dx) to ceil((x + ebar - lo) / dx). Windows all get the
+    largest length (sound: a longer window only adds nodes). On a non-periodic axis a
+    window that leaves the table raises; on a periodic axis indices wrap.
+
+    Returns:
+        start (len(query_axis),) int, length int (>= 1).
+    """
+    x = np.asarray(query_axis, float)
+    r_lo = (x - ebar - table_lo) / table_dx
+    r_hi = (x + ebar - table_lo) / table_dx
+    # Box edges within 1e-6 of a cell of a node are taken to lie on it (float32 error
+    # bounds carry that much round-off); everything else rounds outward.
+    j_lo = np.floor(r_lo + 1e-6).astype(np.int64)
+    j_hi = np.ceil(r_hi - 1e-6).astype(np.int64)
+    j_hi = np.maximum(j_hi, j_lo)
+    length = int((j_hi - j_lo).max()) + 1
+    if not periodic:
+        if j_lo.min() < 0 or j_hi.max() > n_table - 1:
+            bad = x[(j_lo < 0) | (j_hi > n_table - 1)][0]
+            raise ValueError(
+                f"axis {axis}: the error box around x = {bad:.6g} (half-width {ebar:.6g}) leaves the "
+                f"table's domain [{table_lo:.6g}, {table_lo + (n_table - 1) * table_dx:.6g}]; "
+                "tabulate the controller on a larger grid (a margin of at least the largest error) "
+                "or verify on a smaller one")
+    return j_lo, length
