@@ -125,7 +125,7 @@ def test_counterexample_really_fails():
     ver = rc.verify(integrator(), linear_law(), rc.BoxError([1.5]), g, fail, 2.0, progress=False)
     ce = ver.counterexample(np.array([0.0]))
     assert ce is not None and ce.collided and ce.min_l <= 0
-    assert np.all(np.abs(ce.e) <= 1.5 + 1e-9)
+    assert np.all(np.abs(ce.e) <= 1.5 + 1e-6)  # float32 bound
     safe = rc.verify(integrator(), linear_law(), rc.BoxError([0.5]), g, fail, 2.0, progress=False)
     assert safe.is_safe(np.array([0.0]))
     assert safe.counterexample(np.array([0.0])) is None
@@ -144,3 +144,19 @@ def test_scalar_loop_with_tabulated_controller():
     with pytest.raises(ValueError, match="leaves the table's domain"):
         rc.verify(integrator(), table, rc.BoxError([1.7]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
                   progress=False)
+
+
+def test_tabulated_counterexample_uses_provenance():
+    # a non-monotone table: u = -x + 0.8 sin(6 x); the corners need not be the worst errors
+    tg = rc.Grid([-4.0], [4.0], [801])
+    table = rc.TabulatedController(tg, -tg.axes[0] + 0.8 * np.sin(6 * tg.axes[0]))
+    g = rc.Grid([-2.5], [2.5], [251])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    ver = rc.verify(integrator(), table, rc.BoxError([1.2]), g, fail, 2.0, progress=False)
+    inside = [x for x in np.linspace(-0.9, 0.9, 19) if not ver.is_safe(np.array([x]))]
+    assert inside, "the test needs BRT states inside the safe set"
+    found = [ver.counterexample(np.array([x])) for x in inside]
+    assert sum(c is not None for c in found) >= len(inside) // 2
+    for c in found:
+        if c is not None:
+            assert c.min_l <= 0 and np.all(np.abs(c.e) <= 1.2 + 1e-6)  # float32 bound

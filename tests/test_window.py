@@ -79,9 +79,15 @@ def test_table_control_set_equals_brute_force(seed, periodic, data):
     lo, hi = brute_table_range(tg, table, grid, [e0, e1])
     np.testing.assert_allclose(np.asarray(cs.lo[0, ..., 0]), lo)
     np.testing.assert_allclose(np.asarray(cs.hi[0, ..., 0]), hi)
-    # provenance: the table node holding each extreme
-    flat = table.reshape(-1)
-    np.testing.assert_allclose(flat[np.asarray(cs.provenance["node_lo"][0, ..., 0])], lo)
+    # provenance: the table node holding each extreme, inside a touched cell
+    for node in [(0, 0), tuple(s - 1 for s in grid.shape)]:
+        xh = cs.provenance.estimate(node, 0, which="lo")
+        assert float(ctrl(xh[None])[0, 0]) == pytest.approx(lo[node], abs=1e-6)
+        x = np.array([grid.axes[k][node[k]] for k in range(2)])
+        gap = np.abs(xh - x)
+        if periodic:
+            gap[1] = min(gap[1], 1.0 - gap[1])
+        assert np.all(gap <= np.array([e0, e1]) + np.array(dx) + 1e-9)
 
 
 def test_table_control_set_contains_interpolant_samples():

@@ -116,8 +116,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(jnp.asarray(x)))
             best, e = np.inf, np.zeros(n)
-            for sg in itertools.product((-1.0, 1.0), repeat=n):
-                cand = np.asarray(sg) * ebar
+            for cand in _candidate_errors(controller, x, ebar):
                 val = float(p @ Gx @ np.asarray(pi(jnp.asarray(x + cand))))
                 if val < best - 1e-12:
                     best, e = val, cand
@@ -154,6 +153,27 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     del u_lo, u_hi
     return Rollout(ts, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls),
                    policy if isinstance(policy, str) else "user")
+
+
+def _candidate_errors(controller, x, ebar):
+    """Errors to try for the worst case: the box corners, and for tables the estimates
+    at the extreme nodes of the touched cells (clipped into the box)."""
+    from .controllers.tabulated import TabulatedController
+
+    n = len(x)
+    cands = [np.asarray(sg) * ebar for sg in itertools.product((-1.0, 1.0), repeat=n)]
+    if isinstance(controller, TabulatedController):
+        from .bounds.control_set import table_extreme_estimate
+
+        for j in range(controller.m):
+            for which in ("lo", "hi"):
+                xh = table_extreme_estimate(controller, x, ebar, j, which)
+                d = xh - x
+                for k in controller.grid.periodic_dims:  # shortest way round a periodic axis
+                    P = controller.grid.hi[k] - controller.grid.lo[k]
+                    d[k] = (d[k] + P / 2) % P - P / 2
+                cands.append(np.clip(d, -ebar, ebar))
+    return cands
 
 
 def counterexample(verification, x0, dt: float = 0.01):

@@ -158,24 +158,23 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> 
     from ..controllers.tabulated import TabulatedController
 
     if isinstance(controller, TabulatedController):
-        slices = [table_range(controller, grid, e, u_lo, u_hi) for e in ebars]
-        lo = jnp.stack([s[0] for s in slices])
-        hi = jnp.stack([s[1] for s in slices])
-        prov = {"node_lo": jnp.stack([s[2] for s in slices]), "node_hi": jnp.stack([s[3] for s in slices]),
-                "table_grid": controller.grid, "ebar": jnp.asarray(ebars, jnp.float32)}
-        return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=False,
+        cache = {}  # slices with the same windows share one computation
+        los, his = [], []
+        for e in ebars:
+            starts, lengths = table_windows(controller.grid, grid, e)
+            key = (tuple(s.tobytes() for s in starts), lengths)
+            if key not in cache:
+                cache[key] = table_range(controller, starts, lengths, u_lo, u_hi)
+            los.append(cache[key][0])
+            his.append(cache[key][1])
+        return ControlSet(jnp.stack(los), jnp.stack(his), jnp.asarray(times, jnp.float32), exact=False,
                           method="table: min/max over the nodes of the touched cells (sound for the interpolant)",
-                          provenance=prov)
+                          provenance=TableProvenance(controller, grid, np.asarray(ebars, float)))
     raise TypeError(f"no control-set method for {type(controller).__name__}")
 
 
-def table_range(controller, grid: Grid, ebar, u_lo, u_hi):
-    """Bounds of a table's interpolant over x + [-ebar, ebar] at every node of ``grid``.
-
-    Returns lo, hi (*grid.shape, m) clamped to [u_lo, u_hi] and the flat table-node
-    indices attaining them (provenance).
-    """
-    tg = controller.grid
+def table_windows(tg: Grid, grid: Grid, ebar):
+    """Per-axis window starts (table indices) and lengths for the boxes around ``grid``'s nodes."""
     if tg.ndim != grid.ndim:
         raise ValueError(f"the table has {tg.ndim} axes, the verification grid {grid.ndim}")
     starts, lengths = [], []
@@ -186,43 +185,77 @@ def table_range(controller, grid: Grid, ebar, u_lo, u_hi):
             raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
         st, L = axis_windows(grid.axes[k], tg.lo[k], tg.spacing[k], tg.shape[k], float(ebar[k]),
                              tg.is_periodic(k), k)
-        if tg.is_periodic(k):
-            L = min(L, tg.shape[k])  # a window wider than the period sees every node
+        if tg.is_periodic(k) and L >= tg.shape[k]:
+            st, L = np.zeros_like(st), tg.shape[k]  # a window as wide as the period sees every node
         starts.append(st)
-        lengths.append(L)
+        lengths.append(int(L))
+    return starts, tuple(lengths)
+
+
+def table_range(controller, starts, lengths, u_lo, u_hi):
+    """Bounds (*grid.shape, m) of a table's interpolant over the error boxes given by windows,
+    clamped to [u_lo, u_hi]."""
     spans = tuple(int(st.max() - st.min() + L) for st, L in zip(starts, lengths))
-    lo, hi, ilo, ihi = _extremes(controller.table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
-                                 tuple(int(s.min()) for s in starts), tuple(lengths), spans,
-                                 tuple(tg.is_periodic(k) for k in range(grid.ndim)))
-    lo = jnp.clip(lo, u_lo, u_hi)
-    hi = jnp.clip(hi, u_lo, u_hi)
-    return lo, hi, ilo, ihi
+    tg = controller.grid
+    lo, hi = _extremes(controller.table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
+                       tuple(int(s.min()) for s in starts), lengths, spans,
+                       tuple(tg.is_periodic(k) for k in range(tg.ndim)))
+    return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
 
 
 @functools.partial(jax.jit, static_argnames=("first", "lengths", "spans", "periodic"))
 def _extremes(table, starts, first, lengths, spans, periodic):
-    """min/max (and flat node index) of ``table`` (*T, m) over per-axis windows.
+    """min and max of ``table`` (*T, m) over per-axis windows, one separable pass per axis.
 
     starts[k]: (n_query_k,) first table index of each window on axis k (the smallest is
     ``first[k]``); lengths[k]: the window length; spans[k]: table nodes needed on axis k.
     Periodic axes wrap by indexing modulo the table size.
     """
     T = table.shape[:-1]
-    flat = jnp.arange(int(np.prod(T)), dtype=jnp.int32).reshape(T)
-    idx = jnp.broadcast_to(flat[..., None], table.shape)
     out = []
     for kind in ("min", "max"):
-        v, i = table, idx
+        v = table
         for axis in range(len(T)):
             need = first[axis] + jnp.arange(spans[axis])
             if periodic[axis]:
                 need = jnp.mod(need, T[axis])
-            v_ax, i_ax = jnp.take(v, need, axis=axis), jnp.take(i, need, axis=axis)
-            v_w, i_w = window_extreme_1d(v_ax, lengths[axis], axis, kind, i_ax)
-            pick = starts[axis] - first[axis]
-            v, i = jnp.take(v_w, pick, axis=axis), jnp.take(i_w, pick, axis=axis)
-        out.append((v, i))
-    return out[0][0], out[1][0], out[0][1], out[1][1]
+            v = window_extreme_1d(jnp.take(v, need, axis=axis), lengths[axis], axis, kind)
+            v = jnp.take(v, starts[axis] - first[axis], axis=axis)
+        out.append(v)
+    return out[0], out[1]
+
+
+@dataclass(frozen=True)
+class TableProvenance:
+    """Which table node (which estimate x_hat) attains each extreme, found on demand.
+
+    The windows are recomputed for one node and searched exactly, so storing a full
+    argmin array for every slice is not needed.
+    """
+
+    controller: Any
+    grid: Grid
+    ebars: np.ndarray  # (n_times, n)
+
+    def estimate(self, node, slice_index: int, component: int = 0, which: str = "lo") -> np.ndarray:
+        """The table node x_hat (n,) holding the min ("lo") or max ("hi") for a grid node index."""
+        x = np.array([self.grid.axes[k][i] for k, i in enumerate(node)])
+        return table_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
+
+
+def table_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo") -> np.ndarray:
+    """The table node x_hat (n,) of a touched cell of x +- ebar holding the min or max of the table."""
+    tg = controller.grid
+    idx = []
+    for k in range(tg.ndim):
+        st, L = axis_windows(np.asarray(x[k:k + 1], float), tg.lo[k], tg.spacing[k], tg.shape[k],
+                             float(ebar[k]), tg.is_periodic(k), k)
+        js = st[0] + np.arange(min(L, tg.shape[k]) if tg.is_periodic(k) else L)
+        idx.append(np.mod(js, tg.shape[k]) if tg.is_periodic(k) else js)
+    block = np.asarray(controller.table)[np.ix_(*idx)][..., component]
+    flat = int(block.argmin() if which == "lo" else block.argmax())
+    local = np.unravel_index(flat, block.shape)
+    return np.array([tg.axes[k][idx[k][local[k]]] for k in range(len(idx))])
 
 
 def _limits(dynamics, controller, grid):

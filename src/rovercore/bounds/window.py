@@ -54,8 +54,9 @@ def window_extreme_1d(a, length: int, axis: int, kind: str, index=None):
     ap = jnp.pad(a, widths, constant_values=fill).reshape(a.shape[:-1] + (blocks, length))
     if index is None:
         op = jnp.minimum if kind == "min" else jnp.maximum
-        pre = _cum(ap, -1, False, op).reshape(a.shape[:-1] + (-1,))
-        suf = _cum(ap, -1, True, op).reshape(a.shape[:-1] + (-1,))
+        cum = jax.lax.cummin if kind == "min" else jax.lax.cummax
+        pre = cum(ap, axis=ap.ndim - 1).reshape(a.shape[:-1] + (-1,))
+        suf = cum(ap, axis=ap.ndim - 1, reverse=True).reshape(a.shape[:-1] + (-1,))
         m = n - length + 1
         out = op(suf[..., :m], pre[..., length - 1:length - 1 + m])
         return jnp.moveaxis(out, -1, axis)
