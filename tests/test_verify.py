@@ -160,3 +160,52 @@ def test_tabulated_counterexample_uses_provenance():
     for c in found:
         if c is not None:
             assert c.min_l <= 0 and np.all(np.abs(c.e) <= 1.2 + 1e-6)  # float32 bound
+
+
+def test_interval_inclusion_is_sound_for_non_monotone_laws():
+    from rovercore.bounds.interval import interval_bounds
+
+    fns = [lambda x: jnp.tan(0.3 * x[0] - 0.5 * x[1]), lambda x: jnp.sin(x[0]) * x[1] + jnp.cos(2 * x[1]),
+           lambda x: jnp.clip(-x[0] + 0.8 * jnp.sin(6 * x[0]), -1, 1) + x[1] ** 2,
+           lambda x: jnp.where(x[0] > 0, x[1], -x[1]),
+           lambda x: jnp.tanh(jnp.array([[1.0, 2.0], [3.0, -1.0]]) @ x).sum(),
+           lambda x: jnp.abs(x[0] - x[1]) / (2 + x[0] ** 2)]
+    rng = np.random.default_rng(0)
+    for f in fns:
+        for _ in range(15):
+            c, w = rng.uniform(-2, 2, 2), rng.uniform(0, 1, 2)
+            lo, hi = interval_bounds(f, jnp.asarray(c - w, jnp.float32), jnp.asarray(c + w, jnp.float32))
+            ys = np.asarray(jax.vmap(f)(jnp.asarray(c + w * rng.uniform(-1, 1, (400, 2)), jnp.float32)))
+            assert ys.min() >= float(lo) and ys.max() <= float(hi)
+    with pytest.raises(ValueError, match="no interval rule"):
+        interval_bounds(lambda x: jnp.argmax(x).astype(jnp.float32), jnp.zeros(2), jnp.ones(2))
+
+
+def test_non_monotone_analytic_law_is_verified_conservatively():
+    ctrl = rc.AnalyticController(lambda xh: -xh + 0.3 * jnp.sin(4 * xh), monotone=False)
+    g = rc.Grid([-3], [3], [241])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    ver = rc.verify(integrator(), ctrl, rc.BoxError([0.4]), g, fail, 1.0, progress=False)
+    assert not ver.exact and "interval" in ver.description["method"]
+    # the conservative BRT contains what the adversary proves unsafe
+    from rovercore import falsify
+
+    states = g.states()[::8]
+    adv = falsify.adversarial(integrator(), ctrl, rc.BoxError([0.4]), fail, states, 1.0, iterations=30,
+                              progress=False)
+    assert falsify.soundness_report(ver, adv)["falsified_outside_brt"] == 0
+
+
+def test_control_set_helpers_and_monotone_check():
+    g = rc.Grid([-1, -1], [1, 1], [5, 5])
+    ctrl = rc.AnalyticController(lambda xh: jnp.stack([xh[0] + xh[1], -2 * xh[0]]), monotone=True)
+    cs = rc.control_set(ctrl, rc.BoxError([0.1, 0.2]), g)
+    assert not cs.exact  # two controls: a box of ranges is conservative
+    corners = np.asarray(cs.corners())
+    assert corners.shape == (4, 5, 5, 2)
+    c = np.ones((5, 5, 2))
+    np.testing.assert_allclose(np.asarray(cs.support(c)), corners.sum(-1).min(0), atol=1e-6)
+    bent = rc.AnalyticController(lambda xh: jnp.sin(3 * xh[0]), monotone=True)
+    with pytest.warns(UserWarning, match="declared monotone"):
+        assert not bent.check_monotone([0.5, 0.0], [1.0, 0.0])
+    assert ctrl.check_monotone([0.0, 0.0], [0.5, 0.5])

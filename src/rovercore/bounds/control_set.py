@@ -65,6 +65,18 @@ class ControlSet:
         hi = jnp.maximum(self.hi[k], self.hi[k + 1])
         return lo, hi
 
+    def support(self, c, t=0.0):
+        """min over u in U(x, t) of c . u at every node; c (*grid.shape, m)."""
+        lo, hi = self.at(t)
+        return jnp.sum(box_min(jnp.asarray(c), lo, hi), axis=-1)
+
+    def corners(self, t=0.0):
+        """The 2^m corner controls of every box, shape (2^m, *grid.shape, m)."""
+        lo, hi = self.at(t)
+        m = lo.shape[-1]
+        picks = np.array(list(itertools.product((0, 1), repeat=m)), dtype=bool)
+        return jnp.stack([jnp.where(jnp.asarray(p), hi, lo) for p in picks])
+
     def describe(self) -> dict:
         return {"method": self.method, "exact": self.exact, "n_times": int(self.lo.shape[0]),
                 "times": np.asarray(self.times).tolist() if self.lo.shape[0] <= 200 else "many",
@@ -100,6 +112,19 @@ def corner_range(fn, x, ebar, u_lo, u_hi):
     m = outs.shape[-1]
     return (lo.reshape(shape + (m,)), hi.reshape(shape + (m,)),
             arg_lo.reshape(shape + (m,)), arg_hi.reshape(shape + (m,)))
+
+
+def interval_range(fn, grid: Grid, ebar, u_lo, u_hi):
+    """Sound bounds (*grid.shape, m) of a law over x +- ebar at every node (interval arithmetic)."""
+    from .interval import interval_bounds
+
+    states = jnp.asarray(grid.states(np.float32)).reshape(-1, grid.ndim)
+    e = jnp.asarray(ebar, jnp.float32)
+    lo, hi = jax.jit(jax.vmap(lambda x: interval_bounds(lambda s: jnp.atleast_1d(fn(s)), x - e, x + e)))(states)
+    m = lo.shape[-1]
+    lo = jnp.clip(lo, u_lo, u_hi).reshape(grid.shape + (m,))
+    hi = jnp.clip(hi, u_lo, u_hi).reshape(grid.shape + (m,))
+    return lo, hi
 
 
 def _check_between_samples(error, times, n) -> None:
@@ -142,11 +167,12 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> 
         _check_between_samples(err, times, grid.ndim)
     ebars = np.stack([error_bound(err, t, grid.ndim) for t in times])
     u_lo, u_hi = _limits(dynamics, controller, grid)
+    if isinstance(controller, AnalyticController) and not controller.monotone:
+        slices = [interval_range(controller.one, grid, e, u_lo, u_hi) for e in ebars]
+        return ControlSet(jnp.stack([s[0] for s in slices]), jnp.stack([s[1] for s in slices]),
+                          jnp.asarray(times, jnp.float32), exact=False,
+                          method="interval inclusion of the law over the error box (conservative)")
     if isinstance(controller, AnalyticController):
-        if not controller.monotone:
-            raise NotImplementedError(
-                "control sets of non-monotone analytic laws need an interval inclusion, which is not "
-                "implemented yet; declare monotone=True only if the law is monotone in each estimate")
         x = grid.coordinates(jnp.float32)
         outs = [corner_range(controller.one, x, jnp.asarray(e, jnp.float32), u_lo, u_hi) for e in ebars]
         lo = jnp.stack([o[0] for o in outs])
