@@ -127,3 +127,29 @@ def test_value_function_queries_and_save_roundtrip(tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
     with pytest.raises(ValueError, match="outside the saved times"):
         vf.at(np.zeros(3), -2.0)
+
+
+def test_float64_on_request():
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import jax, numpy as np, jax.numpy as jnp
+        jax.config.update("jax_enable_x64", True)
+        import rovercore as rc
+        dyn = rc.ControlAffineDynamics(lambda x, t: -x, lambda x, t: jnp.zeros((1, 0)), [], [],
+                                       Gd=lambda x, t: -jnp.eye(1), d_lo=[-1.5], d_hi=[1.5])
+        g = rc.Grid([-3], [3], [301])
+        x = g.axes[0]
+        vf = rc.solve(dyn, g, 1 - np.abs(x), [0, -0.5], dtype="float64", progress=False)
+        assert vf.values.dtype == np.float64, vf.values.dtype
+        ex = np.where(np.abs(x) < 1.5, -0.5 + (1.5 - np.abs(x)) * np.exp(-0.5), 1 - np.abs(x))
+        assert np.abs(np.asarray(vf.values[-1]) - ex).max() < 0.01
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+    with pytest.raises(ValueError, match="jax_enable_x64"):
+        rc.solve(rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-1.0], [1.0]),
+                 rc.Grid([0], [1], [11]), np.ones(11), [0, -1], dtype="float64", progress=False)
