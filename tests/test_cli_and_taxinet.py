@@ -18,31 +18,123 @@ def test_help_and_version():
     assert r.exit_code == 0 and __version__ in r.output
 
 
-def test_taxinet_json_small_grid():
-    r = runner.invoke(app, ["taxinet", "--grid", "41,41", "--json"])
+def test_taxinet_bound_json_small_grid(tmp_path):
+    r = runner.invoke(app, ["taxinet", "--grid", "41,41", "--bounds", "1.0,0.05", "--no-design", "--json",
+                            "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
     out = json.loads(r.output)
-    assert out["safe"] == (out["value_x0"] > 0)
+    assert out["safe"] == [out["value_x0"][0] > 0]
     assert out["grid"]["shape"] == [41, 41] and out["exact"] is True
 
 
 def test_taxinet_bad_option_is_a_clear_error():
     r = runner.invoke(app, ["taxinet", "--bounds", "1.0"])
     assert r.exit_code != 0 and "--bounds must be 2" in r.output
-    r = runner.invoke(app, ["taxinet", "--bounds", "-1,0.05", "--grid", "21,21"])
+    r = runner.invoke(app, ["taxinet", "--bounds", "-1,0.05", "--grid", "21,21", "--no-design"])
     assert r.exit_code == 2 and "must be >= 0" in r.output
+    r = runner.invoke(app, ["taxinet", "--errors", "/nonexistent.csv", "--grid", "21,21", "--no-design"])
+    assert r.exit_code == 2 and "nonexistent" in r.output
 
 
 def test_2d_reduction_agrees_with_3d():
-    base = dict(bound=(2.0, 0.1), progress=False)
-    v2 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 41), **base))["value_x0"]
+    base = dict(bound=(2.0, 0.1), progress=False, design=False)
+    v2 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 41), **base))["value_x0"][0]
     # 3-D grid: same p_x, theta resolution; p_y is irrelevant away from its boundary
-    v3 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 11, 41), **base))["value_x0"]
+    v3 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 11, 41), **base))["value_x0"][0]
     assert v3 == pytest.approx(v2, abs=1e-3)
 
 
 def test_larger_error_lowers_value():
-    vals = [taxinet.run(taxinet.TaxiNetConfig(grid=(41, 41), bound=(e, e / 20), progress=False))["value_x0"]
-            for e in (0.5, 2.0, 6.0)]
+    vals = [taxinet.run(taxinet.TaxiNetConfig(grid=(41, 41), bound=(e, e / 20), progress=False,
+                                              design=False))["value_x0"][0] for e in (0.5, 2.0, 6.0)]
     assert vals[0] >= vals[1] >= vals[2]
     assert vals[2] < vals[0]
+
+
+KEYS = {"x0", "coverages", "bounds", "value_x0", "safe", "max_safe_coverage", "design", "grid", "accuracy",
+        "timings"}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, shared_dir):
+    out = tmp_path_factory.mktemp("taxi") / "run"
+    csv = shared_dir / "data" / "taxinet" / "tinytaxinet_xplane_errors.csv"
+    cfg = taxinet.quick(taxinet.TaxiNetConfig(errors_csv=str(csv), progress=False, max_safe_scale=True,
+                                              coverages=(0.5, 0.7, 0.9, 0.95, 0.99, 1.0)))
+    return cfg, taxinet.run(cfg, out=str(out)), out
+
+
+def test_real_data_path_and_keys(quick_run):
+    cfg, res, out = quick_run
+    assert KEYS <= set(res) and "max_safe_scale" in res
+    assert res["error_source"].startswith("real: tinytaxinet_xplane_errors.csv (32 samples)")
+    # bound at coverage 1 is the largest |error|: 3.71 m and 7.18 deg (README of the data)
+    assert res["bounds"][-1][0] == pytest.approx(3.71, abs=0.01)
+    assert res["bounds"][-1][1] == pytest.approx(np.deg2rad(7.18), abs=1e-3)
+    d = res["design"]
+    assert set(d) >= {"a", "b", "value_x0", "best"} and set(d["best"]) == {"a", "b", "value_x0"}
+    assert np.array(d["value_x0"]).shape == (len(d["a"]), len(d["b"]))
+
+
+def test_value_monotone_in_coverage_and_verdict_flips_once(quick_run):
+    cfg, res, out = quick_run
+    v = res["value_x0"]
+    assert all(a >= b - 1e-6 for a, b in zip(v, v[1:]))
+    s = res["safe"]
+    flips = sum(a != b for a, b in zip(s, s[1:]))
+    assert flips <= 1
+    m = res["max_safe_coverage"]
+    if flips == 1:
+        k = s.index(False)
+        assert res["coverages"][k - 1] <= m <= res["coverages"][k]
+
+
+def test_design_value_equals_a_single_verification(quick_run):
+    cfg, res, out = quick_run
+    d = res["design"]
+    import rovercore as rc
+
+    dyn, ctrl, grid, failure, x0 = taxinet.problem(cfg, grid_shape=cfg.design_grid)
+    ver = rc.verify(dyn, ctrl, taxinet.error_box(cfg, 2, d["bound"]), grid, taxinet.failure_fn(cfg), cfg.horizon,
+                    progress=False)
+    assert d["original"]["value_x0"] == pytest.approx(float(ver.at(x0)), abs=1e-4)
+    # and a swept point equals the direct traced evaluation at the same gains
+    v_fn = taxinet.value_at_x0_fn(cfg, grid_shape=cfg.design_grid)
+    i, j = 2, 3
+    direct = float(v_fn(np.asarray(d["bound"], np.float32), np.asarray([d["a"][i], d["b"][j]], np.float32)))
+    assert d["value_x0"][i][j] == pytest.approx(direct, abs=1e-5)
+
+
+def test_worst_case_rollouts_match_verdicts(quick_run):
+    cfg, res, out = quick_run
+    for name, tr in res["trajectories"].items():
+        px = np.array(tr["px"])
+        # beyond the coarse grid's numerical error (a few tenths of a metre here)
+        if tr["value_x0"] < -0.5:
+            assert tr["leaves_runway"] and np.abs(px).max() >= cfg.half_width, name
+        if tr["value_x0"] > 0.5:
+            assert not tr["leaves_runway"] and np.abs(px).max() < cfg.half_width, name
+
+
+def test_report_figures_and_json_written(quick_run):
+    cfg, res, out = quick_run
+    for name in res["figures"] + ["report.html", "summary.json"]:
+        assert (out / name).stat().st_size > 1000, name
+    saved = json.loads((out / "summary.json").read_text())
+    assert KEYS <= set(saved)
+    html = (out / "report.html").read_text()
+    assert "exact" in html and "real: tinytaxinet_xplane_errors.csv" in html
+    import rovercore as rc
+
+    ver = rc.load(out / res["saved"]["0.9"])
+    assert ver.exact
+
+
+def test_synthetic_errors_are_labelled_and_calibrated():
+    e = taxinet.synthetic_errors(20000, 0)
+    centre = e[np.abs(e[:, 0]) < 3]
+    assert abs(np.mean(e[:, 0]) - 0.09) < 0.1
+    assert np.quantile(np.abs(e[:, 0]), 0.999) > 3.71  # heavier tails than the 32 real samples
+    s, label = taxinet.load_errors(taxinet.TaxiNetConfig())
+    assert "SYNTHETIC" in label
+    assert centre.shape[0] > 0

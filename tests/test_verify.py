@@ -209,3 +209,12 @@ def test_control_set_helpers_and_monotone_check():
     with pytest.warns(UserWarning, match="declared monotone"):
         assert not bent.check_monotone([0.5, 0.0], [1.0, 0.0])
     assert ctrl.check_monotone([0.0, 0.0], [0.5, 0.5])
+
+
+def test_max_safe_scale_with_a_table_matches_the_analytic_law():
+    tg = rc.Grid([-6.0], [6.0], [1201])
+    table = rc.TabulatedController(tg, -tg.axes[0])
+    g = rc.Grid([-3], [3], [121])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    res = rc.max_safe_scale(integrator(), table, rc.BoxError([1.0]), g, fail, 1.0, np.array([0.0]), tol=5e-3)
+    assert res["scale"] == pytest.approx(1.0 / (1.0 - np.exp(-1.0)), rel=0.04)

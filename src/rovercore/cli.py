@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from typing import Optional
 
 import typer
@@ -37,37 +38,67 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 
 
 @app.command()
-def taxinet(bounds: str = typer.Option("1.0,0.05", help="Error bound E_px,E_theta (m, rad)."),
+def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of real perception errors."),
+            cte_column: str = typer.Option("cte_err_m", help="Crosstrack error column (m)."),
+            he_column: str = typer.Option("he_err_deg", help="Heading error column (degrees)."),
+            coverages: str = typer.Option("0.5,0.9,0.95,0.99,0.995,0.997,0.999", help="Coverages to verify."),
+            bounds: Optional[str] = typer.Option(None, help="Verify one bound E_px,E_theta (m, rad) instead."),
+            max_safe_scale: bool = typer.Option(False, "--max-safe-scale",
+                                                help="Also find the largest safe multiple of the bound."),
             gains: str = typer.Option("-0.013,-0.44", help="Controller gains a,b."),
             grid: str = typer.Option("101,101", help="Grid: 2 sizes (p_x, theta reduction) or 3 (full 3-D)."),
             accuracy: str = typer.Option("very_high", help="low | medium | high | very_high."),
+            design: bool = typer.Option(True, "--design/--no-design", help="Run the robust-design sweep."),
+            quick: bool = typer.Option(False, "--quick", help="Coarser grids and a smaller sweep."),
+            out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/taxinet-<time>)."),
             as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
-    """Aircraft taxiing: verify the closed loop at an error bound; print V(x0) and the verdict."""
+    """Aircraft taxiing (TaxiNet): verification across error coverage, error budget, robust design."""
+    import time as _time
+
     from .cases import taxinet as case
 
     try:
         shape = tuple(int(s) for s in grid.split(","))
+        covs = tuple(float(c) for c in coverages.split(","))
     except ValueError:
-        raise typer.BadParameter(f"grid must be comma-separated integers, got {grid!r}")
-    cfg = case.TaxiNetConfig(bound=_floats(bounds, 2, "--bounds"), gains=_floats(gains, 2, "--gains"),
-                             grid=shape, accuracy=accuracy, progress=not as_json)
+        raise typer.BadParameter("grid must be integers and coverages numbers, comma-separated")
+    cfg = case.TaxiNetConfig(gains=_floats(gains, 2, "--gains"), grid=shape, accuracy=accuracy, errors_csv=errors,
+                             cte_column=cte_column, he_column=he_column, coverages=covs,
+                             bound=_floats(bounds, 2, "--bounds") if bounds else None,
+                             max_safe_scale=max_safe_scale, design=design, progress=not as_json)
+    if quick:
+        cfg = case.quick(cfg)
+    out = out or os.path.join("runs", "taxinet-" + _time.strftime("%Y%m%d-%H%M%S"))
     try:
-        result = case.run(cfg)
-    except ValueError as exc:
+        result = case.run(cfg, out=out)
+    except (ValueError, FileNotFoundError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2)
     if as_json:
-        typer.echo(json.dumps(result, indent=2))
+        typer.echo(json.dumps(result, indent=1, default=str))
         return
     g = result["grid"]
     typer.echo(f"taxiing closed loop, u = tan({cfg.gains[0]} p_x_hat + {cfg.gains[1]} theta_hat), "
-               f"|e| <= ({cfg.bound[0]} m, {cfg.bound[1]} rad), horizon {cfg.horizon} s")
-    typer.echo(f"grid {'x'.join(map(str, g['shape']))} ({result['reduction']}), {result['accuracy']} "
-               f"({result['scheme']['upwind']} + {result['scheme']['time_integrator']}), exact Hamiltonian "
-               "(monotone law, corner errors)")
-    verdict = "SAFE" if result["safe"] else "UNSAFE (x0 is in the BRT)"
-    typer.echo(f"V(x0 = {tuple(cfg.x0)}) = {result['value_x0']:.4f}  ->  {verdict}")
-    typer.echo(f"time {result['timings']['total_s']:.1f} s")
+               f"horizon {cfg.horizon} s, x0 = {tuple(cfg.x0)}")
+    typer.echo(f"grid {'x'.join(map(str, g['shape']))} ({result['reduction']}), {result['accuracy']}; "
+               f"{result['answer']}")
+    typer.echo(f"errors: {result['error_source']}")
+    labels = result.get("coverages") or ["given"] * len(result["bounds"])
+    for c, b, v, s in zip(labels, result["bounds"], result["value_x0"], result["safe"]):
+        typer.echo(f"  coverage {c!s:>6}: bound ({b[0]:.3f} m, {b[1]:.4f} rad)  V(x0) = {v:8.4f}  "
+                   f"{'safe' if s else 'UNSAFE'}")
+    if "max_safe_coverage" in result:
+        typer.echo(f"max safe coverage: {result['max_safe_coverage']} {result.get('max_safe_coverage_note', '')}")
+    if "max_safe_scale" in result:
+        m = result["max_safe_scale"]
+        typer.echo(f"max safe scale of the bound {m['along_bound']}: {m['scale']:.4f}")
+    if "design" in result:
+        d = result["design"]
+        typer.echo(f"design sweep ({len(d['a'])}x{len(d['b'])} gains at coverage {d['coverage']}): safest "
+                   f"a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, V(x0) = {d['best']['value_x0']:.3f} "
+                   f"(original: {d['original']['value_x0']:.3f})")
+    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
+    typer.echo(f"results, figures and report: {out}/report.html")
 
 
 if __name__ == "__main__":  # pragma: no cover

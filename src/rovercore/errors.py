@@ -53,7 +53,7 @@ class BoxError:
         return True
 
     def scaled(self, s) -> "BoxError":
-        return BoxError(self.bound * s)
+        return BoxError(jnp.asarray(self.bound) * s)
 
     def describe(self) -> dict:
         return {"type": "BoxError", "bound": np.asarray(self.bound).tolist()}
@@ -81,7 +81,7 @@ class GrowingBoxError:
         return False
 
     def scaled(self, s) -> "GrowingBoxError":
-        return GrowingBoxError(self.rate * s, self.start)
+        return GrowingBoxError(jnp.asarray(self.rate) * s, self.start)
 
     def describe(self) -> dict:
         return {"type": "GrowingBoxError", "rate": np.asarray(self.rate).tolist(),

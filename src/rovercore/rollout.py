@@ -75,10 +75,81 @@ def _rk4(f, x, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):
+    """The same simulation as a lax.scan (worst-case corners, random or zero errors)."""
+    x0 = jnp.asarray(x0, jnp.float32)
+    n = x0.shape[0]
+    K = int(round(horizon / dt))
+    ts = np.arange(K + 1) * dt
+    ebar = jnp.asarray(np.stack([np.asarray(err(t), float) for t in ts[:-1]]), jnp.float32)  # (K, n)
+    args = dynamics._args()
+    u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
+    pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
+    f = lambda x, u, d: dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u + (
+        0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
+    signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
+    has_d = dynamics.Gd is not None and policy == "worst"
+    if policy == "worst":
+        vf = verification.value
+        grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+        s_times = np.asarray(vf.times, float)
+        idx = []
+        for t in ts[:-1]:
+            s = t - verification.horizon
+            idx.append(int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf))))
+        idx = jnp.asarray(idx, jnp.int32)
+    else:
+        idx = jnp.zeros(K, jnp.int32)
+    keys = jax.random.split(jax.random.PRNGKey(seed), K)
+
+    def step(x, inp):
+        eb, k, key = inp
+        d = None
+        if policy == "worst":
+            p = vf.grid.interpolate(grads[k], x, out_of_bounds="nan")
+            p = jnp.where(jnp.isfinite(p), p, 0.0)
+            Gx = dynamics.G(x, 0.0, *args)
+            cands = signs * eb
+            scores = jax.vmap(lambda e: p @ Gx @ pi(x + e))(cands)
+            e = cands[jnp.argmin(scores)]
+            if has_d:
+                c = p @ dynamics.Gd(x, 0.0, *args)
+                lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
+                d = jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
+        elif policy == "random":
+            e = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0) * eb
+        else:
+            e = jnp.zeros(n, jnp.float32)
+        u = pi(x + e)
+        k1 = f(x, u, d)
+        k2 = f(x + 0.5 * dt * k1, u, d)
+        k3 = f(x + 0.5 * dt * k2, u, d)
+        k4 = f(x + dt * k3, u, d)
+        x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x_new, (x_new, x + e, u, e, failure(x_new))
+
+    _, (xs, xh, us, es, ls) = jax.jit(lambda x: jax.lax.scan(step, x, (ebar, idx, keys)))(x0)
+    X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
+    L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
+    return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, policy)
+
+
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
             verification=None, dt: float = 0.01, seed: int = 0) -> Rollout:
     """Simulate from x0 for ``horizon`` s; see the module docstring for the policies."""
+    from .controllers.tabulated import TabulatedController
+
     err = as_error(error)
+    if policy == "worst" and verification is None:
+        raise ValueError("policy='worst' needs the Verification whose value function defines it")
+    if not callable(failure):
+        raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
+                         "cannot be evaluated along a trajectory)")
+    if int(round(horizon / dt)) <= 0:
+        raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
+    if isinstance(policy, str) and policy in ("worst", "random", "zero") and not (
+            policy == "worst" and isinstance(controller, TabulatedController)):
+        return _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed)
     x = np.asarray(x0, float).copy()
     n = x.size
     steps = int(round(horizon / dt))

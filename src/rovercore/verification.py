@@ -189,47 +189,59 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
 
 
 def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0, *, tol: float = 1e-3,
-                   s_max: float = 1024.0, accuracy: str = "very_high") -> dict:
+                   s_max: float = 1024.0, accuracy: str = "very_high", control_set_times=None) -> dict:
     """The largest s with x0 safe under the error bound scaled by s (bisection).
 
-    The scale is a traced parameter of one compiled solve. Returns a dict with
-    ``scale``, the bracket ``[safe_scale, unsafe_scale]``, and V(x0) at both ends.
+    For a monotone analytic law the scale is a traced parameter of one compiled solve
+    (the corners are evaluated inside it); for other controllers the control set is
+    recomputed for each scale and fed to the same compiled solver (its arrays are
+    traced too). Returns ``scale``, the bracket ``[safe, unsafe]`` and V(x0) at both ends.
     """
     from .controllers.analytic import AnalyticController
 
     T = _check_horizon(horizon)
     err = as_error(error)
-    if not (isinstance(controller, AnalyticController) and controller.monotone):
-        raise NotImplementedError("max_safe_scale currently needs a monotone AnalyticController "
-                                  "(its control set is evaluated inside the traced solve)")
     l = jnp.asarray(failure_on_grid(failure, grid), jnp.float32)
     x0 = np.asarray(x0, float)
     grid.interpolate(np.zeros(grid.shape), x0)  # raises if x0 is outside the grid
     settings = SolverSettings.with_accuracy(accuracy)
     times = jnp.asarray([0.0, -T], jnp.float32)
+    x0j = jnp.asarray(x0, jnp.float32)
 
-    @jax.jit
-    def v_x0(s):
-        ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err.scaled(s), n=grid.ndim)
-        vals, _ = solve_values(settings, grid, ham, l, times)
-        return grid.interpolate(vals[-1], jnp.asarray(x0, jnp.float32), out_of_bounds="nan")
+    if isinstance(controller, AnalyticController) and controller.monotone:
+        @jax.jit
+        def _v(s):
+            ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err.scaled(s), n=grid.ndim)
+            vals, _ = solve_values(settings, grid, ham, l, times)
+            return grid.interpolate(vals[-1], x0j, out_of_bounds="nan")
 
-    v0 = float(v_x0(jnp.float32(0.0)))
+        v_x0 = lambda s: float(_v(jnp.float32(s)))
+    else:
+        if control_set_times is None and not err.time_invariant:
+            control_set_times = np.linspace(0.0, T, 101)
+
+        def v_x0(s):
+            cs = control_set(controller, err.scaled(float(s)), grid, control_set_times, dynamics=dynamics)
+            ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
+            vals, _ = solve_values(settings, grid, ham, l, times)
+            return float(grid.interpolate(vals[-1], x0j, out_of_bounds="nan"))
+
+    v0 = v_x0(0.0)
     if v0 <= 0:
         return {"scale": 0.0, "bracket": [0.0, 0.0], "value_x0": [v0, v0],
                 "note": "x0 is unsafe even without perception error"}
     lo, hi, v_lo = 0.0, 1.0, v0
-    v_hi = float(v_x0(jnp.float32(hi)))
+    v_hi = v_x0(hi)
     while v_hi > 0 and hi < s_max:
         lo, v_lo = hi, v_hi
         hi *= 2.0
-        v_hi = float(v_x0(jnp.float32(hi)))
+        v_hi = v_x0(hi)
     if v_hi > 0:
         return {"scale": float("inf"), "bracket": [hi, float("inf")], "value_x0": [v_hi, v_hi],
                 "note": f"x0 stays safe up to scale {s_max}"}
     while hi - lo > tol * max(1.0, lo):
         mid = 0.5 * (lo + hi)
-        v_mid = float(v_x0(jnp.float32(mid)))
+        v_mid = v_x0(mid)
         if v_mid > 0:
             lo, v_lo = mid, v_mid
         else:

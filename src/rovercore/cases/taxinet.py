@@ -1,48 +1,62 @@
-"""Aircraft taxiing with a TaxiNet-like perception error (paper section 6.1, REFERENCE 2.1).
+"""Aircraft taxiing with TaxiNet perception (paper section 6.1, REFERENCE 2.1).
 
-State (p_x [m] crosstrack, p_y [m] downtrack, theta [rad] heading error), v = 5 m/s,
-controller u = tan(a p_x_hat + b theta_hat) with a = -0.013, b = -0.44 (monotone in
-each estimate, so the control set is exact: corner errors), failure |p_x| >= 10.
+State (p_x [m] crosstrack, p_y [m] downtrack, theta [rad] heading error), v = 5 m/s;
+controller u = tan(phi), phi = clip(a p_x_hat + b theta_hat, -phi_max, phi_max) with
+a = -0.013, b = -0.44: monotone in each estimate, so the control set is exact (corner
+errors) and so is the Hamiltonian. Failure |p_x| >= 10 m, x0 = (0, 100, 0), 20 s.
+
+The steering-angle limit phi_max (default 60 deg) never binds for the paper's gains
+and error bounds; it keeps tan on one branch for the large gains of the design sweep.
 
 By default the solve is the exact 2-D reduction on (p_x, theta): nothing depends on
 p_y, so V is constant along p_y (away from the p_y boundary of a 3-D grid).
+
+Errors: real ones from a CSV (crosstrack in m, heading in degrees, converted to rad)
+or a seeded *synthetic* TaxiNet-like generator (see ``synthetic_errors``).
 """
 
 from __future__ import annotations
 
+import json
+import math
+import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..closed_loop import closed_loop_hamiltonian
 from ..controllers import AnalyticController
-from ..errors import BoxError
+from ..errors import BoxError, ErrorSamples
 from ..grid import Grid
 from ..hj import solve
+from ..hj.solve import SolverSettings, solve_values
 from ..systems import taxiing_aircraft, taxiing_aircraft_2d
 
-__all__ = ["TaxiNetConfig", "run", "taxi_law", "taxi_law_2d", "problem"]
+__all__ = ["TaxiNetConfig", "run", "taxi_law", "taxi_law_2d", "problem", "synthetic_errors", "load_errors"]
+
+DEG = math.pi / 180.0
 
 
-def taxi_law(xhat, gains):
-    """u = tan(a p_x_hat + b theta_hat) for the 3-D state (p_x, p_y, theta)."""
-    return jnp.tan(gains[0] * xhat[0] + gains[1] * xhat[2])
+def taxi_law(xhat, p):
+    """u = tan(clip(a p_x_hat + b theta_hat, +-phi_max)) for (p_x, p_y, theta); p = (a, b, phi_max)."""
+    return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[2], -p[2], p[2]))
 
 
-def taxi_law_2d(xhat, gains):
-    """u = tan(a p_x_hat + b theta_hat) for the reduced state (p_x, theta)."""
-    return jnp.tan(gains[0] * xhat[0] + gains[1] * xhat[1])
+def taxi_law_2d(xhat, p):
+    """The same law on the reduced state (p_x, theta)."""
+    return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[1], -p[2], p[2]))
 
 
 @dataclass(frozen=True)
 class TaxiNetConfig:
-    """The paper's taxiing setup (units: m, rad, s)."""
+    """The paper's taxiing setup (units: m, rad, s) and what to compute."""
 
     v: float = 5.0
     gains: tuple[float, float] = (-0.013, -0.44)
-    bound: tuple[float, float] = (1.0, 0.05)  # (e_px in m, e_theta in rad)
+    phi_max: float = 60 * DEG
     x0: tuple[float, float, float] = (0.0, 100.0, 0.0)
     horizon: float = 20.0
     half_width: float = 10.0  # failure |p_x| >= half_width
@@ -50,54 +64,312 @@ class TaxiNetConfig:
     hi: tuple[float, float, float] = (11.0, 250.0, 0.49)
     grid: tuple[int, ...] = (101, 101)  # 2 entries: (p_x, theta) reduction; 3: full 3-D
     accuracy: str = "very_high"
+    # perception errors
+    errors_csv: str | None = None
+    cte_column: str = "cte_err_m"
+    he_column: str = "he_err_deg"
+    he_in_degrees: bool = True
+    synthetic_samples: int = 20000
+    seed: int = 0
+    coverages: tuple[float, ...] = (0.5, 0.9, 0.95, 0.99, 0.995, 0.997, 0.999)
+    bound: tuple[float, float] | None = None  # verify this bound (m, rad) instead of coverages
+    max_safe_scale: bool = False
+    scale_coverage: float = 0.997
+    # robust design
+    design: bool = True
+    design_a: tuple[float, float] = (-0.06, 0.0)
+    design_b: tuple[float, float] = (-1.2, 0.0)
+    design_n: tuple[int, int] = (21, 21)
+    design_coverage: float = 0.997
+    design_grid: tuple[int, int] = (61, 61)
     progress: bool = True
 
 
-def problem(config: TaxiNetConfig):
+def quick(config: TaxiNetConfig) -> TaxiNetConfig:
+    """A coarser, faster variant for smoke runs."""
+    return replace(config, grid=(61, 61), design_n=(9, 9), design_grid=(41, 41), synthetic_samples=5000)
+
+
+# ------------------------------------------------------------------ the problem
+def problem(config: TaxiNetConfig, gains=None, grid_shape=None):
     """(dynamics, controller, grid, failure l on the grid, x0 in the grid's coordinates)."""
-    gains = jnp.asarray(config.gains, jnp.float32)
-    if len(config.grid) == 2:
-        grid = Grid((config.lo[0], config.lo[2]), (config.hi[0], config.hi[2]), config.grid)
+    a, b = config.gains if gains is None else gains
+    params = jnp.asarray([a, b, config.phi_max], jnp.float32)
+    shape = tuple(config.grid if grid_shape is None else grid_shape)
+    if len(shape) == 2:
+        grid = Grid((config.lo[0], config.lo[2]), (config.hi[0], config.hi[2]), shape)
         dyn = taxiing_aircraft_2d(config.v)
-        ctrl = AnalyticController(taxi_law_2d, monotone=True, params=gains, name="tan(a px + b theta)")
+        ctrl = AnalyticController(taxi_law_2d, monotone=True, params=params, name="tan(a px + b theta)")
         x0 = np.array([config.x0[0], config.x0[2]])
-    elif len(config.grid) == 3:
-        grid = Grid(config.lo, config.hi, config.grid)
+    elif len(shape) == 3:
+        grid = Grid(config.lo, config.hi, shape)
         dyn = taxiing_aircraft(config.v)
-        ctrl = AnalyticController(taxi_law, monotone=True, params=gains, name="tan(a px + b theta)")
+        ctrl = AnalyticController(taxi_law, monotone=True, params=params, name="tan(a px + b theta)")
         x0 = np.asarray(config.x0, float)
     else:
-        raise ValueError(f"grid must have 2 (p_x, theta) or 3 (p_x, p_y, theta) entries, got {config.grid}")
+        raise ValueError(f"grid must have 2 (p_x, theta) or 3 (p_x, p_y, theta) entries, got {shape}")
     failure = config.half_width - np.abs(grid.axes[0]).reshape((-1,) + (1,) * (grid.ndim - 1)) \
         * np.ones(grid.shape)
     return dyn, ctrl, grid, failure, x0
 
 
-def error_box(config: TaxiNetConfig, ndim: int) -> BoxError:
-    e_px, e_th = config.bound
+def failure_fn(config: TaxiNetConfig):
+    hw = config.half_width
+    return lambda x: hw - jnp.abs(x[0])
+
+
+def error_box(config: TaxiNetConfig, ndim: int, bound=None) -> BoxError:
+    e_px, e_th = config.bound if bound is None else bound
     return BoxError([e_px, e_th] if ndim == 2 else [e_px, 0.0, e_th])
 
 
-def run(config: TaxiNetConfig = TaxiNetConfig()) -> dict:
-    """Verify the taxiing closed loop at one error bound: V(x0) and the verdict."""
-    t_start = time.perf_counter()
+def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
+    """A jitted (bound (2,), gains (2,)) -> V(x0): bound and gains traced, one compile."""
+    dyn, ctrl, grid, failure, x0 = problem(config, grid_shape=grid_shape)
+    settings = SolverSettings.with_accuracy(config.accuracy)
+    l = jnp.asarray(failure, jnp.float32)
+    times = jnp.asarray([0.0, -config.horizon], jnp.float32)
+    x0j = jnp.asarray(x0, jnp.float32)
+    nd = grid.ndim
+
+    @jax.jit
+    def v(bound, gains):
+        e = jnp.stack([bound[0], bound[1]]) if nd == 2 else jnp.stack([bound[0], 0.0 * bound[0], bound[1]])
+        c = ctrl.with_params(jnp.stack([gains[0], gains[1], jnp.float32(config.phi_max)]))
+        ham = closed_loop_hamiltonian(dyn, config.horizon, controller=c, error=BoxError(e), n=nd)
+        vals, _ = solve_values(settings, grid, ham, l, times)
+        return grid.interpolate(vals[-1], x0j, out_of_bounds="nan")
+
+    return v
+
+
+# ------------------------------------------------------------------ errors
+def synthetic_errors(n: int = 20000, seed: int = 0) -> np.ndarray:
+    """Seeded synthetic TaxiNet-like perception errors (N, 2): (crosstrack m, heading rad).
+
+    Distribution (SYNTHETIC, calibrated to the published TinyTaxiNet statistics of
+    shared/data/taxinet/README.md): the true crosstrack position is N(0, 2.5 m) clipped
+    to +-10 m (aircraft mostly near the centreline). Near the centre (|cte| < 8 m) the
+    errors are Gaussian with mean 0.09 m / 1.07 deg and standard deviations 1.68 m /
+    3.16 deg; off-centre (|cte| >= 8 m) they are heavier-tailed, Student-t with 5
+    degrees of freedom and standard deviations 3.5 m / 9 deg, as seen in other runs.
+    With these errors the default controller's largest safe coverage is about 0.99;
+    the paper's 0.9968 comes from its full real data set.
+    """
+    rng = np.random.default_rng(seed)
+    cte = np.clip(rng.normal(0.0, 2.5, n), -10, 10)
+    off = np.abs(cte) >= 8.0
+    gauss = rng.standard_normal((n, 2))
+    heavy = rng.standard_t(5, (n, 2)) / math.sqrt(5.0 / 3.0)  # unit variance
+    t = np.where(off[:, None], heavy, gauss)
+    sd = np.where(off[:, None], [3.5, 9.0], [1.68, 3.16])
+    e = np.array([0.09, 1.07]) + sd * t
+    e[:, 1] *= DEG
+    return e
+
+
+def load_errors(config: TaxiNetConfig) -> tuple[ErrorSamples, str]:
+    """(samples in (m, rad), a label saying whether they are real or synthetic)."""
+    if config.errors_csv:
+        scale = [1.0, DEG if config.he_in_degrees else 1.0]
+        s = ErrorSamples.from_csv(config.errors_csv, [config.cte_column, config.he_column], scale=scale)
+        return s, f"real: {os.path.basename(config.errors_csv)} ({len(s.errors)} samples)"
+    return (ErrorSamples(synthetic_errors(config.synthetic_samples, config.seed)),
+            f"SYNTHETIC TaxiNet-like errors ({config.synthetic_samples} samples, seed {config.seed})")
+
+
+# ------------------------------------------------------------------ the study
+def max_safe_coverage(samples: ErrorSamples, v_of_bound, lo: float, hi: float, tol: float = 1e-4):
+    """Bisection for the largest coverage in [lo, hi] at which V(x0) > 0 (lo safe, hi unsafe)."""
+    while hi - lo > tol:
+        mid = 0.5 * (lo + hi)
+        if v_of_bound(samples.bound(mid)) > 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo, hi
+
+
+def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict:
+    """Run the taxiing study; write a run directory when ``out`` is given. Returns the summary."""
+    from ..verification import verify
+
+    timings = {}
+    t_all = time.perf_counter()
     dyn, ctrl, grid, failure, x0 = problem(config)
-    error = error_box(config, grid.ndim)
-    ham = closed_loop_hamiltonian(dyn, config.horizon, controller=ctrl, error=error, n=grid.ndim)
-    vf = solve(ham, grid, failure, [0.0, -config.horizon], mode="brt", accuracy=config.accuracy,
-               progress=config.progress)
-    v_x0 = float(vf.at(x0))
-    return {
-        "x0": list(config.x0),
-        "bound": list(config.bound),
-        "gains": list(config.gains),
-        "value_x0": v_x0,
-        "safe": bool(v_x0 > 0),
-        "exact": True,
-        "grid": grid.describe(),
-        "reduction": "2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
-        "accuracy": config.accuracy,
-        "scheme": vf.metadata["scheme"],
-        "config": asdict(config),
-        "timings": {"total_s": time.perf_counter() - t_start},
-    }
+    fail = failure_fn(config)
+    summary = {"x0": list(config.x0), "gains": list(config.gains), "grid": grid.describe(),
+               "reduction": "2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
+               "accuracy": config.accuracy, "exact": True,
+               "answer": "exact: monotone law, corner errors (up to the grid's numerical error)",
+               "horizon_s": config.horizon}
+    v_fn = value_at_x0_fn(config)
+    gains = jnp.asarray(config.gains, jnp.float32)
+    v_of_bound = lambda b: float(v_fn(jnp.asarray(b, jnp.float32), gains))
+    verifications = {}
+
+    if config.bound is not None:
+        t0 = time.perf_counter()
+        ver = verify(dyn, ctrl, error_box(config, grid.ndim), grid, fail, config.horizon,
+                     accuracy=config.accuracy, progress=config.progress)
+        v = float(ver.at(x0))
+        summary.update({"bounds": [list(config.bound)], "value_x0": [v], "safe": [v > 0],
+                        "error_source": "given bound"})
+        verifications["bound"] = ver
+        timings["verify_s"] = time.perf_counter() - t0
+        if config.max_safe_scale:
+            t0 = time.perf_counter()
+            summary["max_safe_scale"] = _scale(config, dyn, ctrl, grid, fail, x0, config.bound)
+            timings["max_safe_scale_s"] = time.perf_counter() - t0
+        samples = None
+    else:
+        t0 = time.perf_counter()
+        samples, source = load_errors(config)
+        covs = sorted(config.coverages)
+        bounds = [samples.bound(c) for c in covs]
+        summary.update({"error_source": source, "coverages": covs,
+                        "coverage_definition": "componentwise: smallest b_i with P(|e_i| <= b_i) >= coverage",
+                        "bounds": [[float(b[0]), float(b[1])] for b in bounds]})
+        for c, b in zip(covs, bounds):
+            verifications[c] = verify(dyn, ctrl, error_box(config, grid.ndim, b), grid, fail, config.horizon,
+                                      accuracy=config.accuracy, progress=False)
+        vals = [float(verifications[c].at(x0)) for c in covs]
+        summary["value_x0"] = vals
+        summary["safe"] = [v > 0 for v in vals]
+        timings["coverages_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        safe = summary["safe"]
+        if all(safe):
+            summary["max_safe_coverage"] = covs[-1]
+            summary["max_safe_coverage_note"] = "safe at every listed coverage (lower bound)"
+        elif not safe[0]:
+            summary["max_safe_coverage"] = None
+            summary["max_safe_coverage_note"] = "unsafe already at the smallest listed coverage"
+        else:
+            k = safe.index(False)
+            lo, hi = max_safe_coverage(samples, v_of_bound, covs[k - 1], covs[k])
+            summary["max_safe_coverage"] = lo
+            summary["max_safe_coverage_bracket"] = [lo, hi]
+        timings["max_safe_coverage_s"] = time.perf_counter() - t0
+        if config.max_safe_scale:
+            t0 = time.perf_counter()
+            b = samples.bound(config.scale_coverage)
+            summary["max_safe_scale"] = _scale(config, dyn, ctrl, grid, fail, x0, b)
+            summary["max_safe_scale"]["coverage"] = config.scale_coverage
+            timings["max_safe_scale_s"] = time.perf_counter() - t0
+
+    if config.design:
+        t0 = time.perf_counter()
+        dbound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
+        summary["design"] = design_sweep(config, dbound)
+        timings["design_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        summary["trajectories"] = design_trajectories(config, summary["design"], dbound)
+        timings["trajectories_s"] = time.perf_counter() - t0
+
+    timings["total_s"] = time.perf_counter() - t_all
+    summary["timings"] = timings
+    summary["config"] = asdict(config)
+    if out is not None:
+        t0 = time.perf_counter()
+        write_run(out, config, summary, verifications, samples, x0)
+        summary["timings"]["report_s"] = time.perf_counter() - t0
+        summary["run_dir"] = out
+        _write_json(os.path.join(out, "summary.json"), summary)
+    return summary
+
+
+def _scale(config, dyn, ctrl, grid, fail, x0, bound):
+    from ..verification import max_safe_scale
+
+    res = max_safe_scale(dyn, ctrl, error_box(config, grid.ndim, bound), grid, fail, config.horizon, x0,
+                         accuracy=config.accuracy)
+    res["along_bound"] = [float(bound[0]), float(bound[1])]
+    return res
+
+
+def design_sweep(config: TaxiNetConfig, bound) -> dict:
+    """V(x0) over the (a, b) grid at one bound; gains are traced (one compile)."""
+    a_vals = np.linspace(*config.design_a, config.design_n[0])
+    b_vals = np.linspace(*config.design_b, config.design_n[1])
+    v_fn = value_at_x0_fn(config, grid_shape=config.design_grid)
+    bj = jnp.asarray(bound, jnp.float32)
+    V = np.empty((len(a_vals), len(b_vals)))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=V.size, desc="design sweep", delay=2.0, leave=False, disable=not config.progress)
+    for i, a in enumerate(a_vals):
+        for j, b in enumerate(b_vals):
+            V[i, j] = float(v_fn(bj, jnp.asarray([a, b], jnp.float32)))
+            bar.update(1)
+    bar.close()
+    # A zero gain ignores that estimate; (0, 0) is open loop and "safe" from the aligned
+    # x0 only because nothing ever turns it. The safest controller is chosen among
+    # those that feed back both estimates.
+    feedback = (a_vals[:, None] != 0) & (b_vals[None, :] != 0)
+    i, j = np.unravel_index(np.nanargmax(np.where(feedback, V, -np.inf)), V.shape)
+    v_orig = float(v_fn(bj, jnp.asarray(config.gains, jnp.float32)))
+    return {"a": a_vals.tolist(), "b": b_vals.tolist(), "value_x0": V.tolist(), "bound": [float(x) for x in bound],
+            "coverage": config.design_coverage, "grid": list(config.design_grid),
+            "best": {"a": float(a_vals[i]), "b": float(b_vals[j]), "value_x0": float(V[i, j])},
+            "best_rule": "largest V(x0) among controllers with a != 0 and b != 0 (zero gains ignore an "
+                         "estimate; (0, 0) is open loop)",
+            "original": {"a": config.gains[0], "b": config.gains[1], "value_x0": v_orig}}
+
+
+def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
+    """Worst-case true and perceived trajectories from x0 for four controllers."""
+    from ..rollout import rollout
+    from ..verification import verify
+
+    a_hi = float(min(design["a"]))  # most negative: the highest crosstrack gain
+    b_hi = float(min(design["b"]))
+    picks = {"original": tuple(config.gains), "safest": (design["best"]["a"], design["best"]["b"]),
+             "high crosstrack gain": (a_hi, config.gains[1]), "high heading gain": (config.gains[0], b_hi)}
+    out = {}
+    for name, g in picks.items():
+        cfg = replace(config, gains=g, grid=config.design_grid)
+        dyn, ctrl, grid, failure, x0 = problem(cfg)
+        ver = verify(dyn, ctrl, error_box(cfg, 2, bound), grid, failure_fn(cfg), cfg.horizon,
+                     accuracy=cfg.accuracy, progress=False)
+        r = rollout(dyn, ctrl, error_box(cfg, 2, bound), failure_fn(cfg), x0, cfg.horizon, policy="worst",
+                    verification=ver, dt=0.02)
+        # p_y does not feed back: integrate it along the reduced trajectory
+        py = config.x0[1] + np.concatenate([[0.0], np.cumsum(config.v * np.cos(r.x[:-1, 1]) * 0.02)])
+        py_hat = py[:-1]
+        out[name] = {"a": g[0], "b": g[1], "value_x0": float(ver.at(x0)), "leaves_runway": r.collided,
+                     "t": r.times.tolist(), "px": r.x[:, 0].tolist(), "py": py.tolist(),
+                     "px_hat": r.x_hat[:, 0].tolist(), "py_hat": py_hat.tolist(),
+                     "theta": r.x[:, 1].tolist(), "theta_hat": r.x_hat[:, 1].tolist()}
+    return out
+
+
+# ------------------------------------------------------------------ outputs
+def _write_json(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, default=_default)
+    os.replace(tmp, path)
+
+
+def _default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return str(o)
+
+
+def write_run(out, config, summary, verifications, samples, x0):
+    from . import taxinet_report
+
+    os.makedirs(out, exist_ok=True)
+    saved = {}
+    for key, ver in verifications.items():
+        name = f"verification_cov{key}.nc" if key != "bound" else "verification_bound.nc"
+        saved[str(key)] = ver.save(os.path.join(out, name))
+    summary["saved"] = {k: os.path.basename(v) for k, v in saved.items()}
+    summary["figures"] = taxinet_report.figures(out, config, summary, verifications, samples, x0)
+    summary["report"] = taxinet_report.html(out, config, summary)

@@ -1,0 +1,164 @@
+"""Figures and the HTML report of the taxiing study."""
+
+from __future__ import annotations
+
+import html as _html
+import os
+
+import numpy as np
+
+DEG = np.pi / 180.0
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, out, name):
+    path = os.path.join(out, name)
+    tmp = path + ".tmp.png"
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    os.replace(tmp, path)
+    _plt().close(fig)
+    return name
+
+
+def figures(out, config, summary, verifications, samples, x0) -> list[str]:
+    plt = _plt()
+    names = []
+    if samples is not None:
+        e = samples.errors
+        fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+        ax[0].hist(e[:, 0], bins=60, color="tab:blue")
+        ax[0].set_xlabel("crosstrack error e_px (m)")
+        ax[1].hist(e[:, 1] / DEG, bins=60, color="tab:orange")
+        ax[1].set_xlabel("heading error e_theta (deg)")
+        for a in ax[:2]:
+            a.set_ylabel("count")
+        cov = np.linspace(0.5, 0.9995, 200)
+        b = np.array([samples.bound(c) for c in cov])
+        ax[2].plot(cov, b[:, 0], label="e_px bound (m)")
+        ax2 = ax[2].twinx()
+        ax2.plot(cov, b[:, 1] / DEG, color="tab:orange", label="e_theta bound (deg)")
+        ax[2].set_xlabel("coverage")
+        ax[2].set_ylabel("m")
+        ax2.set_ylabel("deg")
+        ax[2].set_title("bound vs coverage")
+        if summary.get("max_safe_coverage"):
+            ax[2].axvline(summary["max_safe_coverage"], color="k", ls=":", label="max safe coverage")
+        ax[2].legend(loc="upper left", fontsize=8)
+        fig.suptitle(summary["error_source"])
+        names.append(_save(fig, out, "errors.png"))
+
+        fig, ax = plt.subplots(figsize=(7, 5))
+        cmap = plt.get_cmap("viridis")
+        covs = summary["coverages"]
+        for k, c in enumerate(covs):
+            ver = verifications[c]
+            g = ver.grid
+            V = np.asarray(ver.value.values[-1])
+            if g.ndim == 3:
+                V = V[:, 0, :]
+            ax.contour(g.axes[0], g.axes[-1] / DEG, V.T, levels=[0.0], colors=[cmap(k / max(len(covs) - 1, 1))])
+            ax.plot([], [], color=cmap(k / max(len(covs) - 1, 1)), label=f"coverage {c}")
+        ax.plot(x0[0], x0[-1] / DEG, "r*", ms=14, label="x0")
+        ax.set_xlabel("p_x (m)")
+        ax.set_ylabel("theta (deg)")
+        ax.set_title("BRT boundaries (V = 0) at t = 0 across coverages")
+        ax.legend(fontsize=7, loc="upper right")
+        names.append(_save(fig, out, "brt_coverages.png"))
+
+    d = summary.get("design")
+    if d:
+        fig, ax = plt.subplots(figsize=(7, 5.5))
+        V = np.array(d["value_x0"])
+        a, b = np.array(d["a"]), np.array(d["b"])
+        lim = config.half_width  # |V(x0)| beyond the failure margin carries no extra meaning
+        im = ax.pcolormesh(b, a, np.clip(V, -lim, lim), cmap="RdBu", vmin=-lim, vmax=lim, shading="nearest")
+        ax.contour(b, a, V, levels=[0.0], colors="k", linewidths=1)
+        fig.colorbar(im, ax=ax, label="V(x0) (m, clipped to +-10); > 0 safe")
+        marks = {"original": "k*", "safest": "g*"}
+        for name, tr in summary.get("trajectories", {}).items():
+            ax.plot(tr["b"], tr["a"], marks.get(name, "mo"), ms=12 if name in marks else 8, label=name)
+        ax.set_xlabel("heading gain b")
+        ax.set_ylabel("crosstrack gain a (rad/m)")
+        ax.set_title(f"design sweep at coverage {d['coverage']}")
+        ax.legend(fontsize=7)
+        names.append(_save(fig, out, "design.png"))
+
+    tr = summary.get("trajectories")
+    if tr:
+        fig, ax = plt.subplots(figsize=(10, 5))
+        colours = ["k", "g", "tab:red", "tab:purple"]
+        for (name, r), c in zip(tr.items(), colours):
+            ax.plot(r["py"], r["px"], color=c, label=f"{name}: true" + (" (leaves runway)" if r["leaves_runway"] else ""))
+            ax.plot(r["py_hat"], r["px_hat"], color=c, ls="--", lw=0.8, label=f"{name}: perceived")
+        ax.axhline(config.half_width, color="grey", lw=2)
+        ax.axhline(-config.half_width, color="grey", lw=2)
+        ax.set_xlabel("p_y downtrack (m)")
+        ax.set_ylabel("p_x crosstrack (m)")
+        ax.set_title("worst-case error: true (solid) and perceived (dashed) trajectories")
+        ax.legend(fontsize=7, ncol=2)
+        names.append(_save(fig, out, "trajectories.png"))
+    return names
+
+
+def html(out, config, summary) -> str:
+    esc = _html.escape
+    rows = ""
+    if "coverages" in summary:
+        for c, b, v, s in zip(summary["coverages"], summary["bounds"], summary["value_x0"], summary["safe"]):
+            rows += (f"<tr><td>{c}</td><td>{b[0]:.3f}</td><td>{b[1]:.4f} ({b[1] / DEG:.2f} deg)</td>"
+                     f"<td>{v:.4f}</td><td>{'safe' if s else 'UNSAFE'}</td></tr>")
+    else:
+        for b, v, s in zip(summary["bounds"], summary["value_x0"], summary["safe"]):
+            rows += (f"<tr><td>given</td><td>{b[0]:.3f}</td><td>{b[1]:.4f}</td><td>{v:.4f}</td>"
+                     f"<td>{'safe' if s else 'UNSAFE'}</td></tr>")
+    figs = "".join(f'<figure><img src="{esc(n)}" style="max-width:100%"><figcaption>{esc(n)}</figcaption></figure>'
+                   for n in summary.get("figures", []))
+    d = summary.get("design")
+    design = ""
+    if d:
+        design = (f"<h2>Robust design</h2><p>V(x0) over {len(d['a'])} x {len(d['b'])} gains at coverage "
+                  f"{d['coverage']} (bound {d['bound'][0]:.3f} m, {d['bound'][1]:.4f} rad), on a "
+                  f"{d['grid'][0]}x{d['grid'][1]} grid. Safest: a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, "
+                  f"V(x0) = {d['best']['value_x0']:.3f} m. Original (a = {d['original']['a']}, "
+                  f"b = {d['original']['b']}): V(x0) = {d['original']['value_x0']:.3f} m.</p>")
+        for name, r in summary.get("trajectories", {}).items():
+            design += (f"<p>{esc(name)} (a = {r['a']:.4f}, b = {r['b']:.3f}): V(x0) = {r['value_x0']:.3f}; worst-case "
+                       f"rollout {'leaves the runway' if r['leaves_runway'] else 'stays on the runway'}.</p>")
+    msc = ""
+    if "max_safe_coverage" in summary:
+        msc = f"<p>Largest safe coverage: <b>{summary['max_safe_coverage']}</b> "
+        msc += esc(summary.get("max_safe_coverage_note", "")) + " (the paper finds 0.9968 with its data).</p>"
+    if "max_safe_scale" in summary:
+        m = summary["max_safe_scale"]
+        msc += f"<p>Error budget: x0 stays safe up to {m['scale']:.4f} x the bound {m['along_bound']}.</p>"
+    synthetic = "SYNTHETIC" in summary.get("error_source", "")
+    warn = ("<p style='color:#a00'><b>The perception errors are synthetic</b> (a seeded TaxiNet-like generator "
+            "calibrated to published TinyTaxiNet statistics); pass --errors FILE.csv for real data.</p>"
+            if synthetic else "")
+    t = summary["timings"]
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>rovercore taxinet</title>
+<style>body{{font-family:sans-serif;max-width:1000px;margin:auto}}td,th{{padding:2px 8px;border-bottom:1px solid #ddd}}</style>
+</head><body><h1>Aircraft taxiing under perception error</h1>
+<p>Controller u = tan(a p̂_x + b θ̂), a = {config.gains[0]}, b = {config.gains[1]}; v = {config.v} m/s; failure
+|p_x| ≥ {config.half_width} m; x0 = {tuple(config.x0)}; horizon {config.horizon} s.</p>
+<p><b>What is exact:</b> {esc(summary['answer'])}. Grid {summary['grid']['shape']} ({esc(summary['reduction'])}),
+accuracy {esc(summary['accuracy'])} (WENO5 + TVD-RK3 for very_high), BRT mode.</p>
+<p>Errors: {esc(summary.get('error_source', ''))}. Coverage definition: {esc(summary.get('coverage_definition', 'n/a'))}.</p>
+{warn}
+<table><tr><th>coverage</th><th>e_px (m)</th><th>e_theta (rad)</th><th>V(x0)</th><th>verdict</th></tr>{rows}</table>
+{msc}{design}{figs}
+<p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
+    path = os.path.join(out, "report.html")
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(doc)
+    os.replace(tmp, path)
+    return "report.html"
