@@ -82,7 +82,8 @@ def test_table_control_set_equals_brute_force(seed, periodic, data):
     # provenance: the table node holding each extreme, inside a touched cell
     for node in [(0, 0), tuple(s - 1 for s in grid.shape)]:
         xh = cs.provenance.estimate(node, 0, which="lo")
-        assert float(ctrl(xh[None])[0, 0]) == pytest.approx(lo[node], abs=1e-6)
+        # float32 interpolation at a node: exact up to round-off in the cell weights
+        assert float(ctrl(xh[None])[0, 0]) == pytest.approx(lo[node], abs=1e-5)
         x = np.array([grid.axes[k][node[k]] for k in range(2)])
         gap = np.abs(xh - x)
         if periodic:
