@@ -23,8 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .bounds.control_set import ControlSet, box_min, corner_range
-from .dynamics import ControlAffineDynamics, box_support
+from .bounds.control_set import ControlSet, corner_range
+from .dynamics import ControlAffineDynamics, affine_dissipation, affine_value
 from .hj.hamiltonian import Hamiltonian
 
 __all__ = ["closed_loop_hamiltonian", "ClosedLoopParams"]
@@ -82,35 +82,13 @@ def _coefficients(t, x, P: ClosedLoopParams, pre):
 
 
 def _value(c, p, P: ClosedLoopParams):
-    f = c["fields"]
     lo, hi = c["U"]
-    h = sum(pi * fi for pi, fi in zip(p, f["f0"]))
-    for j in range(len(lo)):
-        h = h + box_min(sum(pi * gi for pi, gi in zip(p, f["G"][:, j])), lo[j], hi[j])
-    dyn = P.dynamics
-    if dyn.Gd is not None:
-        for k in range(f["Gd"].shape[1]):
-            h = h + box_support(sum(pi * gi for pi, gi in zip(p, f["Gd"][:, k])),
-                                dyn.d_lo[k], dyn.d_hi[k], dyn.disturbance)
-    return h
+    return affine_value(c["fields"], p, lo, hi, "min", P.dynamics)  # the error adversary minimises
 
 
 def _dissipation(c, P: ClosedLoopParams):
-    """alpha_i = |f0_i| + sum_j |G_ij| max(|lo_j|, |hi_j|) + sum_k |Gd_ik| max|d_k| at each node."""
-    f = c["fields"]
     lo, hi = c["U"]
-    dyn = P.dynamics
-    alpha = []
-    for i in range(f["f0"].shape[0]):
-        a = jnp.abs(f["f0"][i])
-        for j in range(len(lo)):
-            a = a + jnp.abs(f["G"][i, j]) * jnp.maximum(jnp.abs(lo[j]), jnp.abs(hi[j]))
-        if dyn.Gd is not None:
-            dmax = jnp.maximum(jnp.abs(dyn.d_lo), jnp.abs(dyn.d_hi))
-            for k in range(f["Gd"].shape[1]):
-                a = a + jnp.abs(f["Gd"][i, k]) * dmax[k]
-        alpha.append(a)
-    return tuple(alpha)
+    return affine_dissipation(c["fields"], lo, hi, P.dynamics)
 
 
 def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control_set: ControlSet | None = None,

@@ -155,32 +155,42 @@ def _coefficients(t, x, dyn: ControlAffineDynamics, pre=None):
     return dyn.fields(x, t)
 
 
-def _value(c, p, dyn: ControlAffineDynamics):
-    h = sum(pi * fi for pi, fi in zip(p, c["f0"]))
-    for j in range(c["G"].shape[1]):
-        h = h + box_support(sum(pi * gi for pi, gi in zip(p, c["G"][:, j])),
-                            dyn.u_lo[j], dyn.u_hi[j], dyn.control)
+def affine_value(fields, p, u_lo, u_hi, u_mode: str, dyn: ControlAffineDynamics):
+    """p . f0 + opt_{u in [u_lo, u_hi]} p . G u + opt_d p . Gd d at every node.
+
+    ``u_lo[j]``, ``u_hi[j]`` are scalars or node arrays; ``u_mode`` is "max" or "min".
+    """
+    h = sum(pi * fi for pi, fi in zip(p, fields["f0"]))
+    for j in range(fields["G"].shape[1]):
+        h = h + box_support(sum(pi * gi for pi, gi in zip(p, fields["G"][:, j])), u_lo[j], u_hi[j], u_mode)
     if dyn.Gd is not None:
-        for k in range(c["Gd"].shape[1]):
-            h = h + box_support(sum(pi * gi for pi, gi in zip(p, c["Gd"][:, k])),
+        for k in range(fields["Gd"].shape[1]):
+            h = h + box_support(sum(pi * gi for pi, gi in zip(p, fields["Gd"][:, k])),
                                 dyn.d_lo[k], dyn.d_hi[k], dyn.disturbance)
     return h
 
 
-def _dissipation(c, dyn: ControlAffineDynamics):
-    """alpha_i = |f0_i| + sum_j |G_ij| max|u_j| + sum_k |Gd_ik| max|d_k| >= |dH/dp_i|."""
-    umax = jnp.maximum(jnp.abs(dyn.u_lo), jnp.abs(dyn.u_hi))
+def affine_dissipation(fields, u_lo, u_hi, dyn: ControlAffineDynamics):
+    """alpha_i = |f0_i| + sum_j |G_ij| max(|u_lo_j|, |u_hi_j|) + sum_k |Gd_ik| max|d_k| >= |dH/dp_i|."""
     alpha = []
-    for i in range(c["f0"].shape[0]):
-        a = jnp.abs(c["f0"][i])
-        for j in range(c["G"].shape[1]):
-            a = a + jnp.abs(c["G"][i, j]) * umax[j]
+    for i in range(fields["f0"].shape[0]):
+        a = jnp.abs(fields["f0"][i])
+        for j in range(fields["G"].shape[1]):
+            a = a + jnp.abs(fields["G"][i, j]) * jnp.maximum(jnp.abs(u_lo[j]), jnp.abs(u_hi[j]))
         if dyn.Gd is not None:
             dmax = jnp.maximum(jnp.abs(dyn.d_lo), jnp.abs(dyn.d_hi))
-            for k in range(c["Gd"].shape[1]):
-                a = a + jnp.abs(c["Gd"][i, k]) * dmax[k]
+            for k in range(fields["Gd"].shape[1]):
+                a = a + jnp.abs(fields["Gd"][i, k]) * dmax[k]
         alpha.append(a)
     return tuple(alpha)
+
+
+def _value(c, p, dyn: ControlAffineDynamics):
+    return affine_value(c, p, dyn.u_lo, dyn.u_hi, dyn.control, dyn)
+
+
+def _dissipation(c, dyn: ControlAffineDynamics):
+    return affine_dissipation(c, dyn.u_lo, dyn.u_hi, dyn)
 
 
 def _concrete(v) -> bool:
