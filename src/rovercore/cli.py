@@ -45,10 +45,14 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             bounds: Optional[str] = typer.Option(None, help="Verify one bound E_px,E_theta (m, rad) instead."),
             max_safe_scale: bool = typer.Option(False, "--max-safe-scale",
                                                 help="Also find the largest safe multiple of the bound."),
+            scale_coverage: float = typer.Option(0.997, help="Coverage whose bound --max-safe-scale scales."),
+            he_radians: bool = typer.Option(False, "--he-radians", help="The heading column is in rad, not deg."),
             gains: str = typer.Option("-0.013,-0.44", help="Controller gains a,b."),
             grid: str = typer.Option("101,101", help="Grid: 2 sizes (p_x, theta reduction) or 3 (full 3-D)."),
             accuracy: str = typer.Option("very_high", help="low | medium | high | very_high."),
             design: bool = typer.Option(True, "--design/--no-design", help="Run the robust-design sweep."),
+            design_n: str = typer.Option("21,21", help="Design sweep size: number of a values, b values."),
+            design_coverage: float = typer.Option(0.997, help="Coverage of the design sweep's error bound."),
             quick: bool = typer.Option(False, "--quick", help="Coarser grids and a smaller sweep."),
             out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/taxinet-<time>)."),
             as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
@@ -65,7 +69,10 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
     cfg = case.TaxiNetConfig(gains=_floats(gains, 2, "--gains"), grid=shape, accuracy=accuracy, errors_csv=errors,
                              cte_column=cte_column, he_column=he_column, coverages=covs,
                              bound=_floats(bounds, 2, "--bounds") if bounds else None,
-                             max_safe_scale=max_safe_scale, design=design, progress=not as_json)
+                             max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
+                             he_in_degrees=not he_radians, design=design,
+                             design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
+                             design_coverage=design_coverage, progress=not as_json)
     if quick:
         cfg = case.quick(cfg)
     out = out or os.path.join("runs", "taxinet-" + _time.strftime("%Y%m%d-%H%M%S"))

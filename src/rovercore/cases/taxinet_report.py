@@ -64,8 +64,11 @@ def figures(out, config, summary, verifications, samples, x0) -> list[str]:
             V = np.asarray(ver.value.values[-1])
             if g.ndim == 3:
                 V = V[:, 0, :]
-            ax.contour(g.axes[0], g.axes[-1] / DEG, V.T, levels=[0.0], colors=[cmap(k / max(len(covs) - 1, 1))])
-            ax.plot([], [], color=cmap(k / max(len(covs) - 1, 1)), label=f"coverage {c}")
+            col = cmap(k / max(len(covs) - 1, 1))
+            whole = bool(np.all(V <= 0))
+            if not whole and np.any(V <= 0):
+                ax.contour(g.axes[0], g.axes[-1] / DEG, V.T, levels=[0.0], colors=[col])
+            ax.plot([], [], color=col, label=f"coverage {c}" + (" (BRT = whole grid)" if whole else ""))
         ax.plot(x0[0], x0[-1] / DEG, "r*", ms=14, label="x0")
         ax.set_xlabel("p_x (m)")
         ax.set_ylabel("theta (deg)")
