@@ -294,15 +294,23 @@ def design_sweep(config: TaxiNetConfig, bound) -> dict:
     b_vals = np.linspace(*config.design_b, config.design_n[1])
     v_fn = value_at_x0_fn(config, grid_shape=config.design_grid)
     bj = jnp.asarray(bound, jnp.float32)
-    V = np.empty((len(a_vals), len(b_vals)))
+    # Batched: chunks of gains under one vmap (same chunk size, so one compile); the
+    # last chunk is padded with copies of its last entry.
+    batched = jax.jit(jax.vmap(v_fn, in_axes=(None, 0)))
+    gains = np.array([[a, b] for a in a_vals for b in b_vals], np.float32)
+    chunk = min(64, len(gains))
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=V.size, desc="design sweep", delay=2.0, leave=False, disable=not config.progress)
-    for i, a in enumerate(a_vals):
-        for j, b in enumerate(b_vals):
-            V[i, j] = float(v_fn(bj, jnp.asarray([a, b], jnp.float32)))
-            bar.update(1)
+    out = np.empty(len(gains))
+    bar = tqdm(total=len(gains), desc="design sweep", delay=2.0, leave=False, disable=not config.progress)
+    for c in range(0, len(gains), chunk):
+        g = gains[c:c + chunk]
+        pad = chunk - len(g)
+        gp = np.concatenate([g, np.repeat(g[-1:], pad, 0)]) if pad else g
+        out[c:c + len(g)] = np.asarray(batched(bj, jnp.asarray(gp)))[:len(g)]
+        bar.update(len(g))
     bar.close()
+    V = out.reshape(len(a_vals), len(b_vals))
     # A zero gain ignores that estimate; (0, 0) is open loop and "safe" from the aligned
     # x0 only because nothing ever turns it. The safest controller is chosen among
     # those that feed back both estimates.
