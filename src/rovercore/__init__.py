@@ -2,8 +2,9 @@
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
+from . import bounds
 from .bounds import ControlSet, control_set
-from .controllers import AnalyticController, TabulatedController
+from .controllers import AnalyticController, MLPController, TabulatedController
 from .dynamics import ControlAffineDynamics
 from .errors import BoxError, ErrorSamples, GrowingBoxError
 from .grid import Grid
@@ -17,5 +18,5 @@ except PackageNotFoundError:  # running from a source tree
     __version__ = "0.0.0"
 
 __all__ = ["Grid", "ControlAffineDynamics", "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
-           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "TabulatedController", "ControlSet", "control_set",
+           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "TabulatedController", "MLPController", "ControlSet", "control_set",
            "verify", "max_safe_scale", "load", "Verification", "__version__"]

@@ -89,6 +89,7 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
     signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
     has_d = dynamics.Gd is not None and policy == "worst"
+    search = not getattr(controller, "monotone", False)
     if policy == "worst":
         vf = verification.value
         grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
@@ -110,8 +111,17 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
             p = jnp.where(jnp.isfinite(p), p, 0.0)
             Gx = dynamics.G(x, 0.0, *args)
             cands = signs * eb
-            scores = jax.vmap(lambda e: p @ Gx @ pi(x + e))(cands)
+            score = lambda e: p @ Gx @ pi(x + e)
+            scores = jax.vmap(score)(cands)
             e = cands[jnp.argmin(scores)]
+            if search:
+                # non-monotone laws (networks): projected-gradient search inside the box
+                # from the best corner; kept only if it improves (labelled "search")
+                g_score = jax.grad(score)
+                e_s = e
+                for _ in range(8):
+                    e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
+                e = jnp.where(score(e_s) < score(e), e_s, e)
             if has_d:
                 c = p @ dynamics.Gd(x, 0.0, *args)
                 lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
@@ -131,7 +141,8 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
     _, (xs, xh, us, es, ls) = jax.jit(lambda x: jax.lax.scan(step, x, (ebar, idx, keys)))(x0)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
-    return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, policy)
+    label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
+    return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label)
 
 
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",

@@ -140,7 +140,8 @@ def _check_between_samples(error, times, n) -> None:
                     "there; pass finer control-set times")
 
 
-def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> ControlSet:
+def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_method: str = "cells",
+                nn_bound: str = "crown", progress: bool = True) -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     Args:
@@ -149,6 +150,9 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> 
         grid: the state grid.
         times: forward sample times (s); default (0,) for a constant box.
         dynamics: optional ControlAffineDynamics whose control limits clamp the law.
+        nn_method: for networks, "cells" (bound every grid cell once, then window; default)
+            or "box" (one bound call per node on its whole error box, the paper's way).
+        nn_bound: "crown" (default) or "ibp".
 
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
@@ -181,8 +185,25 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None) -> 
                 "ebar": jnp.asarray(ebars, jnp.float32)}
         return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=lo.shape[-1] == 1,
                           method="corners (monotone law)", provenance=prov)
+    from ..controllers.mlp import MLPController
     from ..controllers.tabulated import TabulatedController
 
+    if isinstance(controller, MLPController):
+        from .nn_control_set import box_control_slices, nn_control_slices
+
+        if nn_method not in ("cells", "box") or nn_bound not in ("crown", "ibp"):
+            raise ValueError(f"nn_method must be 'cells' or 'box' and nn_bound 'crown' or 'ibp', got "
+                             f"{nn_method!r}, {nn_bound!r}")
+        if controller.n_inputs != grid.ndim:
+            raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {grid.ndim} axes")
+        if nn_method == "cells":
+            lo, hi, stats = nn_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress)
+            how = f"{nn_bound.upper()} bound of every grid cell, then window min/max over touched cells"
+        else:
+            lo, hi = box_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress)
+            stats, how = {}, f"one {nn_bound.upper()} call per node on the whole error box"
+        return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=False,
+                          method=how + " (conservative)", provenance={"stats": stats})
     if isinstance(controller, TabulatedController):
         cache = {}  # slices with the same windows share one computation
         los, his = [], []
@@ -221,25 +242,31 @@ def table_windows(tg: Grid, grid: Grid, ebar):
 def table_range(controller, starts, lengths, u_lo, u_hi):
     """Bounds (*grid.shape, m) of a table's interpolant over the error boxes given by windows,
     clamped to [u_lo, u_hi]."""
-    spans = tuple(int(st.max() - st.min() + L) for st, L in zip(starts, lengths))
     tg = controller.grid
-    lo, hi = _extremes(controller.table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
-                       tuple(int(s.min()) for s in starts), lengths, spans,
-                       tuple(tg.is_periodic(k) for k in range(tg.ndim)))
+    return windowed_bounds(controller.table, controller.table, starts, lengths,
+                           tuple(tg.is_periodic(k) for k in range(tg.ndim)), u_lo, u_hi)
+
+
+def windowed_bounds(lo_table, hi_table, starts, lengths, periodic, u_lo, u_hi):
+    """min of lo_table and max of hi_table over per-axis windows, clamped to [u_lo, u_hi]."""
+    spans = tuple(int(st.max() - st.min() + L) for st, L in zip(starts, lengths))
+    lo, hi = _extremes(lo_table, hi_table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
+                       tuple(int(s.min()) for s in starts), tuple(lengths), spans, tuple(periodic))
     return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
 
 
 @functools.partial(jax.jit, static_argnames=("first", "lengths", "spans", "periodic"))
-def _extremes(table, starts, first, lengths, spans, periodic):
-    """min and max of ``table`` (*T, m) over per-axis windows, one separable pass per axis.
+def _extremes(lo_table, hi_table, starts, first, lengths, spans, periodic):
+    """min of ``lo_table`` and max of ``hi_table`` (*T, m) over per-axis windows, one
+    separable pass per axis.
 
     starts[k]: (n_query_k,) first table index of each window on axis k (the smallest is
     ``first[k]``); lengths[k]: the window length; spans[k]: table nodes needed on axis k.
     Periodic axes wrap by indexing modulo the table size.
     """
-    T = table.shape[:-1]
+    T = lo_table.shape[:-1]
     out = []
-    for kind in ("min", "max"):
+    for kind, table in (("min", lo_table), ("max", hi_table)):
         v = table
         for axis in range(len(T)):
             need = first[axis] + jnp.arange(spans[axis])

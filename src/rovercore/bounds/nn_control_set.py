@@ -1,0 +1,120 @@
+"""Control sets of neural-network controllers: bound every grid cell once, then window.
+
+The error box around a node touches a block of grid cells whose extent depends only
+on ebar(t). So each cell of the grid (plus a margin as wide as the largest error) is
+bounded once by CROWN, and the control set at each time is the min/max over the cells
+each box touches (the separable window of ``window.py``). A time-invariant network
+needs one bound pass for all time slices; cells are much smaller than error boxes,
+so the union of cell bounds is far tighter than one CROWN call on the whole box.
+Along an axis whose error is zero the "cells" are the nodes themselves.
+
+``method="box"`` is the paper's way, one CROWN (or IBP) call per node and time on the
+whole error box, kept for comparison.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import jax.numpy as jnp
+
+from ..grid import Grid
+from .control_set import windowed_bounds
+
+__all__ = ["nn_control_slices", "cell_axis", "box_control_slices"]
+
+
+def cell_axis(grid: Grid, k: int, emax: float):
+    """(c0, width, n_cells): cells of axis k covering the domain plus a margin of emax.
+
+    Zero error: the nodes themselves (width 0). Periodic axes: one cell per node, wrapping.
+    """
+    n, lo, dx = grid.shape[k], grid.lo[k], grid.spacing[k]
+    if emax <= 0:
+        return lo, 0.0, n
+    if grid.is_periodic(k):
+        return lo, dx, n
+    M = int(np.ceil(emax / dx - 1e-6)) + 1
+    return lo - M * dx, dx, n - 1 + 2 * M
+
+
+def _cell_windows(x, c0, width, n_cells, ebar, periodic, axis):
+    if width == 0.0:
+        return np.arange(len(x)), 1
+    r_lo = (x - ebar - c0) / width
+    r_hi = (x + ebar - c0) / width
+    j_lo = np.floor(r_lo + 1e-6).astype(np.int64)
+    j_hi = np.ceil(r_hi - 1e-6).astype(np.int64) - 1
+    j_hi = np.maximum(j_hi, j_lo)
+    L = int((j_hi - j_lo).max()) + 1
+    if periodic:
+        if L >= n_cells:
+            return np.zeros_like(j_lo), n_cells
+    elif j_lo.min() < 0 or j_hi.max() > n_cells - 1:
+        raise ValueError(f"axis {axis}: an error box leaves the bounded cells (internal margin error)")
+    return j_lo, L
+
+
+def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
+                      progress: bool = True):
+    """lo, hi (n_times, *grid.shape, m) for an MLPController over the error boxes ebars (n_times, n)."""
+    from . import nn
+
+    bound_fn = {"crown": nn.crown, "ibp": nn.ibp}[bound]
+    emax = ebars.max(axis=0)
+    patterns = {}
+    out_lo, out_hi = [], []
+    stats = {"cells_bounded": 0}
+    for e in ebars:
+        pat = tuple(bool(v > 0) for v in e)
+        if pat not in patterns:
+            axes = [cell_axis(grid, k, emax[k] if pat[k] else 0.0) for k in range(grid.ndim)]
+            lo_edges = [c0 + w * np.arange(nc) if w > 0 else grid.axes[k] for k, (c0, w, nc) in enumerate(axes)]
+            mesh = np.meshgrid(*lo_edges, indexing="ij")
+            clo = np.stack(mesh, -1).astype(np.float32)
+            chi = clo + np.array([w for _, w, _ in axes], np.float32)
+            shape = clo.shape[:-1]
+            bl, bh = _bound_in_chunks(bound_fn, ctrl, clo.reshape(-1, grid.ndim), chi.reshape(-1, grid.ndim),
+                                      progress)
+            patterns[pat] = (axes, bl.reshape(shape + (ctrl.m,)), bh.reshape(shape + (ctrl.m,)))
+            stats["cells_bounded"] += int(np.prod(shape))
+        axes, bl, bh = patterns[pat]
+        starts, lengths = [], []
+        for k, (c0, w, nc) in enumerate(axes):
+            st, L = _cell_windows(grid.axes[k], c0, w, nc, float(e[k]), grid.is_periodic(k), k)
+            starts.append(st)
+            lengths.append(L)
+        periodic = tuple(grid.is_periodic(k) and axes[k][1] > 0 for k in range(grid.ndim))
+        lo, hi = windowed_bounds(bl, bh, starts, tuple(lengths), periodic, u_lo, u_hi)
+        out_lo.append(lo)
+        out_hi.append(hi)
+    return jnp.stack(out_lo), jnp.stack(out_hi), stats
+
+
+def _bound_in_chunks(bound_fn, ctrl, lo, hi, progress, chunk: int = 65536):
+    from tqdm.auto import tqdm
+
+    N = lo.shape[0]
+    ls, hs = [], []
+    bar = tqdm(total=N, desc="NN cell bounds", unit="cell", delay=2.0, leave=False, disable=not progress)
+    for s in range(0, N, chunk):
+        a, b = bound_fn(ctrl, lo[s:s + chunk], hi[s:s + chunk])
+        ls.append(np.asarray(a))
+        hs.append(np.asarray(b))
+        bar.update(min(chunk, N - s))
+    bar.close()
+    return jnp.asarray(np.concatenate(ls)), jnp.asarray(np.concatenate(hs))
+
+
+def box_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
+                       progress: bool = True):
+    """The paper's way: one bound call per node on its whole error box, per time slice."""
+    from . import nn
+
+    bound_fn = {"crown": nn.crown, "ibp": nn.ibp}[bound]
+    x = grid.states(np.float32).reshape(-1, grid.ndim)
+    los, his = [], []
+    for e in ebars:
+        a, b = _bound_in_chunks(bound_fn, ctrl, x - e.astype(np.float32), x + e.astype(np.float32), progress)
+        los.append(jnp.clip(a, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
+        his.append(jnp.clip(b, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
+    return jnp.stack(los), jnp.stack(his)

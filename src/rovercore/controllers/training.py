@@ -1,0 +1,124 @@
+"""Imitation training: fit an MLPController to a tabulated controller (e.g. an MPC table).
+
+Seeded and deterministic (JAX PRNG, fixed shuffles), minibatch Adam (optax), early
+stopping on a held-out split, a progress bar, and a report of train/validation MSE.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .mlp import MLPController
+
+__all__ = ["fit_mlp", "TrainingReport"]
+
+
+@dataclass(frozen=True)
+class TrainingReport:
+    train_mse: float
+    val_mse: float
+    epochs: int
+    best_epoch: int
+    seconds: float
+    n_train: int
+    n_val: int
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", periodic_inputs=(),
+            epochs: int = 200, batch_size: int = 1024, learning_rate: float = 1e-3, val_fraction: float = 0.1,
+            patience: int = 20, seed: int = 0, u_lo=None, u_hi=None, progress: bool = True,
+            name: str = "imitation mlp") -> tuple[MLPController, TrainingReport]:
+    """Fit u = MLP(x) to (inputs (N, n), targets (N, m)) by MSE.
+
+    Inputs are embedded (sin/cos of ``periodic_inputs``) and normalised by the training
+    mean/std; targets are standardised, and the output layer undoes it. Returns the
+    controller (clamped to [u_lo, u_hi] if given) and a TrainingReport.
+    """
+    import optax
+
+    X = np.asarray(inputs, np.float32)
+    Y = np.asarray(targets, np.float32)
+    if Y.ndim == 1:
+        Y = Y[:, None]
+    if X.ndim != 2 or Y.shape[0] != X.shape[0]:
+        raise ValueError(f"inputs must be (N, n) and targets (N, m), got {X.shape} and {Y.shape}")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
+        raise ValueError("training data contain non-finite values")
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    n, m = X.shape[1], Y.shape[1]
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(len(X))
+    n_val = max(1, int(round(val_fraction * len(X))))
+    val, tr = perm[:n_val], perm[n_val:]
+
+    shell = MLPController([(np.zeros((m, n + len(periodic_inputs))), np.zeros(m))], ("identity",), n,
+                          tuple(periodic_inputs))
+    F = np.asarray(shell.embed(jnp.asarray(X)))
+    f_mean, f_std = F[tr].mean(0), F[tr].std(0) + 1e-6
+    y_mean, y_std = Y[tr].mean(0), Y[tr].std(0) + 1e-6
+    Fn = jnp.asarray((F - f_mean) / f_std)
+    Yn = jnp.asarray((Y - y_mean) / y_std)
+
+    sizes = [F.shape[1], *hidden, m]
+    key = jax.random.PRNGKey(seed)
+    params = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        key, sub = jax.random.split(key)
+        params.append((jax.random.normal(sub, (b, a)) * jnp.sqrt(2.0 / a), jnp.zeros(b)))
+    acts = tuple([activation] * len(hidden) + ["identity"])
+    from .mlp import activate
+
+    def forward(p, z):
+        for (W, b), a in zip(p, acts):
+            z = activate(a, z @ W.T + b)
+        return z
+
+    loss = lambda p, z, y: jnp.mean(jnp.square(forward(p, z) - y))
+    opt = optax.adam(learning_rate)
+    state = opt.init(params)
+
+    @jax.jit
+    def step(p, s, z, y):
+        l, g = jax.value_and_grad(loss)(p, z, y)
+        upd, s = opt.update(g, s, p)
+        return optax.apply_updates(p, upd), s, l
+
+    eval_loss = jax.jit(loss)
+    from tqdm.auto import tqdm
+
+    t0 = time.perf_counter()
+    best, best_params, best_epoch, bad = np.inf, params, 0, 0
+    tr_idx = np.asarray(tr)
+    bar = tqdm(range(epochs), desc="imitation training", delay=2.0, leave=False, disable=not progress)
+    epoch = 0
+    for epoch in bar:
+        order = tr_idx[np.random.default_rng(seed + 1 + epoch).permutation(len(tr_idx))]
+        for s in range(0, len(order), batch_size):
+            idx = order[s:s + batch_size]
+            params, state, _ = step(params, state, Fn[idx], Yn[idx])
+        v = float(eval_loss(params, Fn[val], Yn[val]))
+        bar.set_postfix(val_mse=f"{v * float(np.mean(y_std ** 2)):.4g}")
+        if v < best - 1e-7:
+            best, best_params, best_epoch, bad = v, params, epoch, 0
+        else:
+            bad += 1
+            if bad >= patience:
+                break
+    bar.close()
+    weights = [(np.asarray(W), np.asarray(b)) for W, b in best_params]
+    ctrl = MLPController(weights, acts, n, tuple(periodic_inputs), in_mean=f_mean, in_std=f_std,
+                         out_scale=y_std, out_offset=y_mean, u_lo=u_lo, u_hi=u_hi, name=name)
+    pred = np.asarray(MLPController(weights, acts, n, tuple(periodic_inputs), in_mean=f_mean, in_std=f_std,
+                                    out_scale=y_std, out_offset=y_mean, name=name)(jnp.asarray(X)))
+    rep = TrainingReport(float(np.mean((pred[tr] - Y[tr]) ** 2)), float(np.mean((pred[val] - Y[val]) ** 2)),
+                         epoch + 1, best_epoch + 1, time.perf_counter() - t0, len(tr), len(val))
+    return ctrl, rep
