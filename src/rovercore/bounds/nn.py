@@ -191,7 +191,8 @@ def _backward(ctrl, k, relax, zl, zu):
     def conc(lam, sign):
         if lam.ndim == 2:
             return c @ lam.T + sign * (r @ jnp.abs(lam).T)
-        return jnp.einsum("brn,bn->br", lam, c) + sign * jnp.einsum("brn,bn->br", jnp.abs(lam), r)
+        # elementwise products and a short reduction fuse better than a batched matvec
+        return jnp.sum(lam * c[:, None, :] + sign * jnp.abs(lam) * r[:, None, :], axis=-1)
 
     return conc(lam_l, -1.0) + bias_l, conc(lam_u, 1.0) + bias_u
 
@@ -232,7 +233,7 @@ def _boxes(controller, lo, hi):
     return lo, hi
 
 
-def crown(controller, lo, hi, batch: int = 8192):
+def crown(controller, lo, hi, batch: int = 1024):
     """CROWN bounds (lower, upper) (..., m) for boxes (..., n), in batches."""
     lo, hi = _boxes(controller, lo, hi)
     shape = lo.shape[:-1]

@@ -73,10 +73,14 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
             clo = np.stack(mesh, -1).astype(np.float32)
             chi = clo + np.array([w for _, w, _ in axes], np.float32)
             shape = clo.shape[:-1]
-            bl, bh = _bound_in_chunks(bound_fn, ctrl, clo.reshape(-1, grid.ndim), chi.reshape(-1, grid.ndim),
-                                      progress)
+            if not any(pat):  # zero error: the network at the nodes, exactly
+                y = jnp.asarray(ctrl(jnp.asarray(clo.reshape(-1, grid.ndim))))
+                bl = bh = y
+            else:
+                bl, bh = _bound_in_chunks(bound_fn, ctrl, clo.reshape(-1, grid.ndim),
+                                          chi.reshape(-1, grid.ndim), progress)
             patterns[pat] = (axes, bl.reshape(shape + (ctrl.m,)), bh.reshape(shape + (ctrl.m,)))
-            stats["cells_bounded"] += int(np.prod(shape))
+            stats["cells_bounded"] += int(np.prod(shape)) if any(pat) else 0
         axes, bl, bh = patterns[pat]
         starts, lengths = [], []
         for k, (c0, w, nc) in enumerate(axes):

@@ -1,0 +1,120 @@
+"""NN bounds: CROWN throughput, tightness of control sets, and a 10^6-cell control set.
+
+1. Throughput of CROWN cell bounds for a 3-128-128-1 ReLU net (cells/s), with IBP and
+   a straightforward one-box-at-a-time NumPy CROWN (the peer, measured on a sample).
+2. Tightness: mean control-set width clamped to [-1, 1] for error half-widths
+   (0.5, 0.5, 0.1) on a trained 3-128-128-1 net over the rover domain: per-cell window
+   vs one CROWN call per box vs one IBP call per box vs a sampled inner estimate.
+3. Control set of the net on a 100^3 grid (10^6 cells) for all 100 time slices of the
+   rover error growth (0.1 t, 0.1 t, 0.02 t).
+
+    python benchmarks/nn_bounds.py [--n 100] [--slices 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+
+
+def trained_net(seed=0):
+    """A 3-128-128-1 ReLU net on the raw rover state, imitating a steer-to-goal law."""
+    from rovercore.controllers.training import fit_mlp
+
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (60000, 3))
+    goal = np.arctan2(-X[:, 1], 20 - X[:, 0])
+    d = np.hypot(X[:, 0] - 16, X[:, 1])
+    away = np.where(X[:, 1] >= 0, 1.0, -1.0) * np.exp(-(d - 1) ** 2)
+    Y = np.clip(2 * np.angle(np.exp(1j * (goal - X[:, 2]))) + 2 * away, -1, 1)
+    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=120, batch_size=256, learning_rate=2e-3, patience=15,
+                       progress=False, u_lo=[-1], u_hi=[1])
+    return net, rep
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=100)
+    ap.add_argument("--slices", type=int, default=100)
+    args = ap.parse_args()
+    import rovercore as rc
+    from rovercore.bounds import nn
+    from test_nn import numpy_crown, random_net
+
+    # 1. throughput
+    net = random_net(0, [3, 128, 128, 1], "relu")
+    rng = np.random.default_rng(0)
+    N = 200_000
+    lo = rng.uniform(-1, 1, (N, 3)).astype(np.float32)
+    hi = lo + np.array([0.2, 0.1, 0.063], np.float32)
+    nn.crown(net, lo[:2048], hi[:2048])
+    t0 = time.perf_counter()
+    jax.block_until_ready(nn.crown(net, lo, hi))
+    t_crown = time.perf_counter() - t0
+    nn.ibp(net, lo[:10], hi[:10])
+    t0 = time.perf_counter()
+    jax.block_until_ready(nn.ibp(net, lo, hi))
+    t_ibp = time.perf_counter() - t0
+    k = 200
+    t0 = time.perf_counter()
+    for b in range(k):
+        numpy_crown(net, lo[b].astype(np.float64), hi[b].astype(np.float64))
+    t_np = (time.perf_counter() - t0) / k
+    print("1. CROWN cell bounds, 3-128-128-1 ReLU")
+    print(f"   rovercore CROWN: {N / t_crown:10.0f} cells/s   (IBP {N / t_ibp:.0f} cells/s)")
+    print(f"   NumPy one-box CROWN peer: {1 / t_np:10.0f} boxes/s  -> ratio {t_np * N / t_crown:.0f}x")
+    try:
+        import auto_LiRPA  # noqa: F401
+        print("   auto_LiRPA is importable (not benchmarked here)")
+    except ImportError:
+        print("   auto_LiRPA not installed (its PyPI release needs torch < 1.13)")
+
+    # 2. tightness
+    tnet, rep = trained_net()
+    print(f"\n2. tightness on a trained 3-128-128-1 net (validation MSE {rep.val_mse:.4f})")
+    grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [args.n, args.n, args.n], periodic_dims=2)
+    ebar = np.array([0.5, 0.5, 0.1])
+    t0 = time.perf_counter()
+    cs = rc.control_set(tnet, rc.BoxError(ebar), grid, progress=False)
+    t_cells = time.perf_counter() - t0
+    sub = rng.choice(grid.size, 2000, replace=False)
+    x = grid.states(np.float32).reshape(-1, 3)[sub]
+    cl, cu = nn.crown(tnet, x - ebar.astype(np.float32), x + ebar.astype(np.float32))
+    il, iu = nn.ibp(tnet, x - ebar.astype(np.float32), x + ebar.astype(np.float32))
+    samples = x[:, None] + rng.uniform(-1, 1, (2000, 400, 3)) * ebar
+    ys = np.asarray(tnet(samples))[..., 0]
+    inner = ys.max(1) - ys.min(1)
+    clip = lambda a: np.clip(np.asarray(a)[:, 0], -1, 1)
+    w_cells = (np.asarray(cs.hi[0, ..., 0]).reshape(-1) - np.asarray(cs.lo[0, ..., 0]).reshape(-1))[sub]
+    w_box = clip(cu) - clip(cl)
+    w_ibp = clip(iu) - clip(il)
+    print(f"   mean width: per-cell window {w_cells.mean():.4f} | one CROWN per box {w_box.mean():.4f} | "
+          f"one IBP per box {w_ibp.mean():.4f} | sampled inner {inner.mean():.4f}")
+    print(f"   per-cell / sampled = {w_cells.mean() / inner.mean():.2f}x (target <= 1.5); "
+          f"box CROWN / per-cell = {w_box.mean() / w_cells.mean():.2f}x (target >= 1.5)")
+    print(f"   whole interval [-1, 1]: per-cell {np.mean(w_cells >= 2 - 1e-6):.1%}, CROWN box "
+          f"{np.mean(w_box >= 2 - 1e-6):.1%}, IBP box {np.mean(w_ibp >= 2 - 1e-6):.1%}")
+    print(f"   (per-cell control set of the {args.n}^3 grid took {t_cells:.1f} s)")
+
+    # 3. control set over all time slices
+    times = np.linspace(0, 5, args.slices)
+    t0 = time.perf_counter()
+    cs = rc.control_set(tnet, rc.GrowingBoxError([0.1, 0.1, 0.02]), grid, times, progress=False)
+    jax.block_until_ready(cs.lo)
+    t_all = time.perf_counter() - t0
+    print(f"\n3. control set, {args.n}^3 grid x {args.slices} slices: {t_all:.1f} s "
+          f"({cs.provenance['stats']['cells_bounded']} cells bounded; target < 30 s), peak RSS "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
