@@ -189,3 +189,43 @@ def test_bad_boxes_raise():
         nn.crown(net, np.ones((1, 3)), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="boxes must be"):
         nn.ibp(net, np.zeros((1, 2)), np.zeros((1, 2)))
+
+
+def test_crown_agrees_with_auto_lirpa_when_present():
+    from rovercore.bounds import lirpa
+
+    if not lirpa.available():
+        pytest.skip("auto_LiRPA is not installed (its PyPI release needs torch < 1.13)")
+    net = random_net(2, [3, 16, 16, 1], "relu")
+    rng = np.random.default_rng(0)
+    lo = rng.uniform(-1, 1, (20, 3)).astype(np.float32)
+    hi = lo + 0.3
+    ours = nn.crown(net, lo, hi)
+    theirs = lirpa.crown_auto_lirpa(net, lo, hi)
+    # ours intersects with IBP, so it is never looser; on most boxes the two agree
+    assert np.all(np.asarray(ours[0]) >= np.asarray(theirs[0]) - 1e-4)
+    assert np.all(np.asarray(ours[1]) <= np.asarray(theirs[1]) + 1e-4)
+
+
+def test_verify_with_a_network_is_sound_and_gives_counterexamples():
+    from rovercore import falsify
+
+    # a ReLU net computing u = -x exactly: -relu(x) + relu(-x)
+    net = MLPController([(np.array([[1.0], [-1.0]]), np.zeros(2)), (np.array([[-1.0, 1.0]]), np.zeros(1))],
+                        ("relu", "identity"), 1)
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-100.0], [100.0])
+    g = rc.Grid([-3], [3], [601])
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    ver = rc.verify(dyn, net, rc.BoxError([1.5]), g, fail, 1.0, progress=False)
+    assert not ver.exact and "CROWN" in ver.description["method"]
+    from test_closed_forms import scalar_loop_exact
+
+    v = np.asarray(ver.value.values[-1])
+    exact = scalar_loop_exact(g.axes[0], 1.0)
+    assert np.all(v <= exact + 0.01)  # conservative: never above the true value (up to the grid error)
+    assert np.abs(v - exact).max() < 0.05
+    states = g.states()[::20]
+    adv = falsify.adversarial(dyn, net, rc.BoxError([1.5]), fail, states, 1.0, iterations=30, progress=False)
+    assert falsify.soundness_report(ver, adv)["falsified_outside_brt"] == 0
+    ce = ver.counterexample(np.array([0.6]))
+    assert ce is not None and ce.collided and "search" in ce.policy

@@ -152,7 +152,7 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
         dynamics: optional ControlAffineDynamics whose control limits clamp the law.
         nn_method: for networks, "cells" (bound every grid cell once, then window; default)
             or "box" (one bound call per node on its whole error box, the paper's way).
-        nn_bound: "crown" (default) or "ibp".
+        nn_bound: "crown" (default), "ibp", or "auto_lirpa" (optional backend, if installed).
 
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
@@ -191,9 +191,9 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
     if isinstance(controller, MLPController):
         from .nn_control_set import box_control_slices, nn_control_slices
 
-        if nn_method not in ("cells", "box") or nn_bound not in ("crown", "ibp"):
-            raise ValueError(f"nn_method must be 'cells' or 'box' and nn_bound 'crown' or 'ibp', got "
-                             f"{nn_method!r}, {nn_bound!r}")
+        if nn_method not in ("cells", "box") or nn_bound not in ("crown", "ibp", "auto_lirpa"):
+            raise ValueError(f"nn_method must be 'cells' or 'box' and nn_bound 'crown', 'ibp' or 'auto_lirpa', "
+                             f"got {nn_method!r}, {nn_bound!r}")
         if controller.n_inputs != grid.ndim:
             raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {grid.ndim} axes")
         if nn_method == "cells":

@@ -57,9 +57,8 @@ def _cell_windows(x, c0, width, n_cells, ebar, periodic, axis):
 def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
                       progress: bool = True):
     """lo, hi (n_times, *grid.shape, m) for an MLPController over the error boxes ebars (n_times, n)."""
-    from . import nn
 
-    bound_fn = {"crown": nn.crown, "ibp": nn.ibp}[bound]
+    bound_fn = _engine(bound)
     emax = ebars.max(axis=0)
     patterns = {}
     out_lo, out_hi = [], []
@@ -94,6 +93,17 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
     return jnp.stack(out_lo), jnp.stack(out_hi), stats
 
 
+def _engine(name: str):
+    from . import lirpa, nn
+
+    engines = {"crown": nn.crown, "ibp": nn.ibp, "auto_lirpa": lirpa.crown_auto_lirpa}
+    if name not in engines:
+        raise ValueError(f"bound engine must be one of {sorted(engines)}, got {name!r}")
+    if name == "auto_lirpa" and not lirpa.available():
+        raise ImportError("nn_bound='auto_lirpa' needs auto_LiRPA and torch installed")
+    return engines[name]
+
+
 def _bound_in_chunks(bound_fn, ctrl, lo, hi, progress, chunk: int = 65536):
     from tqdm.auto import tqdm
 
@@ -112,9 +122,8 @@ def _bound_in_chunks(bound_fn, ctrl, lo, hi, progress, chunk: int = 65536):
 def box_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
                        progress: bool = True):
     """The paper's way: one bound call per node on its whole error box, per time slice."""
-    from . import nn
 
-    bound_fn = {"crown": nn.crown, "ibp": nn.ibp}[bound]
+    bound_fn = _engine(bound)
     x = grid.states(np.float32).reshape(-1, grid.ndim)
     los, his = [], []
     for e in ebars:
