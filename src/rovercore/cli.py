@@ -24,7 +24,8 @@ def _version(value: bool):
 def main(verbose: bool = typer.Option(False, "-v", "--verbose", help="Log what is computed."),
          version: Optional[bool] = typer.Option(None, "--version", callback=_version, is_eager=True,
                                                 help="Print the version and exit.")):
-    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING, format="%(levelname)s %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("rovercore").setLevel(logging.INFO if verbose else logging.WARNING)
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:

@@ -219,6 +219,9 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
             raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
         x_hat = x + e
         u = np.asarray(pi(jnp.asarray(x_hat)), float)
+        if not np.all(np.isfinite(u)):
+            raise ValueError(f"the controller returned {u.tolist()} at the estimate {x_hat.tolist()} (t = {t:.3f} s): "
+                             "the estimate left the table's domain; tabulate it on a larger grid")
 
         def f(s, u=u, d=d):
             out = np.asarray(f0(jnp.asarray(s))) + np.asarray(G(jnp.asarray(s))) @ u

@@ -9,6 +9,7 @@ signal (and disturbance) drives x into the failure set {l <= 0} before T.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -25,6 +26,8 @@ from .hj.solve import SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset
 
 __all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid"]
+
+log = logging.getLogger("rovercore")
 
 
 def failure_on_grid(failure, grid: Grid) -> np.ndarray:
@@ -172,10 +175,15 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     error_bound(error, 0.0, grid.ndim)  # validates shape, finiteness, sign
     error_bound(error, T, grid.ndim)
     l = failure_on_grid(failure, grid)
+    log.info("verify: grid %s, horizon %.3g s, error %s", grid.shape, T, describe_error(error))
     ham, cs, exact, how = _hamiltonian(dynamics, controller, error, grid, T, control_set_times, method)
+    log.info("control set: %s (%s) after %.1f s", how, "exact" if exact else "conservative",
+             time.perf_counter() - t0)
     extra = np.linspace(0.0, T, max(int(saved_slices), 2))
     solver_times = np.unique(np.concatenate([[0.0, -T], fwd - T, extra - T]))[::-1]  # 0 down to -T
     vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, progress=progress)
+    log.info("HJ solve (%s, BRT): %d steps, %.1f s in all", accuracy, vf.metadata.get("steps") or -1,
+             time.perf_counter() - t0)
     desc = {
         "answer": "exact" if exact else "conservative (sound over-approximation of the BRT)",
         "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
