@@ -109,5 +109,35 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
     typer.echo(f"results, figures and report: {out}/report.html")
 
 
+@app.command()
+def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer samples, short training."),
+          no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the MPC table and the NN."),
+          out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/rover-<time>)."),
+          as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+    """Rover in the dark (first part): MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines."""
+    import time as _time
+
+    from .cases import rover as case
+
+    cfg = case.RoverConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache")
+    if quick:
+        cfg = case.quick(cfg)
+    out = out or os.path.join("runs", "rover-" + _time.strftime("%Y%m%d-%H%M%S"))
+    result = case.run(cfg, out=out)
+    if as_json:
+        typer.echo(json.dumps(result, indent=1, default=str))
+        return
+    for name in ("mpc", "nn"):
+        vols = ", ".join(f"T={k}: {v:.1f}" for k, v in result["brt_volume"][name].items())
+        typer.echo(f"{name.upper():>3} BRT volume (m^2 rad): {vols}   [{result['answer'][name]}]")
+    for name in ("mc", "adversarial"):
+        r = result[name]
+        typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
+                   f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")
+    typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; cache {result['cache']}")
+    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
+    typer.echo(f"results: {out}/summary.json, {out}/brts.png")
+
+
 if __name__ == "__main__":  # pragma: no cover
     app()

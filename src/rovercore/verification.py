@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .bounds.control_set import ControlSet, control_set
+from .bounds.control_set import ControlSet
+from .bounds.control_set import control_set as compute_control_set
 from .closed_loop import closed_loop_hamiltonian
 from .errors import as_error, describe_error, error_bound
 from .grid import Grid
@@ -145,14 +146,14 @@ def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
         return ham, None, m == 1, "corners of the error box, in the solve (monotone law)"
     if cs_times is None and not err.time_invariant:
         cs_times = np.linspace(0.0, T, 101)
-    cs = control_set(controller, err, grid, cs_times, dynamics=dynamics)
+    cs = compute_control_set(controller, err, grid, cs_times, dynamics=dynamics)
     ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
     return ham, cs, cs.exact, cs.method
 
 
 def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,
            accuracy: str = "very_high", method: str = "auto", control_set_times=None,
-           saved_slices: int = 21, progress: bool = True) -> Verification:
+           control_set: ControlSet | None = None, saved_slices: int = 21, progress: bool = True) -> Verification:
     """Verify a fixed controller under perception error; see the module docstring.
 
     Args:
@@ -166,6 +167,8 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
         accuracy: solver preset.
         method: "auto", "corners" (monotone analytic law, exact) or "control_set".
         control_set_times: forward sample times of the control set (time-varying errors).
+        control_set: a precomputed ControlSet of this controller and error (reused across
+            horizons: its forward times must cover [0, horizon]).
         saved_slices: evenly spaced forward times also kept (for worst-case error
             policies along rollouts, which need V at every time to go).
     """
@@ -176,7 +179,14 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     error_bound(error, T, grid.ndim)
     l = failure_on_grid(failure, grid)
     log.info("verify: grid %s, horizon %.3g s, error %s", grid.shape, T, describe_error(error))
-    ham, cs, exact, how = _hamiltonian(dynamics, controller, error, grid, T, control_set_times, method)
+    if control_set is not None:
+        if float(np.asarray(control_set.times)[-1]) < T - 1e-6 and control_set.lo.shape[0] > 1:
+            raise ValueError(f"the given control set covers forward times up to {float(control_set.times[-1])} s, "
+                             f"less than the horizon {T} s")
+        cs, exact, how = control_set, control_set.exact, control_set.method
+        ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
+    else:
+        ham, cs, exact, how = _hamiltonian(dynamics, controller, error, grid, T, control_set_times, method)
     log.info("control set: %s (%s) after %.1f s", how, "exact" if exact else "conservative",
              time.perf_counter() - t0)
     extra = np.linspace(0.0, T, max(int(saved_slices), 2))
@@ -229,7 +239,7 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
             control_set_times = np.linspace(0.0, T, 101)
 
         def v_x0(s):
-            cs = control_set(controller, err.scaled(float(s)), grid, control_set_times, dynamics=dynamics)
+            cs = compute_control_set(controller, err.scaled(float(s)), grid, control_set_times, dynamics=dynamics)
             ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
             vals, _ = solve_values(settings, grid, ham, l, times)
             return float(grid.interpolate(vals[-1], x0j, out_of_bounds="nan"))

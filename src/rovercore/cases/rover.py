@@ -1,0 +1,256 @@
+"""Rover navigation in the dark (paper section 6.2, REFERENCE 2.2) -- first part.
+
+Dubins rover (v = 1 m/s, |w| <= 1 rad/s) on [0, 20] x [-5, 5] x [-pi, pi) (theta
+periodic), seven circular obstacles (l = min distance minus radius), horizon 5 s,
+perception error with the lights off growing as (0.1, 0.1, 0.02) t.
+
+This module computes: the MPC expert's table (batched JAX solver, deterministic, on
+the grid extended by the largest error), the imitation NN (2 x 128 ReLU on
+(p_x, p_y, sin theta, cos theta)), both control sets on the state-time grid, the BRTs
+for T = 1..5 s with their volumes, a Monte Carlo baseline and the adversarial
+falsifier on the theta = 0 slice with soundness counts. Expensive artefacts are cached
+by a hash of everything they depend on. Not yet here (see the issue): the
+counterexample figures from the six start states and the lights policy.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..controllers import MLPController, TabulatedController
+from ..controllers.mpc import RoverMPC
+from ..errors import GrowingBoxError
+from ..grid import Grid
+from ..systems import dubins_car
+
+__all__ = ["RoverConfig", "run", "quick"]
+
+OBSTACLES = ((3.0, 2.0, 1.0), (6.0, -1.0, 0.3), (9.0, 0.8, 0.5), (12.0, -1.5, 0.7), (14.0, 1.0, 0.4),
+             (17.0, -0.5, 0.6), (18.5, 1.5, 0.4))
+STARTS = ((4.00, 0.50, 0.0), (4.35, 1.57, 0.0), (12.14, 0.77, 0.0), (14.30, -0.55, 0.0), (13.89, 3.56, 0.0),
+          (9.60, 2.30, 0.0))
+
+
+@dataclass(frozen=True)
+class RoverConfig:
+    grid: tuple[int, int, int] = (100, 100, 100)
+    lo: tuple[float, float, float] = (0.0, -5.0, -np.pi)
+    hi: tuple[float, float, float] = (20.0, 5.0, np.pi)
+    horizons: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
+    error_rate: tuple[float, float, float] = (0.1, 0.1, 0.02)
+    time_slices: int = 100
+    accuracy: str = "very_high"
+    nn_hidden: tuple[int, int] = (128, 128)
+    nn_epochs: int = 60
+    mc_states: int = 100  # per axis on the theta = 0 slice
+    mc_samples: int = 10_000
+    adversarial_iterations: int = 60
+    dt: float = 0.01
+    cache_dir: str | None = "runs/cache"
+    seed: int = 0
+    progress: bool = True
+
+
+def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
+    return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(64, 64), nn_epochs=15, mc_states=12,
+                   mc_samples=100, adversarial_iterations=25, dt=0.02)
+
+
+def failure(x):
+    obs = jnp.asarray(OBSTACLES, jnp.float32)
+    return jnp.min(jnp.hypot(x[0] - obs[:, 0], x[1] - obs[:, 1]) - obs[:, 2])
+
+
+def _grids(cfg: RoverConfig):
+    grid = Grid(cfg.lo, cfg.hi, cfg.grid, periodic_dims=2)
+    emax = np.asarray(cfg.error_rate) * max(cfg.horizons)
+    m = [int(np.ceil(emax[k] / grid.spacing[k] - 1e-6)) + 1 for k in range(2)]
+    tg = Grid([cfg.lo[0] - m[0] * grid.spacing[0], cfg.lo[1] - m[1] * grid.spacing[1], cfg.lo[2]],
+              [cfg.hi[0] + m[0] * grid.spacing[0], cfg.hi[1] + m[1] * grid.spacing[1], cfg.hi[2]],
+              [cfg.grid[0] + 2 * m[0], cfg.grid[1] + 2 * m[1], cfg.grid[2]], periodic_dims=2)
+    return grid, tg
+
+
+def _key(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _cached(cfg: RoverConfig, name: str, key: str, compute, save, load):
+    if cfg.cache_dir is None:
+        return compute(), False
+    os.makedirs(cfg.cache_dir, exist_ok=True)
+    path = os.path.join(cfg.cache_dir, f"{name}-{key}.npz")
+    if os.path.exists(path):
+        return load(path), True
+    obj = compute()
+    save(obj, path)
+    return obj, False
+
+
+def _save_npz(arrays, path):
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def mpc_table(cfg: RoverConfig):
+    """The MPC's first control on the extended table grid (cached)."""
+    _, tg = _grids(cfg)
+    mpc = RoverMPC(obstacles=OBSTACLES)
+    key = _key("mpc", asdict(mpc), tg.describe())
+
+    def compute():
+        u, c = mpc.table(tg.states(np.float32).reshape(-1, 3), progress=cfg.progress)
+        return {"u": u.reshape(tg.shape), "cost": c.reshape(tg.shape)}
+
+    arrs, hit = _cached(cfg, "mpc", key, compute, lambda a, p: _save_npz(a, p),
+                        lambda p: dict(np.load(p, allow_pickle=False)))
+    return TabulatedController(tg, arrs["u"], name="MPC table"), hit
+
+
+def nn_policy(cfg: RoverConfig, table: TabulatedController):
+    from ..controllers.training import fit_mlp
+
+    key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, hashlib.sha256(np.asarray(table.table).tobytes()).hexdigest())
+    report = {}
+
+    def compute():
+        X = table.grid.states(np.float32).reshape(-1, 3)
+        net, rep = fit_mlp(X, np.asarray(table.table).reshape(-1), hidden=cfg.nn_hidden, periodic_inputs=(2,),
+                           epochs=cfg.nn_epochs, batch_size=1024, seed=cfg.seed, u_lo=[-1.0], u_hi=[1.0],
+                           progress=cfg.progress, name="NN imitation of the MPC")
+        report.update(rep.to_dict())
+        return net
+
+    def save(net, path):
+        net.save(path + ".npz")
+        with open(path + ".json", "w") as fh:
+            json.dump(report, fh)
+
+    def load(path):
+        report.update(json.load(open(path + ".json")))
+        return MLPController.load(path + ".npz")
+
+    path_probe = None if cfg.cache_dir is None else os.path.join(cfg.cache_dir, f"nn-{key}")
+    if path_probe and os.path.exists(path_probe + ".npz"):
+        return load(path_probe), report, True
+    net = compute()
+    if path_probe:
+        os.makedirs(cfg.cache_dir, exist_ok=True)
+        save(net, path_probe)
+    return net, report, False
+
+
+def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
+    import rovercore as rc
+    from .. import falsify
+
+    t_all = time.perf_counter()
+    timings = {}
+    grid, tg = _grids(cfg)
+    dyn = dubins_car(1.0, 1.0)
+    err = GrowingBoxError(list(cfg.error_rate))
+    T_max = max(cfg.horizons)
+    cs_times = np.linspace(0.0, T_max, cfg.time_slices)
+
+    t0 = time.perf_counter()
+    table, hit = mpc_table(cfg)
+    timings["mpc_table_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    net, nn_report, nn_hit = nn_policy(cfg, table)
+    timings["nn_training_s"] = time.perf_counter() - t0
+
+    controllers = {"mpc": table, "nn": net}
+    sets, vols, vers = {}, {}, {}
+    for name, ctrl in controllers.items():
+        t0 = time.perf_counter()
+        sets[name] = rc.control_set(ctrl, err, grid, cs_times, dynamics=dyn, progress=cfg.progress)
+        timings[f"control_set_{name}_s"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        vols[name] = {}
+        for T in cfg.horizons:
+            ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=sets[name], accuracy=cfg.accuracy,
+                            progress=cfg.progress, saved_slices=2)
+            vols[name][f"{T:.1f}"] = ver.volume(0.0)
+            vers[(name, T)] = ver
+        timings[f"brts_{name}_s"] = time.perf_counter() - t0
+
+    # Monte Carlo and adversarial falsification on the theta = 0 slice, MPC controller, T max
+    t0 = time.perf_counter()
+    xs = np.linspace(cfg.lo[0], cfg.hi[0], cfg.mc_states)
+    ys = np.linspace(cfg.lo[1], cfg.hi[1], cfg.mc_states)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    states = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], -1)
+    states = states[np.asarray(jnp.asarray([float(failure(jnp.asarray(s, jnp.float32))) for s in states])) > 0]
+    ver = vers[("mpc", T_max)]
+    mc = falsify.monte_carlo(dyn, table, err, failure, states, T_max, samples=cfg.mc_samples, dt=cfg.dt,
+                             progress=cfg.progress)
+    rep_mc = falsify.soundness_report(ver, mc)
+    timings["monte_carlo_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    adv = falsify.adversarial(dyn, table, err, failure, states, T_max, dt=cfg.dt,
+                              iterations=cfg.adversarial_iterations, progress=cfg.progress)
+    rep_adv = falsify.soundness_report(ver, adv)
+    timings["adversarial_s"] = time.perf_counter() - t0
+    keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
+            "brt_not_falsified", "margin")
+    summary = {
+        "grid": grid.describe(), "table_grid": tg.describe(), "accuracy": cfg.accuracy,
+        "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
+        "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
+               "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
+        "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
+        "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
+        "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
+        "not_yet": ["counterexample figures from the six start states", "lights policy"],
+        "config": asdict(cfg),
+    }
+    timings["total_s"] = time.perf_counter() - t_all
+    summary["timings"] = timings
+    if out is not None:
+        os.makedirs(out, exist_ok=True)
+        _figure_brts(out, grid, vers, cfg)
+        tmp = os.path.join(out, "summary.json.tmp")
+        with open(tmp, "w") as fh:
+            json.dump(summary, fh, indent=1, default=str)
+        os.replace(tmp, os.path.join(out, "summary.json"))
+        summary["run_dir"] = out
+    return summary
+
+
+def _figure_brts(out, grid, vers, cfg):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(11, 5))
+    cmap = plt.get_cmap("plasma")
+    k0 = int(np.argmin(np.abs(grid.axes[2])))
+    for i, T in enumerate(cfg.horizons):
+        col = cmap(i / max(len(cfg.horizons) - 1, 1))
+        for name, ls in (("nn", "-"), ("mpc", "--")):
+            V = np.asarray(vers[(name, T)].value.values[-1])[:, :, k0]
+            if np.any(V <= 0) and np.any(V > 0):
+                ax.contour(grid.axes[0], grid.axes[1], V.T, levels=[0.0], colors=[col], linestyles=ls)
+        ax.plot([], [], color=col, label=f"T = {T:g} s")
+    for (cx, cy, r) in OBSTACLES:
+        ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.5))
+    ax.plot([], [], "k-", label="NN")
+    ax.plot([], [], "k--", label="MPC")
+    ax.set_aspect("equal")
+    ax.set_xlabel("p_x (m)")
+    ax.set_ylabel("p_y (m)")
+    ax.set_title("BRT boundaries at theta = 0 (lights off from t = 0)")
+    ax.legend(fontsize=7, ncol=2)
+    path = os.path.join(out, "brts.png")
+    fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
+    os.replace(path + ".tmp.png", path)
+    plt.close(fig)

@@ -1,0 +1,61 @@
+"""Rover case (first part): deterministic MPC, agreement with scipy, a tiny end-to-end run."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rovercore.cases import rover
+from rovercore.controllers.mpc import RoverMPC
+
+
+def test_mpc_is_deterministic_across_batchings_and_matches_scipy():
+    from scipy.optimize import minimize
+
+    mpc = RoverMPC(obstacles=rover.OBSTACLES)
+    rng = np.random.default_rng(0)
+    X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (300, 3)).astype(np.float32)
+    u1, c1 = mpc.table(X, batch=300, progress=False)
+    u2, c2 = mpc.table(X[::-1], batch=64, progress=False)
+    assert np.array_equal(u1, u2[::-1])  # the table itself is identical, bit for bit
+    np.testing.assert_allclose(c1, c2[::-1], rtol=1e-5)  # costs: float32 summation order may differ
+    J, G = jax.jit(mpc.cost), jax.jit(jax.grad(mpc.cost))
+    agree, worse = 0, []
+    for i in range(40):
+        x0 = jnp.asarray(X[i])
+        best = min((minimize(lambda u: float(J(jnp.asarray(u, jnp.float32), x0)), np.full(5, s),
+                             jac=lambda u: np.asarray(G(jnp.asarray(u, jnp.float32), x0), float),
+                             bounds=[(-1, 1)] * 5, method="L-BFGS-B") for s in (-1.0, 0.0, 1.0)),
+                   key=lambda r: r.fun)
+        agree += abs(best.x[0] - u1[i]) < 0.05
+        worse.append((c1[i] - best.fun) / max(1.0, abs(best.fun)))
+    assert agree >= 38
+    assert max(worse) < 1e-3  # the batched solver is never meaningfully worse
+
+
+TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5, mc_states=5,
+            mc_samples=10, adversarial_iterations=10, dt=0.05, progress=False)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("cache")
+    cfg = rover.RoverConfig(cache_dir=str(cache), **TINY)
+    first = rover.run(cfg, out=str(tmp_path_factory.mktemp("run") / "r"))
+    second = rover.run(cfg)
+    return first, second
+
+
+def test_tiny_run_keys_soundness_and_cache(tiny):
+    first, second = tiny
+    for key in ("brt_volume", "mc", "adversarial", "nn_mse", "timings"):
+        assert key in first
+    assert set(first["brt_volume"]) == {"mpc", "nn"} and set(first["brt_volume"]["mpc"]) == {"1.0", "2.0"}
+    assert first["mc"]["falsified_outside_brt"] == 0 and first["adversarial"]["falsified_outside_brt"] == 0
+    v = first["brt_volume"]["mpc"]
+    assert v["2.0"] >= v["1.0"] > 0
+    assert first["cache"] == {"mpc_table": "computed", "nn": "computed"}
+    assert second["cache"] == {"mpc_table": "hit", "nn": "hit"}
+    assert second["brt_volume"] == first["brt_volume"]
