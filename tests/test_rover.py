@@ -59,3 +59,11 @@ def test_tiny_run_keys_soundness_and_cache(tiny):
     assert first["cache"] == {"mpc_table": "computed", "nn": "computed"}
     assert second["cache"] == {"mpc_table": "hit", "nn": "hit"}
     assert second["brt_volume"] == first["brt_volume"]
+    # counterexamples are real: a rollout that collides has min l <= 0 on the simulated trajectory
+    for name in ("mpc", "nn"):
+        rs = first["rollouts"][name]
+        assert first["counterexamples"][name] == sum(r["collided"] for r in rs)
+        for r in rs:
+            assert r["collided"] == (r["min_l"] <= 0)
+            if r["value_x0"] > 0.3:  # clearly safe start: the worst case must not collide
+                assert not r["collided"]

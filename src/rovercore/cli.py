@@ -134,9 +134,10 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
         r = result[name]
         typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
                    f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")
+    typer.echo(f"worst-case rollouts from the six start states that collide: {result['counterexamples']}")
     typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; cache {result['cache']}")
     typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-    typer.echo(f"results: {out}/summary.json, {out}/brts.png")
+    typer.echo(f"results: {out}/summary.json, {out}/brts.png, {out}/counterexamples.png")
 
 
 if __name__ == "__main__":  # pragma: no cover

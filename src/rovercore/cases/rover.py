@@ -176,8 +176,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         t0 = time.perf_counter()
         vols[name] = {}
         for T in cfg.horizons:
+            # the longest horizon keeps 21 slices: the worst-case error policy needs V at every time to go
             ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=sets[name], accuracy=cfg.accuracy,
-                            progress=cfg.progress, saved_slices=2)
+                            progress=cfg.progress, saved_slices=21 if T == T_max else 2)
             vols[name][f"{T:.1f}"] = ver.volume(0.0)
             vers[(name, T)] = ver
         timings[f"brts_{name}_s"] = time.perf_counter() - t0
@@ -199,6 +200,20 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                               iterations=cfg.adversarial_iterations, progress=cfg.progress)
     rep_adv = falsify.soundness_report(ver, adv)
     timings["adversarial_s"] = time.perf_counter() - t0
+    # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
+    from ..rollout import rollout
+
+    t0 = time.perf_counter()
+    ces = {}
+    for name, ctrl in controllers.items():
+        ces[name] = []
+        for x0 in STARTS:
+            r = rollout(dyn, ctrl, err, failure, np.asarray(x0), T_max, policy="worst",
+                        verification=vers[(name, T_max)], dt=cfg.dt)
+            ces[name].append({"x0": list(x0), "collided": r.collided, "min_l": r.min_l, "policy": r.policy,
+                              "value_x0": float(vers[(name, T_max)].at(np.asarray(x0))),
+                              "x": r.x.tolist(), "x_hat": r.x_hat.tolist()})
+    timings["counterexamples_s"] = time.perf_counter() - t0
     keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
             "brt_not_falsified", "margin")
     summary = {
@@ -207,9 +222,12 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
+        "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
+        "rollouts": ces,
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
-        "not_yet": ["counterexample figures from the six start states", "lights policy"],
+        "not_yet": ["lights policy", "NN bound/nominal figure and NN rollouts under perfect estimation",
+                    "HTML report"],
         "config": asdict(cfg),
     }
     timings["total_s"] = time.perf_counter() - t_all
@@ -217,6 +235,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     if out is not None:
         os.makedirs(out, exist_ok=True)
         _figure_brts(out, grid, vers, cfg)
+        _figure_rollouts(out, ces)
         tmp = os.path.join(out, "summary.json.tmp")
         with open(tmp, "w") as fh:
             json.dump(summary, fh, indent=1, default=str)
@@ -251,6 +270,35 @@ def _figure_brts(out, grid, vers, cfg):
     ax.set_title("BRT boundaries at theta = 0 (lights off from t = 0)")
     ax.legend(fontsize=7, ncol=2)
     path = os.path.join(out, "brts.png")
+    fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
+    os.replace(path + ".tmp.png", path)
+    plt.close(fig)
+
+
+def _figure_rollouts(out, ces):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.5), sharey=True)
+    for ax, (name, rs) in zip(axes, ces.items()):
+        for (cx, cy, r) in OBSTACLES:
+            ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.5))
+        for k, r in enumerate(rs):
+            x, xh = np.asarray(r["x"]), np.asarray(r["x_hat"])
+            col = plt.get_cmap("tab10")(k)
+            ax.plot(x[:, 0], x[:, 1], color=col, label=f"start {k + 1}" + (" (collides)" if r["collided"] else ""))
+            ax.plot(xh[:, 0], xh[:, 1], ":", color=col, lw=0.8)
+            ax.plot(*r["x0"][:2], "o", color=col)
+        ax.set_title(f"{name.upper()}: worst-case errors, true (solid) and perceived (dotted)")
+        ax.set_aspect("equal")
+        ax.set_xlim(0, 20)
+        ax.set_ylim(-5, 5)
+        ax.set_xlabel("p_x (m)")
+        ax.legend(fontsize=6)
+    axes[0].set_ylabel("p_y (m)")
+    path = os.path.join(out, "counterexamples.png")
     fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
     os.replace(path + ".tmp.png", path)
     plt.close(fig)
