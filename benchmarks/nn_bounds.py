@@ -26,17 +26,17 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 
-def trained_net(seed=0):
-    """A 3-128-128-1 ReLU net on the raw rover state, imitating a steer-to-goal law."""
+def trained_net(seed=0, n_states=60000):
+    """A 3-128-128-1 ReLU net on the raw state imitating the single-obstacle MPC of the
+    set-comparison case (obstacle (16, 0), radius 1, margin 0.5), as in the paper's appendix."""
+    from rovercore.controllers.mpc import RoverMPC
     from rovercore.controllers.training import fit_mlp
 
     rng = np.random.default_rng(seed)
-    X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (60000, 3))
-    goal = np.arctan2(-X[:, 1], 20 - X[:, 0])
-    d = np.hypot(X[:, 0] - 16, X[:, 1])
-    away = np.where(X[:, 1] >= 0, 1.0, -1.0) * np.exp(-(d - 1) ** 2)
-    Y = np.clip(2 * np.angle(np.exp(1j * (goal - X[:, 2]))) + 2 * away, -1, 1)
-    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=120, batch_size=256, learning_rate=2e-3, patience=15,
+    X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (n_states, 3)).astype(np.float32)
+    mpc = RoverMPC(obstacles=((16.0, 0.0, 1.0),), margin=0.5)
+    Y, _ = mpc.table(X, progress=False)
+    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=150, batch_size=256, learning_rate=2e-3, patience=15,
                        progress=False, u_lo=[-1], u_hi=[1])
     return net, rep
 
@@ -80,7 +80,8 @@ def main():
 
     # 2. tightness
     tnet, rep = trained_net()
-    print(f"\n2. tightness on a trained 3-128-128-1 net (validation MSE {rep.val_mse:.4f})")
+    print(f"\n2. tightness on a 3-128-128-1 net trained on the single-obstacle MPC (validation MSE "
+          f"{rep.val_mse:.4f}, {rep.epochs} epochs)")
     grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [args.n, args.n, args.n], periodic_dims=2)
     ebar = np.array([0.5, 0.5, 0.1])
     t0 = time.perf_counter()
