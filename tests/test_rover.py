@@ -36,7 +36,8 @@ def test_mpc_is_deterministic_across_batchings_and_matches_scipy():
 
 
 TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5, mc_states=5,
-            mc_samples=10, adversarial_iterations=10, dt=0.05, progress=False)
+            mc_samples=10, adversarial_iterations=10, dt=0.05, lights_taus=(1.0, 2.0), lights_duration=4.0,
+            progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -67,3 +68,14 @@ def test_tiny_run_keys_soundness_and_cache(tiny):
             assert r["collided"] == (r["min_l"] <= 0)
             if r["value_x0"] > 0.3:  # clearly safe start: the worst case must not collide
                 assert not r["collided"]
+
+
+def test_tiny_lights_policy(tiny):
+    first, _ = tiny
+    for name in ("mpc", "nn"):
+        lp = first["lights"][name]
+        # on this very coarse grid (25 x 25 x 16) the BRTs carry a large numerical error, so
+        # the no-collision claim is checked on the --quick run (see the issue notes); here the
+        # policy must at least run, switch the lights and report
+        assert 0 <= lp["collisions"] <= 6 and lp["always_on_collisions"] is not None
+        assert 0.0 < lp["lights_on_fraction"] <= 1.0

@@ -75,23 +75,20 @@ def _rk4(f, x, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+_COMPILED: dict = {}
+
+
 def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):
-    """The same simulation as a lax.scan (worst-case corners, random or zero errors)."""
+    """The same simulation as a compiled lax.scan (worst-case corners [+ search], random or zero)."""
     x0 = jnp.asarray(x0, jnp.float32)
     n = x0.shape[0]
     K = int(round(horizon / dt))
     ts = np.arange(K + 1) * dt
     ebar = jnp.asarray(np.stack([np.asarray(err(t), float) for t in ts[:-1]]), jnp.float32)  # (K, n)
-    args = dynamics._args()
-    u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
-    pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
-    f = lambda x, u, d: dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u + (
-        0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
-    signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
-    has_d = dynamics.Gd is not None and policy == "worst"
-    search = not getattr(controller, "monotone", False)
+    grid = None
     if policy == "worst":
         vf = verification.value
+        grid = vf.grid
         grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
         s_times = np.asarray(vf.times, float)
         idx = []
@@ -100,54 +97,83 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
             idx.append(int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf))))
         idx = jnp.asarray(idx, jnp.int32)
     else:
+        grads = jnp.zeros((1,) + (1,) * n + (n,), jnp.float32)
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
-
-    def step(x, inp):
-        eb, k, key = inp
-        d = None
-        if policy == "worst":
-            p = vf.grid.interpolate(grads[k], x, out_of_bounds="nan")
-            p = jnp.where(jnp.isfinite(p), p, 0.0)
-            Gx = dynamics.G(x, 0.0, *args)
-            cands = signs * eb
-            score = lambda e: p @ Gx @ pi(x + e)
-            scores = jax.vmap(score)(cands)
-            e = cands[jnp.argmin(scores)]
-            if search:
-                # non-monotone laws (networks): projected-gradient search inside the box
-                # from the best corner; kept only if it improves (labelled "search")
-                g_score = jax.grad(score)
-                e_s = e
-                for _ in range(8):
-                    e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
-                e = jnp.where(score(e_s) < score(e), e_s, e)
-            if has_d:
-                c = p @ dynamics.Gd(x, 0.0, *args)
-                lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
-                d = jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
-        elif policy == "random":
-            e = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0) * eb
-        else:
-            e = jnp.zeros(n, jnp.float32)
-        u = pi(x + e)
-        k1 = f(x, u, d)
-        k2 = f(x + 0.5 * dt * k1, u, d)
-        k3 = f(x + 0.5 * dt * k2, u, d)
-        k4 = f(x + dt * k3, u, d)
-        x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return x_new, (x_new, x + e, u, e, failure(x_new))
-
-    _, (xs, xh, us, es, ls) = jax.jit(lambda x: jax.lax.scan(step, x, (ebar, idx, keys)))(x0)
+    search = not getattr(controller, "monotone", False)
+    # one compiled program per (system, controller, failure, policy, dt, grid); the
+    # objects are kept alive with the entry so that their ids stay unique
+    key = (id(dynamics), id(controller), id(failure), policy, float(dt), grid, n)
+    if key not in _COMPILED:
+        _COMPILED[key] = (_make_scan(dynamics, controller, failure, policy, dt, grid, n, search),
+                          (dynamics, controller, failure))
+    run = _COMPILED[key][0]
+    xs, xh, us, es, ls = run(x0, ebar, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
     label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
     return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label)
 
 
+def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
+    args = dynamics._args()
+    u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
+    pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
+    f = lambda x, u, d: dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u + (
+        0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
+    signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
+    has_d = dynamics.Gd is not None and policy == "worst"
+
+    @jax.jit
+    def run(x0, ebar, idx, keys, grads):
+        def step(x, inp):
+            eb, k, key = inp
+            d = None
+            if policy == "worst":
+                p = grid.interpolate(grads[k], x, out_of_bounds="nan")
+                p = jnp.where(jnp.isfinite(p), p, 0.0)
+                Gx = dynamics.G(x, 0.0, *args)
+                cands = signs * eb
+                score = lambda e: p @ Gx @ pi(x + e)
+                scores = jax.vmap(score)(cands)
+                e = cands[jnp.argmin(scores)]
+                if search:
+                    # non-monotone laws (networks, tables): projected-gradient search inside the
+                    # box from the best corner; kept only if it improves
+                    g_score = jax.grad(score)
+                    e_s = e
+                    for _ in range(8):
+                        e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
+                    e = jnp.where(score(e_s) < score(e), e_s, e)
+                if has_d:
+                    c = p @ dynamics.Gd(x, 0.0, *args)
+                    lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
+                    d = jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else \
+                        jnp.where(c >= 0, hi_d, lo_d)
+            elif policy == "random":
+                e = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0) * eb
+            else:
+                e = jnp.zeros(n, jnp.float32)
+            u = pi(x + e)
+            k1 = f(x, u, d)
+            k2 = f(x + 0.5 * dt * k1, u, d)
+            k3 = f(x + 0.5 * dt * k2, u, d)
+            k4 = f(x + dt * k3, u, d)
+            x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            return x_new, (x_new, x + e, u, e, failure(x_new))
+
+        return jax.lax.scan(step, x0, (ebar, idx, keys))[1]
+
+    return run
+
+
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
-            verification=None, dt: float = 0.01, seed: int = 0) -> Rollout:
-    """Simulate from x0 for ``horizon`` s; see the module docstring for the policies."""
+            verification=None, dt: float = 0.01, seed: int = 0, fast: bool = False) -> Rollout:
+    """Simulate from x0 for ``horizon`` s; see the module docstring for the policies.
+
+    For tables the worst case also tries the extreme table nodes (a Python loop);
+    ``fast=True`` uses the compiled corners + gradient search instead.
+    """
     from .controllers.tabulated import TabulatedController
 
     err = as_error(error)
@@ -159,7 +185,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if int(round(horizon / dt)) <= 0:
         raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
     if isinstance(policy, str) and policy in ("worst", "random", "zero") and not (
-            policy == "worst" and isinstance(controller, TabulatedController)):
+            policy == "worst" and isinstance(controller, TabulatedController) and not fast):
         return _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed)
     x = np.asarray(x0, float).copy()
     n = x.size

@@ -53,6 +53,9 @@ class RoverConfig:
     mc_samples: int = 10_000
     adversarial_iterations: int = 60
     dt: float = 0.01
+    lights: bool = True
+    lights_taus: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
+    lights_duration: float = 20.0
     cache_dir: str | None = "runs/cache"
     seed: int = 0
     progress: bool = True
@@ -60,7 +63,8 @@ class RoverConfig:
 
 def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
     return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(64, 64), nn_epochs=15, mc_states=12,
-                   mc_samples=100, adversarial_iterations=25, dt=0.02)
+                   mc_samples=100, adversarial_iterations=25, dt=0.02, lights_taus=(1.0, 2.0, 3.0, 4.0, 5.0),
+                   lights_duration=10.0)
 
 
 def failure(x):
@@ -214,6 +218,12 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                               "value_x0": float(vers[(name, T_max)].at(np.asarray(x0))),
                               "x": r.x.tolist(), "x_hat": r.x_hat.tolist()})
     timings["counterexamples_s"] = time.perf_counter() - t0
+    lights = {}
+    if cfg.lights:
+        t0 = time.perf_counter()
+        for name, ctrl in controllers.items():
+            lights[name] = lights_policy(cfg, dyn, ctrl, err, grid, sets[name])
+        timings["lights_s"] = time.perf_counter() - t0
     keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
             "brt_not_falsified", "margin")
     summary = {
@@ -224,10 +234,11 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "rollouts": ces,
+        "lights": {k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in lights.items()},
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
-        "not_yet": ["lights policy", "NN bound/nominal figure and NN rollouts under perfect estimation",
-                    "HTML report"],
+        "not_yet": ["NN bound/nominal figure and NN rollouts under perfect estimation", "HTML report",
+                    "lights-policy figure"],
         "config": asdict(cfg),
     }
     timings["total_s"] = time.perf_counter() - t_all
@@ -302,3 +313,69 @@ def _figure_rollouts(out, ces):
     fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
     os.replace(path + ".tmp.png", path)
     plt.close(fig)
+
+
+def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs) -> dict:
+    """The longest safe lights-off duration d(x) and its closed-loop test.
+
+    The lights-on BRT (zero error, 5 s) is the failure set; for every tau on the tau grid
+    one BRT with the error growing from 0 (lights switched off at t = 0) over horizon tau
+    gives V_tau; d(x) = the largest tau with V_tau(x) > 0 (0 if none): exact on the tau
+    grid, one solve per tau (not the reference's single conservative solve). Policy: when
+    the lights go off at x, keep them off for d(x), then switch them on (the error
+    resets) and repeat; with d(x) = 0 they stay on for one step. Simulated for
+    ``lights_duration`` s from the six start states with worst-case errors.
+    """
+    import rovercore as rc
+    from ..errors import BoxError
+    from ..rollout import rollout
+
+    T_on = max(cfg.horizons)
+    on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
+                   progress=False, saved_slices=2)
+    l_off = np.asarray(on.value.values[-1])  # lights-on value: its BRT is the new failure set
+    vers = {}
+    for tau in cfg.lights_taus:
+        vers[tau] = rc.verify(dyn, ctrl, err, grid, l_off, tau, control_set=cs, accuracy=cfg.accuracy,
+                              progress=False, saved_slices=11)
+    taus = sorted(cfg.lights_taus)
+
+    def d_of(x):
+        d = 0.0
+        for tau in taus:
+            if float(vers[tau].at(x, out_of_bounds="nan")) > 0:
+                d = tau
+        return d
+
+    runs, collisions, on_time = [], 0, 0.0
+    step_on = cfg.dt
+    for x0 in STARTS:
+        x = np.asarray(x0, float)
+        t, segs, hit, lights_on = 0.0, [], False, 0.0
+        while t < cfg.lights_duration - 1e-9 and not hit:
+            d_full = d_of(x)
+            if d_full < step_on:  # no safe off-time: keep the lights on for a step (zero error)
+                dur = min(step_on, cfg.lights_duration - t)
+                r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, x, dur, policy="zero", dt=cfg.dt)
+                lights_on += dur
+                state = "on"
+            else:
+                dur = min(d_full, cfg.lights_duration - t)
+                if dur < cfg.dt:
+                    break
+                r = rollout(dyn, ctrl, err, failure, x, dur, policy="worst", verification=vers[d_full], dt=cfg.dt,
+                            fast=True)
+                lights_on += cfg.dt  # the switch-on instant that resets the error
+                state = "off"
+            hit = hit or r.collided
+            segs.append({"t0": t, "duration": dur, "lights": state})
+            x = r.x[-1]
+            t += dur
+        collisions += int(hit)
+        on_time += lights_on / max(t, 1e-9)
+        runs.append({"x0": list(x0), "collided": hit, "segments": segs})
+    always_on = sum(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
+                            policy="zero", dt=cfg.dt).collided for x0 in STARTS)
+    return {"collisions": collisions, "lights_on_fraction": on_time / len(STARTS), "runs": runs,
+            "always_on_collisions": int(always_on), "always_on_fraction": 1.0, "taus": taus,
+            "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid)"}
