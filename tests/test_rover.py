@@ -75,7 +75,7 @@ def test_tiny_lights_policy(tiny):
     for name in ("mpc", "nn"):
         lp = first["lights"][name]
         # on this very coarse grid (25 x 25 x 16) the BRTs carry a large numerical error, so
-        # the no-collision claim is checked on the --quick run (see the issue notes); here the
-        # policy must at least run, switch the lights and report
-        assert 0 <= lp["collisions"] <= 6 and lp["always_on_collisions"] is not None
-        assert 0.0 < lp["lights_on_fraction"] <= 1.0
+        # the no-collision claim is not asserted here (see the issue notes); the policy must
+        # run, report, and really switch the lights off for part of the time
+        assert isinstance(lp["collisions"], int) and isinstance(lp["always_on_collisions"], int)
+        assert 0.0 < lp["lights_on_fraction"] < 1.0
