@@ -1,6 +1,5 @@
 """Rover case (first part): deterministic MPC, agreement with scipy, a tiny end-to-end run."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp

@@ -1,6 +1,5 @@
 """The closed-loop layer: verify() on closed forms, exact Hamiltonians, budgets, I/O."""
 
-import itertools
 
 import jax
 import jax.numpy as jnp

@@ -19,4 +19,4 @@ except PackageNotFoundError:  # running from a source tree
 
 __all__ = ["Grid", "ControlAffineDynamics", "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
            "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "TabulatedController", "MLPController", "ControlSet", "control_set",
-           "verify", "max_safe_scale", "load", "Verification", "__version__"]
+           "verify", "max_safe_scale", "load", "Verification", "bounds", "__version__"]

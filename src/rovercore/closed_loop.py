@@ -21,7 +21,6 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .bounds.control_set import ControlSet, corner_range
 from .dynamics import ControlAffineDynamics, affine_dissipation, affine_value

@@ -193,7 +193,6 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if steps <= 0:
         raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
     rng = np.random.default_rng(seed)
-    u_lo, u_hi = np.asarray(dynamics.u_lo, float), np.asarray(dynamics.u_hi, float)
     pi = jax.jit(lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi))
     f0 = jax.jit(lambda s: dynamics.f0(s, 0.0, *dynamics._args()))
     G = jax.jit(lambda s: dynamics.G(s, 0.0, *dynamics._args()))
@@ -261,7 +260,6 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         es.append(e)
         xs.append(x.copy())
         ls.append(float(lf(jnp.asarray(x))))
-    del u_lo, u_hi
     return Rollout(ts, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls),
                    policy if isinstance(policy, str) else "user")
 

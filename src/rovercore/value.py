@@ -13,7 +13,6 @@ import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 
 from .grid import Grid

@@ -21,12 +21,10 @@ jitted JAX, the same on CPU and GPU.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .interval import _periodic_extrema
 
@@ -93,7 +91,7 @@ def _ibp_layers(ctrl, zl, zu):
     return pre, (l, u)
 
 
-@functools.partial(jax.jit, static_argnames=())
+@jax.jit
 def _ibp(ctrl, lo, hi):
     zl, zu = feature_box(ctrl, lo, hi)
     _, (yl, yu) = _ibp_layers(ctrl, zl, zu)

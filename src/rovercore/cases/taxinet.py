@@ -21,7 +21,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +31,6 @@ from ..closed_loop import closed_loop_hamiltonian
 from ..controllers import AnalyticController
 from ..errors import BoxError, ErrorSamples
 from ..grid import Grid
-from ..hj import solve
 from ..hj.solve import SolverSettings, solve_values
 from ..systems import taxiing_aircraft, taxiing_aircraft_2d
 

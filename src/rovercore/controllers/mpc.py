@@ -16,7 +16,7 @@ warm-starts from the previous grid point, which makes its table order-dependent)
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp

@@ -48,7 +48,6 @@ def read_onnx(cls, path):
     in_shift, in_scale = np.zeros(n_in), np.ones(n_in)  # z = (x - shift) * scale  (input normalisation)
     out_mul, out_add = None, None
     ws, acts, slope = [], [], 0.01
-    pending_W = None
     for node in g.node:
         op = node.op_type
         if op == "Constant":
@@ -76,8 +75,8 @@ def read_onnx(cls, path):
             if len(const_in) != 1 or len(data_in) != 1:
                 raise ValueError(f"{path}: node {node.name!r}: MatMul needs one constant matrix")
             _close_layer(ws, acts)
-            pending_W = const_in[0].T if node.input[1] in consts else const_in[0]
-            ws.append([pending_W, np.zeros(pending_W.shape[0])])
+            W = const_in[0].T if node.input[1] in consts else const_in[0]
+            ws.append([W, np.zeros(W.shape[0])])
         elif op in ("Add", "Sub", "Mul", "Div"):
             if len(const_in) != 1:
                 raise ValueError(f"{path}: node {node.name!r}: {op} of two data tensors is not supported")

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 from typing import Callable
 
+import jax.numpy as jnp
+
 from .boundary import take
 
 __all__ = ["first_order", "eno2", "weno3", "weno5", "SCHEMES", "STENCIL_WIDTH"]
@@ -36,7 +38,6 @@ def first_order(values, spacing, axis, boundary):
 
 def _minmod_select(a, b):
     """The one of a, b with the smaller magnitude (ENO stencil choice)."""
-    import jax.numpy as jnp
     return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
 
 
@@ -54,7 +55,6 @@ def eno2(values, spacing, axis, boundary):
 
 
 def _weno3_combine(v1, v2, v3):
-    import jax.numpy as jnp
     p0 = 0.5 * (3.0 * v2 - v1)
     p1 = 0.5 * (v2 + v3)
     a0 = (1.0 / 3.0) / jnp.square(jnp.square(v2 - v1) + WENO_EPS)
@@ -76,7 +76,6 @@ def _weno5_correction(a, b, c, d):
     IS_k here is 12x the Jiang-Shu smoothness indicator, so epsilon is scaled by 12 to
     keep the weights identical to the textbook (and hj_reachability) form.
     """
-    import jax.numpy as jnp
     eps = 12.0 * WENO_EPS
     is0 = 13.0 * jnp.square(a - b) + 3.0 * jnp.square(a - 3.0 * b)
     is1 = 13.0 * jnp.square(b - c) + 3.0 * jnp.square(b + c)
