@@ -28,6 +28,35 @@ def main(verbose: bool = typer.Option(False, "-v", "--verbose", help="Log what i
     logging.getLogger("rovercore").setLevel(logging.INFO if verbose else logging.WARNING)
 
 
+SCHEDULER_HELP = ("Where sweeps, tiles and batches run: auto (DASK_SCHEDULER_ADDRESS if set, else a local "
+                  "Dask cluster for big jobs on 3+ cores, in-process otherwise), inprocess, local, or a scheduler "
+                  "address such as tcp://host:8786.")
+RESUME_HELP = "Reuse the finished units in --out (a run that was stopped part-way) and compute only the rest."
+
+
+def _run_case(run, cfg, out):
+    """Run a case study; bad input and failed units become clear errors (exit 2 / 3)."""
+    from .parallel import UnitFailed
+
+    try:
+        return run(cfg, out=out)
+    except UnitFailed as exc:
+        typer.echo(f"error: {exc}\nthe finished units are in {out}/units; fix the cause and rerun with --resume",
+                   err=True)
+        raise typer.Exit(3)
+    except (ValueError, FileNotFoundError, ImportError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+
+
+def _out(out, resume, name):
+    import time as _time
+
+    if resume and not out:
+        raise typer.BadParameter("--resume needs --out: the run directory of the run to continue")
+    return out or os.path.join("runs", f"{name}-" + _time.strftime("%Y%m%d-%H%M%S"))
+
+
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     try:
         vals = tuple(float(s) for s in text.split(","))
@@ -56,9 +85,10 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             design_coverage: float = typer.Option(0.997, help="Coverage of the design sweep's error bound."),
             quick: bool = typer.Option(False, "--quick", help="Coarser grids and a smaller sweep."),
             out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/taxinet-<time>)."),
+            scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
+            resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
             as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
     """Aircraft taxiing (TaxiNet): verification across error coverage, error budget, robust design."""
-    import time as _time
 
     from .cases import taxinet as case
 
@@ -73,15 +103,12 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
                              max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
                              he_in_degrees=not he_radians, design=design,
                              design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
-                             design_coverage=design_coverage, progress=not as_json)
+                             design_coverage=design_coverage, scheduler=scheduler, resume=resume,
+                             progress=not as_json)
     if quick:
         cfg = case.quick(cfg)
-    out = out or os.path.join("runs", "taxinet-" + _time.strftime("%Y%m%d-%H%M%S"))
-    try:
-        result = case.run(cfg, out=out)
-    except (ValueError, FileNotFoundError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
+    out = _out(out, resume, "taxinet")
+    result = _run_case(case.run, cfg, out)
     if as_json:
         typer.echo(json.dumps(result, indent=1, default=str))
         return
@@ -113,17 +140,19 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
 def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer samples, short training."),
           no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the MPC table and the NN."),
           out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/rover-<time>)."),
+          scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
+          resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
           as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
     """Rover in the dark (first part): MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines."""
-    import time as _time
 
     from .cases import rover as case
 
-    cfg = case.RoverConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache")
+    cfg = case.RoverConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache", scheduler=scheduler,
+                           resume=resume)
     if quick:
         cfg = case.quick(cfg)
-    out = out or os.path.join("runs", "rover-" + _time.strftime("%Y%m%d-%H%M%S"))
-    result = case.run(cfg, out=out)
+    out = _out(out, resume, "rover")
+    result = _run_case(case.run, cfg, out)
     if as_json:
         typer.echo(json.dumps(result, indent=1, default=str))
         return
@@ -138,6 +167,44 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
     typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; cache {result['cache']}")
     typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
     typer.echo(f"results: {out}/summary.json, {out}/brts.png, {out}/counterexamples.png")
+
+
+@app.command()
+def compare(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer labels, fewer immrax boxes."),
+            no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the MPC labels and the NN."),
+            horizons: Optional[str] = typer.Option(None, "--horizons", help="Comma-separated horizons T (s)."),
+            out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/compare-<time>)."),
+            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+    """HJ verification vs set-based verification (immrax) on one network: the paper's appendix table."""
+    from dataclasses import replace
+
+    from .cases import set_comparison as case
+
+    cfg = case.SetComparisonConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache")
+    if quick:
+        cfg = case.quick(cfg)
+    if horizons:
+        try:
+            cfg = replace(cfg, horizons=tuple(float(h) for h in horizons.split(",")))
+        except ValueError:
+            raise typer.BadParameter(f"--horizons must be comma-separated numbers, got {horizons!r}")
+    out = _out(out, False, "compare")
+    result = _run_case(case.run, cfg, out)
+    if as_json:
+        typer.echo(json.dumps(result, indent=1, default=str))
+        return
+    typer.echo(f"BRT volumes (m^2 rad), ratio to rovercore in brackets; grid {result['grid']['shape']}, "
+               f"{result['scheme']}")
+    for row in case.table_rows(result):
+        typer.echo(row)
+    typer.echo("published columns: from the paper (REFERENCE 2.3), not recomputed here")
+    bad = {T: [k for k, v in o.items() if not v] for T, o in result["ordering"].items()}
+    bad = {T: v for T, v in bad.items() if v}
+    typer.echo("orderings: " + ("all hold" if not bad else f"failing {bad}"))
+    fo = {T: v["beyond_margin"] for T, v in result["falsified_outside_rovercore"].items()}
+    typer.echo(f"falsified nodes outside the rovercore BRT beyond the grid margin (must be 0): {fo}")
+    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
+    typer.echo(f"results: {out}/summary.json, {out}/brts.nc, {out}/brt_boundaries.png, {out}/report.html")
 
 
 if __name__ == "__main__":  # pragma: no cover

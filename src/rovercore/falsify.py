@@ -10,6 +10,8 @@ samples in JAX and use RK4 with the error held over each step (dt, default 0.01 
 * ``adversarial``: projected-gradient descent on a soft minimum of l along the
   rollout over the whole error signal, from several random starts; stronger than
   sampling.
+* ``value_guided``: the worst-case policy of the value function (``rollout`` policy
+  "worst") from many states at once; cheap per state, so it runs on whole BRTs.
 
 Both return the lowest l found per state and the error signal that achieved it.
 """
@@ -25,7 +27,8 @@ import numpy as np
 
 from .errors import as_error
 
-__all__ = ["Falsification", "monte_carlo", "adversarial", "soundness_report", "simulate"]
+__all__ = ["Falsification", "monte_carlo", "adversarial", "value_guided", "in_batches", "soundness_report",
+           "simulate"]
 
 
 @dataclass(frozen=True)
@@ -82,8 +85,15 @@ def _ebar_schedule(error, K, dt, n):
 
 
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
-                dt: float = 0.01, seed: int = 0, batch: int = 4096, progress: bool = True) -> Falsification:
-    """Uniform random errors at every step; snapshots of the running minimum at 10^k samples."""
+                dt: float = 0.01, seed: int = 0, batch: int = 4096, index_offset: int = 0,
+                progress: bool = True) -> Falsification:
+    """Uniform random errors at every step; snapshots of the running minimum at 10^k samples.
+
+    The error signal of (state i, sample j) comes from a key of (seed, index_offset + i, j),
+    so a batch of states starting at ``index_offset`` gets exactly what the whole set
+    would (batches on Dask agree with one serial run). Memory is O(states): the minimum
+    runs over samples instead of keeping every sample's result.
+    """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
     K = int(round(horizon / dt))
@@ -92,50 +102,69 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     ebar = _ebar_schedule(error, K, dt, n)
     key = jax.random.PRNGKey(seed)
 
+    def signal(sid, j):
+        k = jax.random.fold_in(jax.random.fold_in(key, sid), j)
+        return jax.random.uniform(k, (K, n), minval=-1.0, maxval=1.0) * ebar
+
     @jax.jit
-    def run(xs, sample_ids, state_ids):
-        def one(x0, sid, j):
-            k = jax.random.fold_in(jax.random.fold_in(key, sid), j)
-            e = jax.random.uniform(k, (K, n), minval=-1.0, maxval=1.0) * ebar
-            return simulate(dynamics, controller, failure, x0, e, dt)[0]
+    def run(xs, state_ids, sample_ids):
+        return jax.vmap(lambda x0, sid, j: simulate(dynamics, controller, failure, x0, signal(sid, j), dt)[0])(
+            xs, state_ids, sample_ids)
 
-        return jax.vmap(one)(xs, state_ids, sample_ids)
-
-    per_sample = np.empty((B, samples), np.float32)
-    total = B * samples  # pair p is (state p % B, sample p // B): sample-major
-    chunks = range(0, total, batch)
-    bar = _bar(len(chunks), progress, "Monte Carlo")
-    for c in chunks:
-        p = np.arange(c, min(c + batch, total))
-        blk = np.stack([p % B, p // B], -1)
-        pad = batch - len(blk)
-        ids = np.concatenate([blk, np.repeat(blk[-1:], pad, 0)]) if pad else blk
-        out = np.asarray(run(states[ids[:, 0]], jnp.asarray(ids[:, 1]), jnp.asarray(ids[:, 0])))
-        per_sample[blk[:, 0], blk[:, 1]] = out[:len(blk)]
-        bar.update(1)
-    bar.close()
-    best = per_sample.argmin(1)
-    min_l = per_sample.min(1)
-    snaps = {}
+    marks = []
     N = 10
     while N < samples:
-        snaps[N] = per_sample[:, :N].min(1)
+        marks.append(N)
         N *= 10
-    snaps[samples] = min_l
-    errs = np.stack([np.asarray(jax.random.uniform(
-        jax.random.fold_in(jax.random.fold_in(key, int(b)), int(best[b])), (K, n), minval=-1.0, maxval=1.0)
-        * ebar) for b in range(B)]) if B * K * n <= 5e7 else np.empty((0,))
+    marks.append(samples)
+    per_chunk = max(1, batch // B)  # samples per call when all states fit in one batch
+    state_chunks = [np.arange(c, min(c + batch, B)) for c in range(0, B, batch)]
+    min_l = np.full(B, np.inf, np.float32)
+    best = np.zeros(B, np.int64)
+    snaps = {}
+    j, plan = 0, []
+    while j < samples:
+        j1 = min(j + per_chunk, next(m for m in marks if m > j))
+        plan.append((j, j1))
+        j = j1
+    bar = _bar(len(plan) * len(state_chunks), progress, "Monte Carlo")
+    for j0, j1 in plan:
+        for sidx in state_chunks:
+            S = j1 - j0
+            st = np.tile(sidx, S)
+            sm = np.repeat(np.arange(j0, j1), len(sidx))
+            pad = batch - len(st)
+            if pad > 0:
+                st_p, sm_p = np.concatenate([st, np.repeat(st[-1:], pad)]), np.concatenate([sm, np.repeat(sm[-1:], pad)])
+            else:
+                st_p, sm_p = st, sm
+            out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
+            out = out.reshape(S, len(sidx))
+            arg = out.argmin(0)
+            m = out[arg, np.arange(len(sidx))]
+            better = m < min_l[sidx]  # strict: the first sample reaching the minimum wins
+            min_l[sidx[better]] = m[better]
+            best[sidx[better]] = j0 + arg[better]
+            bar.update(1)
+        if j1 in marks:
+            snaps[j1] = min_l.copy()
+    bar.close()
+    errs = np.asarray(jax.jit(jax.vmap(signal))(jnp.arange(B) + index_offset, jnp.asarray(best))) \
+        if B * K * n <= 5e7 else np.empty((0,))
     return Falsification(np.asarray(states), min_l, errs, "monte carlo", snaps, dt)
 
 
 def adversarial(dynamics, controller, error, failure, states, horizon: float, *, starts: int = 4,
                 iterations: int = 100, dt: float = 0.01, seed: int = 0, temperature: float = 0.05,
-                step_size: float = 0.2, batch: int = 256, progress: bool = True) -> Falsification:
+                step_size: float = 0.2, batch: int = 256, index_offset: int = 0,
+                progress: bool = True) -> Falsification:
     """Projected gradient on a soft minimum of l along the rollout, multi-start.
 
     The error signal is parametrised per step, e_k in [-ebar_k, ebar_k] (projection by
     clipping); the update is a normalised (sign) gradient step of ``step_size`` times
     the box half-width. The reported min l is the hard minimum of the final signal.
+    Start s of state i is drawn from a key of (seed, s, index_offset + i), so batches of
+    states agree with one run over all of them.
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
@@ -165,6 +194,8 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
 
     run = jax.jit(jax.vmap(optimise))
     key = jax.random.PRNGKey(seed)
+    starts_of = jax.jit(jax.vmap(lambda k, i: jax.random.uniform(jax.random.fold_in(k, i), (K, n), minval=-1.0,
+                                                                 maxval=1.0) * ebar, in_axes=(None, 0)))
     best_l = np.full(B, np.inf, np.float32)
     best_e = np.zeros((B, K, n), np.float32)
     chunks = [(s, c) for s in range(starts) for c in range(0, B, batch)]
@@ -174,8 +205,7 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         pad = batch - len(idx)
         ids = np.concatenate([idx, np.repeat(idx[-1:], pad)]) if pad else idx
         k = jax.random.fold_in(key, s)
-        e0 = jax.random.uniform(k, (len(ids), K, n), minval=-1.0, maxval=1.0) * ebar if s else \
-            jnp.zeros((len(ids), K, n))
+        e0 = starts_of(k, jnp.asarray(ids + index_offset)) if s else jnp.zeros((len(ids), K, n))
         m, e = run(states[ids], e0)
         m, e = np.asarray(m)[:len(idx)], np.asarray(e)[:len(idx)]
         better = m < best_l[idx]
@@ -184,6 +214,106 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         bar.update(1)
     bar.close()
     return Falsification(np.asarray(states), best_l, best_e, "adversarial (projected gradient)", {}, dt)
+
+
+def value_guided(dynamics, controller, error, failure, states, verification, horizon: float | None = None, *,
+                 dt: float = 0.01, batch: int = 2048, search: bool | None = None,
+                 progress: bool = True) -> Falsification:
+    """Roll out the value function's worst-case error policy from each state (batched).
+
+    At forward time t the error is the corner of the box (plus, for non-monotone
+    controllers, a short projected-gradient search) minimising grad V . f with V at
+    time to go ``horizon - t``. ``horizon`` may be shorter than the verification's only
+    for a time-invariant error bound (then V at a time to go does not depend on the
+    horizon it came from). The signals are not stored (B x K x n would not fit for whole
+    BRTs); ``rollout(..., policy="worst")`` from a state reproduces its trajectory.
+    """
+    from .rollout import _make_scan
+
+    err = as_error(error)
+    T = float(verification.horizon if horizon is None else horizon)
+    if T > verification.horizon + 1e-9:
+        raise ValueError(f"horizon {T} s is longer than the verification's ({verification.horizon} s)")
+    if abs(T - verification.horizon) > 1e-9 and not err.time_invariant:
+        raise ValueError("a horizon other than the verification's needs a time-invariant error bound")
+    if not callable(failure):
+        raise ValueError("value_guided needs the failure function l(x) as a callable")
+    states = jnp.asarray(states, jnp.float32)
+    B, n = states.shape
+    K = int(round(T / dt))
+    if K <= 0:
+        raise ValueError(f"horizon ({T} s) must be at least one step dt = {dt} s")
+    from .rollout import value_gradient
+
+    vf = verification.value
+    grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+    s_times = np.asarray(vf.times, float)
+    ts = np.arange(K) * dt
+    # the saved slice at or after solver time s = t - T (time to go T - t)
+    idx = jnp.asarray([int(np.argmin(np.where(s_times >= t - T - 1e-9, s_times - (t - T), np.inf))) for t in ts],
+                      jnp.int32)
+    ebar = _ebar_schedule(err, K, dt, n)
+    keys = jax.random.split(jax.random.PRNGKey(0), K)
+    if search is None:
+        search = not getattr(controller, "monotone", False)
+    scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search)
+    run = jax.jit(jax.vmap(lambda x0: jnp.minimum(failure(x0), scan(x0, ebar, idx, keys, grads)[4].min())))
+    min_l = np.empty(B, np.float32)
+    chunks = range(0, B, batch)
+    bar = _bar(len(chunks), progress, "value-guided falsifier")
+    for c in chunks:
+        ids = np.arange(c, min(c + batch, B))
+        pad = batch - len(ids)
+        full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+        min_l[ids] = np.asarray(run(states[full]))[:len(ids)]
+        bar.update(1)
+    bar.close()
+    return Falsification(np.asarray(states), min_l, np.empty((0,), np.float32),
+                         "value-guided worst case (corners" + (" + gradient search)" if search else ")"), {}, dt)
+
+
+def _batch_unit(method, offset, states, dynamics, controller, error, failure, horizon, options):
+    """One unit of ``in_batches``: a falsifier on a batch of states (global offset)."""
+    fn = {"monte_carlo": monte_carlo, "adversarial": adversarial}[method]
+    r = fn(dynamics, controller, error, failure, np.asarray(states, np.float32), horizon, index_offset=offset,
+           progress=False, **options)
+    return {"min_l": r.min_l, "errors": r.errors, **{f"snap_{k}": v for k, v in r.snapshots.items()}}
+
+
+def in_batches(method: str, dynamics, controller, error, failure, states, horizon: float, *,
+               states_per_unit: int = 2048, scheduler: str = "auto", run_dir: str | None = None, key: str = "",
+               resume: bool = False, progress: bool = True, **options) -> Falsification:
+    """``monte_carlo`` or ``adversarial`` over batches of states as units of
+    ``rovercore.parallel.run_units`` (in-process, a local Dask cluster or a remote one).
+
+    The result equals one serial call on all states (the random signals are keyed by
+    the global state index). ``options`` go to the falsifier (samples, dt, seed, ...).
+    Unit files go to ``<run_dir>/units/<method>-NNNNN.npz`` when run_dir is given.
+    """
+    from . import parallel
+
+    if method not in ("monte_carlo", "adversarial"):
+        raise ValueError(f"method must be 'monte_carlo' or 'adversarial', got {method!r}")
+    if states_per_unit < 1:
+        raise ValueError(f"states_per_unit must be >= 1, got {states_per_unit}")
+    states = np.asarray(states, np.float32)
+    if states.ndim != 2:
+        raise ValueError(f"states must be (B, n), got shape {states.shape}")
+    starts = range(0, len(states), states_per_unit)
+    units = [parallel.Unit(f"{method}-{i:05d}", {"offset": int(c), "states": states[c:c + states_per_unit]})
+             for i, c in enumerate(starts)]
+    shared = {"method": method, "dynamics": dynamics, "controller": controller, "error": error,
+              "failure": failure, "horizon": float(horizon), "options": options}
+    res = parallel.run_units(_batch_unit, units, run_dir, key=key, shared=shared, scheduler=scheduler,
+                             resume=resume, progress=progress, desc=method.replace("_", " "))
+    res.raise_failed()
+    parts = [res.results[u.name] for u in units]
+    min_l = np.concatenate([p["min_l"] for p in parts])
+    errs = [p["errors"] for p in parts]
+    errors = np.concatenate(errs) if all(e.ndim == 3 for e in errs) else np.empty((0,))
+    snaps = {int(k[5:]): np.concatenate([p[k] for p in parts]) for k in parts[0] if k.startswith("snap_")}
+    label = "monte carlo" if method == "monte_carlo" else "adversarial (projected gradient)"
+    return Falsification(states, min_l, errors, label, dict(sorted(snaps.items())), float(options.get("dt", 0.01)))
 
 
 def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, margin: float | None = None) -> dict:

@@ -120,6 +120,23 @@ class Verification:
         return counterexample(self, x0, **kwargs)
 
 
+def to_arrays(ver: Verification) -> dict:
+    """A Verification as plain arrays (values, times, meta as JSON text): what a parallel
+    unit sends back and writes; ``from_arrays`` rebuilds it (without the control set)."""
+    meta = {"horizon": ver.horizon, "exact": ver.exact, "description": ver.description,
+            "grid": ver.grid.describe(), "metadata": ver.value.metadata}
+    return {"values": np.asarray(ver.value.values), "times": np.asarray(ver.value.times),
+            "meta": np.asarray(json.dumps(meta, default=str))}
+
+
+def from_arrays(arrays: dict) -> Verification:
+    meta = json.loads(str(arrays["meta"]))
+    g = meta["grid"]
+    grid = Grid(g["lo"], g["hi"], g["shape"], g["periodic_dims"])
+    vf = ValueFunction(np.asarray(arrays["values"]), np.asarray(arrays["times"]), grid, meta["metadata"])
+    return Verification(vf, float(meta["horizon"]), bool(meta["exact"]), meta["description"])
+
+
 def load(path) -> Verification:
     """Reload a saved Verification (netCDF or zarr)."""
     ds = open_dataset(path)

@@ -141,7 +141,7 @@ def _check_between_samples(error, times, n) -> None:
 
 
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_method: str = "cells",
-                nn_bound: str = "crown", progress: bool = True) -> ControlSet:
+                nn_bound: str = "crown", progress: bool = True, parallel: dict | None = None) -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     Args:
@@ -151,8 +151,14 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
         times: forward sample times (s); default (0,) for a constant box.
         dynamics: optional ControlAffineDynamics whose control limits clamp the law.
         nn_method: for networks, "cells" (bound every grid cell once, then window; default)
-            or "box" (one bound call per node on its whole error box, the paper's way).
+            or "box" (one bound call per node on its whole error box, the paper's way), or
+            "cells+box" (the intersection of both: each is sound, so their intersection is,
+            and it is the tighter of the two wherever the cells are coarse next to the box;
+            costs one extra bound call per node and time slice).
         nn_bound: "crown" (default), "ibp", or "auto_lirpa" (optional backend, if installed).
+        parallel: where the network's bound tiles run, {"scheduler": "inprocess" (default),
+            "auto", "local" or an address, "run_dir": folder for tile files, "resume": bool}
+            (``rovercore.parallel``); the window min/max runs here after gathering.
 
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
@@ -191,16 +197,22 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
     if isinstance(controller, MLPController):
         from .nn_control_set import box_control_slices, nn_control_slices
 
-        if nn_method not in ("cells", "box") or nn_bound not in ("crown", "ibp", "auto_lirpa"):
-            raise ValueError(f"nn_method must be 'cells' or 'box' and nn_bound 'crown', 'ibp' or 'auto_lirpa', "
+        if nn_method not in ("cells", "box", "cells+box") or nn_bound not in ("crown", "ibp", "auto_lirpa"):
+            raise ValueError(f"nn_method must be 'cells', 'box' or 'cells+box' and nn_bound 'crown', 'ibp' or "
+                             f"'auto_lirpa', "
                              f"got {nn_method!r}, {nn_bound!r}")
         if controller.n_inputs != grid.ndim:
             raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {grid.ndim} axes")
-        if nn_method == "cells":
-            lo, hi, stats = nn_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress)
+        if nn_method in ("cells", "cells+box"):
+            lo, hi, stats = nn_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel)
             how = f"{nn_bound.upper()} bound of every grid cell, then window min/max over touched cells"
+            if nn_method == "cells+box":
+                blo, bhi = box_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel)
+                stats = dict(stats, box_tighter_fraction=float(jnp.mean((blo > lo) | (bhi < hi))))
+                lo, hi = jnp.maximum(lo, blo), jnp.minimum(hi, bhi)
+                how += f", intersected with one {nn_bound.upper()} call per node on the whole error box"
         else:
-            lo, hi = box_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress)
+            lo, hi = box_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel)
             stats, how = {}, f"one {nn_bound.upper()} call per node on the whole error box"
         return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=False,
                           method=how + " (conservative)", provenance={"stats": stats})

@@ -55,10 +55,14 @@ def _cell_windows(x, c0, width, n_cells, ebar, periodic, axis):
 
 
 def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
-                      progress: bool = True):
-    """lo, hi (n_times, *grid.shape, m) for an MLPController over the error boxes ebars (n_times, n)."""
+                      progress: bool = True, parallel_options: dict | None = None):
+    """lo, hi (n_times, *grid.shape, m) for an MLPController over the error boxes ebars (n_times, n).
 
-    bound_fn = _engine(bound)
+    The cell bounds are computed by tiles (units of ``rovercore.parallel``; see
+    ``_bound_in_chunks`` for ``parallel_options``), the windows after gathering them.
+    """
+
+    _engine(bound)  # fail early on an unknown or missing engine
     emax = ebars.max(axis=0)
     patterns = {}
     out_lo, out_hi = [], []
@@ -76,8 +80,8 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
                 y = jnp.asarray(ctrl(jnp.asarray(clo.reshape(-1, grid.ndim))))
                 bl = bh = y
             else:
-                bl, bh = _bound_in_chunks(bound_fn, ctrl, clo.reshape(-1, grid.ndim),
-                                          chi.reshape(-1, grid.ndim), progress)
+                bl, bh = _bound_in_chunks(bound, ctrl, clo.reshape(-1, grid.ndim),
+                                          chi.reshape(-1, grid.ndim), progress, parallel_options=parallel_options)
             patterns[pat] = (axes, bl.reshape(shape + (ctrl.m,)), bh.reshape(shape + (ctrl.m,)))
             stats["cells_bounded"] += int(np.prod(shape)) if any(pat) else 0
         axes, bl, bh = patterns[pat]
@@ -104,30 +108,43 @@ def _engine(name: str):
     return engines[name]
 
 
-def _bound_in_chunks(bound_fn, ctrl, lo, hi, progress, chunk: int = 65536):
-    from tqdm.auto import tqdm
+def bound_tile(engine: str, ctrl, lo, hi) -> dict:
+    """One tile of cells: the network's bounds over boxes lo, hi (N, n) -> (N, m) each."""
+    a, b = _engine(engine)(ctrl, jnp.asarray(lo), jnp.asarray(hi))
+    return {"lo": np.asarray(a), "hi": np.asarray(b)}
 
+
+def _bound_in_chunks(engine: str, ctrl, lo, hi, progress, chunk: int = 65536, parallel_options=None):
+    """Bounds of many boxes as tiles of ``chunk`` boxes, each a unit of
+    ``rovercore.parallel.run_units`` (in-process unless parallel_options say otherwise:
+    {"scheduler", "run_dir", "resume"})."""
+    from .. import parallel
+
+    opts = {"scheduler": "inprocess", "run_dir": None, "resume": False, **(parallel_options or {})}
+    lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
     N = lo.shape[0]
-    ls, hs = [], []
-    bar = tqdm(total=N, desc="NN cell bounds", unit="cell", delay=2.0, leave=False, disable=not progress)
-    for s in range(0, N, chunk):
-        a, b = bound_fn(ctrl, lo[s:s + chunk], hi[s:s + chunk])
-        ls.append(np.asarray(a))
-        hs.append(np.asarray(b))
-        bar.update(min(chunk, N - s))
-    bar.close()
-    return jnp.asarray(np.concatenate(ls)), jnp.asarray(np.concatenate(hs))
+    units = [parallel.Unit(f"bounds-{engine}-{i:06d}", {"lo": lo[s:s + chunk], "hi": hi[s:s + chunk]})
+             for i, s in enumerate(range(0, N, chunk))]
+    wdig = parallel.job_key([np.asarray(W) for W, _ in ctrl.weights], [np.asarray(b) for _, b in ctrl.weights],
+                            ctrl.describe(), engine, chunk, lo, hi)
+    res = parallel.run_units(bound_tile, units, opts["run_dir"], key=wdig, shared={"engine": engine, "ctrl": ctrl},
+                             scheduler=opts["scheduler"], resume=opts["resume"], progress=progress,
+                             desc="NN cell bounds", min_cluster_units=opts.get("min_cluster_units", 4))
+    res.raise_failed()
+    return (jnp.asarray(np.concatenate([res.results[u.name]["lo"] for u in units])),
+            jnp.asarray(np.concatenate([res.results[u.name]["hi"] for u in units])))
 
 
 def box_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
-                       progress: bool = True):
+                       progress: bool = True, parallel_options: dict | None = None):
     """The paper's way: one bound call per node on its whole error box, per time slice."""
 
-    bound_fn = _engine(bound)
+    _engine(bound)
     x = grid.states(np.float32).reshape(-1, grid.ndim)
     los, his = [], []
     for e in ebars:
-        a, b = _bound_in_chunks(bound_fn, ctrl, x - e.astype(np.float32), x + e.astype(np.float32), progress)
+        a, b = _bound_in_chunks(bound, ctrl, x - e.astype(np.float32), x + e.astype(np.float32), progress,
+                                parallel_options=parallel_options)
         los.append(jnp.clip(a, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
         his.append(jnp.clip(b, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
     return jnp.stack(los), jnp.stack(his)

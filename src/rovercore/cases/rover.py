@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, replace
 import jax.numpy as jnp
 import numpy as np
 
+from . import cache
 from ..controllers import MLPController, TabulatedController
 from ..controllers.mpc import RoverMPC
 from ..errors import GrowingBoxError
@@ -58,6 +59,9 @@ class RoverConfig:
     lights_duration: float = 20.0
     cache_dir: str | None = "runs/cache"
     seed: int = 0
+    # where the units run (rovercore.parallel): "auto", "inprocess", "local" or an address
+    scheduler: str = "auto"
+    resume: bool = False  # reuse the finished units in the run directory
     progress: bool = True
 
 
@@ -82,26 +86,14 @@ def _grids(cfg: RoverConfig):
     return grid, tg
 
 
-def _key(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+_key = cache.key
 
 
 def _cached(cfg: RoverConfig, name: str, key: str, compute, save, load):
-    if cfg.cache_dir is None:
-        return compute(), False
-    os.makedirs(cfg.cache_dir, exist_ok=True)
-    path = os.path.join(cfg.cache_dir, f"{name}-{key}.npz")
-    if os.path.exists(path):
-        return load(path), True
-    obj = compute()
-    save(obj, path)
-    return obj, False
+    return cache.cached(cfg.cache_dir, name, key, compute, save, load)
 
 
-def _save_npz(arrays, path):
-    tmp = path + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+_save_npz = cache.save_npz
 
 
 def mpc_table(cfg: RoverConfig):
@@ -175,7 +167,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     sets, vols, vers = {}, {}, {}
     for name, ctrl in controllers.items():
         t0 = time.perf_counter()
-        sets[name] = rc.control_set(ctrl, err, grid, cs_times, dynamics=dyn, progress=cfg.progress)
+        sets[name] = rc.control_set(ctrl, err, grid, cs_times, dynamics=dyn, progress=cfg.progress,
+                                    parallel=_parallel(cfg, out))
         timings[f"control_set_{name}_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         vols[name] = {}
@@ -193,15 +186,21 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     ys = np.linspace(cfg.lo[1], cfg.hi[1], cfg.mc_states)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     states = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], -1)
-    states = states[np.asarray(jnp.asarray([float(failure(jnp.asarray(s, jnp.float32))) for s in states])) > 0]
+    import jax
+
+    states = states[np.asarray(jax.vmap(failure)(jnp.asarray(states, jnp.float32))) > 0]
     ver = vers[("mpc", T_max)]
-    mc = falsify.monte_carlo(dyn, table, err, failure, states, T_max, samples=cfg.mc_samples, dt=cfg.dt,
-                             progress=cfg.progress)
+    par = _parallel(cfg, out)
+    mkey = cache.key("rover-mc", _digest(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
+                     hashlib.sha256(states.tobytes()).hexdigest()[:16])
+    mc = falsify.in_batches("monte_carlo", dyn, table, err, failure, states, T_max, samples=cfg.mc_samples,
+                            dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
     rep_mc = falsify.soundness_report(ver, mc)
     timings["monte_carlo_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    adv = falsify.adversarial(dyn, table, err, failure, states, T_max, dt=cfg.dt,
-                              iterations=cfg.adversarial_iterations, progress=cfg.progress)
+    akey = cache.key("rover-adversarial", mkey, cfg.adversarial_iterations)
+    adv = falsify.in_batches("adversarial", dyn, table, err, failure, states, T_max, dt=cfg.dt, seed=cfg.seed,
+                             iterations=cfg.adversarial_iterations, key=akey, progress=cfg.progress, **par)
     rep_adv = falsify.soundness_report(ver, adv)
     timings["adversarial_s"] = time.perf_counter() - t0
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
@@ -222,7 +221,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     if cfg.lights:
         t0 = time.perf_counter()
         for name, ctrl in controllers.items():
-            lights[name] = lights_policy(cfg, dyn, ctrl, err, grid, sets[name])
+            lights[name] = lights_policy(cfg, dyn, ctrl, err, grid, sets[name], out, name)
         timings["lights_s"] = time.perf_counter() - t0
     keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
             "brt_not_falsified", "margin")
@@ -247,10 +246,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         os.makedirs(out, exist_ok=True)
         _figure_brts(out, grid, vers, cfg)
         _figure_rollouts(out, ces)
-        tmp = os.path.join(out, "summary.json.tmp")
-        with open(tmp, "w") as fh:
-            json.dump(summary, fh, indent=1, default=str)
-        os.replace(tmp, os.path.join(out, "summary.json"))
+        cache.save_json(summary, os.path.join(out, "summary.json"))
         summary["run_dir"] = out
     return summary
 
@@ -280,10 +276,7 @@ def _figure_brts(out, grid, vers, cfg):
     ax.set_ylabel("p_y (m)")
     ax.set_title("BRT boundaries at theta = 0 (lights off from t = 0)")
     ax.legend(fontsize=7, ncol=2)
-    path = os.path.join(out, "brts.png")
-    fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
-    os.replace(path + ".tmp.png", path)
-    plt.close(fig)
+    cache.save_figure(fig, os.path.join(out, "brts.png"))
 
 
 def _figure_rollouts(out, ces):
@@ -309,13 +302,31 @@ def _figure_rollouts(out, ces):
         ax.set_xlabel("p_x (m)")
         ax.legend(fontsize=6)
     axes[0].set_ylabel("p_y (m)")
-    path = os.path.join(out, "counterexamples.png")
-    fig.savefig(path + ".tmp.png", dpi=110, bbox_inches="tight")
-    os.replace(path + ".tmp.png", path)
-    plt.close(fig)
+    cache.save_figure(fig, os.path.join(out, "counterexamples.png"))
 
 
-def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs) -> dict:
+def _parallel(cfg: RoverConfig, out):
+    """Where the units of this run go (rovercore.parallel)."""
+    return {"scheduler": cfg.scheduler, "run_dir": out, "resume": cfg.resume}
+
+
+def _digest(ctrl) -> str:
+    if isinstance(ctrl, TabulatedController):
+        return hashlib.sha256(np.asarray(ctrl.table).tobytes()).hexdigest()[:16]
+    return hashlib.sha256(b"".join(np.asarray(W).tobytes() + np.asarray(b).tobytes()
+                                   for W, b in ctrl.weights)).hexdigest()[:16]
+
+
+def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy) -> dict:
+    """One lights-off horizon tau: the BRT of the lights-on BRT with the error growing from 0."""
+    import rovercore as rc
+    from ..verification import to_arrays
+
+    return to_arrays(rc.verify(dynamics, controller, error, grid, l_off, float(tau), control_set=control_set,
+                               accuracy=accuracy, progress=False, saved_slices=11))
+
+
+def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ctrl") -> dict:
     """The longest safe lights-off duration d(x) and its closed-loop test.
 
     The lights-on BRT (zero error, 5 s) is the failure set; for every tau on the tau grid
@@ -334,10 +345,18 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs) -> dict:
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
                    progress=False, saved_slices=2)
     l_off = np.asarray(on.value.values[-1])  # lights-on value: its BRT is the new failure set
-    vers = {}
-    for tau in cfg.lights_taus:
-        vers[tau] = rc.verify(dyn, ctrl, err, grid, l_off, tau, control_set=cs, accuracy=cfg.accuracy,
-                              progress=False, saved_slices=11)
+    from .. import parallel
+    from ..verification import from_arrays
+
+    units = [parallel.Unit(f"lights-{name}-tau{tau:g}", {"tau": float(tau)}) for tau in cfg.lights_taus]
+    key = cache.key("rover-lights", name, _digest(ctrl), cfg.error_rate, cfg.grid, cfg.accuracy, cfg.time_slices,
+                    T_on)
+    res = parallel.run_units(lights_unit, units, out, key=key, shared={
+        "dynamics": dyn, "controller": ctrl, "error": err, "grid": grid, "l_off": l_off, "control_set": cs,
+        "accuracy": cfg.accuracy}, scheduler=cfg.scheduler, resume=cfg.resume, progress=cfg.progress,
+        desc=f"lights-off BRTs ({name})")
+    res.raise_failed()
+    vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
 
     def d_of(x):

@@ -17,6 +17,7 @@ or a seeded *synthetic* TaxiNet-like generator (see ``synthetic_errors``).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -27,7 +28,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import parallel
 from ..closed_loop import closed_loop_hamiltonian
+from ..parallel import Unit
+from ..verification import from_arrays
 from ..controllers import AnalyticController
 from ..errors import BoxError, ErrorSamples
 from ..grid import Grid
@@ -81,6 +85,9 @@ class TaxiNetConfig:
     design_n: tuple[int, int] = (21, 21)
     design_coverage: float = 0.997
     design_grid: tuple[int, int] = (61, 61)
+    # where the sweeps run (rovercore.parallel): "auto", "inprocess", "local" or an address
+    scheduler: str = "auto"
+    resume: bool = False  # reuse the finished units in the run directory
     progress: bool = True
 
 
@@ -229,9 +236,16 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
         summary.update({"error_source": source, "coverages": covs,
                         "coverage_definition": "componentwise: smallest b_i with P(|e_i| <= b_i) >= coverage",
                         "bounds": [[float(b[0]), float(b[1])] for b in bounds]})
-        for c, b in zip(covs, bounds):
-            verifications[c] = verify(dyn, ctrl, error_box(config, grid.ndim, b), grid, fail, config.horizon,
-                                      accuracy=config.accuracy, progress=False)
+        res = parallel.run_units(coverage_unit, [Unit(f"coverage-{c:g}", {"config": _job_config(config),
+                                                                          "bound": [float(v) for v in b]})
+                                                 for c, b in zip(covs, bounds)],
+                                 out, key=parallel.job_key("taxinet-coverage", _job_config(config)),
+                                 scheduler=config.scheduler, resume=config.resume, min_cluster_units=8,
+                                 progress=config.progress, desc="coverages")
+        res.raise_failed()
+        for c in covs:
+            verifications[c] = from_arrays(res.results[f"coverage-{c:g}"])
+        summary["coverage_units"] = res.report()
         vals = [float(verifications[c].at(x0)) for c in covs]
         summary["value_x0"] = vals
         summary["safe"] = [v > 0 for v in vals]
@@ -260,7 +274,7 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
     if config.design:
         t0 = time.perf_counter()
         dbound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
-        summary["design"] = design_sweep(config, dbound)
+        summary["design"] = design_sweep(config, dbound, out)
         timings["design_s"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         summary["trajectories"] = design_trajectories(config, summary["design"], dbound)
@@ -287,28 +301,58 @@ def _scale(config, dyn, ctrl, grid, fail, x0, bound):
     return res
 
 
-def design_sweep(config: TaxiNetConfig, bound) -> dict:
-    """V(x0) over the (a, b) grid at one bound; gains are traced (one compile)."""
+def _job_config(config: TaxiNetConfig) -> TaxiNetConfig:
+    """The config without what does not change results (so unit keys and caches agree)."""
+    return replace(config, progress=False, scheduler="auto", resume=False)
+
+
+@functools.lru_cache(maxsize=4)
+def _design_fns(config: TaxiNetConfig):
+    """Per process (a Dask worker compiles once): V(x0) of one gain pair and of a batch."""
+    v_fn = value_at_x0_fn(config, grid_shape=config.design_grid)
+    return v_fn, jax.jit(jax.vmap(v_fn, in_axes=(None, 0)))
+
+
+def design_unit(config: TaxiNetConfig, bound, gains) -> dict:
+    """One unit of the design sweep: V(x0) for gains (G, 2) at one error bound (2,)."""
+    g = np.asarray(gains, np.float32).reshape(-1, 2)
+    if not np.all(np.isfinite(g)):
+        raise ValueError(f"controller gains must be finite, got {g.tolist()}")
+    _, batched = _design_fns(_job_config(config))
+    return {"value_x0": np.asarray(batched(jnp.asarray(bound, jnp.float32), jnp.asarray(g)))}
+
+
+def coverage_unit(config: TaxiNetConfig, bound) -> dict:
+    """One unit of the coverage sweep: the verification at one error bound, as arrays."""
+    from ..verification import to_arrays, verify
+
+    dyn, ctrl, grid, _, _ = problem(config)
+    return to_arrays(verify(dyn, ctrl, error_box(config, grid.ndim, bound), grid, failure_fn(config),
+                            config.horizon, accuracy=config.accuracy, progress=False))
+
+
+def design_units(config: TaxiNetConfig, bound):
+    """The sweep's units: one per value of a (all b values batched in it)."""
     a_vals = np.linspace(*config.design_a, config.design_n[0])
     b_vals = np.linspace(*config.design_b, config.design_n[1])
-    v_fn = value_at_x0_fn(config, grid_shape=config.design_grid)
-    bj = jnp.asarray(bound, jnp.float32)
-    # Batched: chunks of gains under one vmap (same chunk size, so one compile); the
-    # last chunk is padded with copies of its last entry.
-    batched = jax.jit(jax.vmap(v_fn, in_axes=(None, 0)))
-    gains = np.array([[a, b] for a in a_vals for b in b_vals], np.float32)
-    chunk = min(64, len(gains))
-    from tqdm.auto import tqdm
+    job = _job_config(config)
+    units = [Unit(f"design-a{i:03d}", {"config": job, "bound": [float(v) for v in bound],
+                                       "gains": [[float(a), float(b)] for b in b_vals]})
+             for i, a in enumerate(a_vals)]
+    return a_vals, b_vals, units
 
-    out = np.empty(len(gains))
-    bar = tqdm(total=len(gains), desc="design sweep", delay=2.0, leave=False, disable=not config.progress)
-    for c in range(0, len(gains), chunk):
-        g = gains[c:c + chunk]
-        pad = chunk - len(g)
-        gp = np.concatenate([g, np.repeat(g[-1:], pad, 0)]) if pad else g
-        out[c:c + len(g)] = np.asarray(batched(bj, jnp.asarray(gp)))[:len(g)]
-        bar.update(len(g))
-    bar.close()
+
+def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> dict:
+    """V(x0) over the (a, b) grid at one bound, unit by unit (rovercore.parallel)."""
+    a_vals, b_vals, units = design_units(config, bound)
+    res = parallel.run_units(design_unit, units, run_dir,
+                             key=parallel.job_key("taxinet-design", _job_config(config), list(map(float, bound))),
+                             scheduler=config.scheduler, resume=config.resume, progress=config.progress,
+                             desc="design sweep")
+    res.raise_failed()
+    out = np.concatenate([res.results[u.name]["value_x0"] for u in units])
+    v_fn = _design_fns(_job_config(config))[0]
+    bj = jnp.asarray(bound, jnp.float32)
     V = out.reshape(len(a_vals), len(b_vals))
     # A zero gain ignores that estimate; (0, 0) is open loop and "safe" from the aligned
     # x0 only because nothing ever turns it. The safest controller is chosen among
@@ -321,7 +365,8 @@ def design_sweep(config: TaxiNetConfig, bound) -> dict:
             "best": {"a": float(a_vals[i]), "b": float(b_vals[j]), "value_x0": float(V[i, j])},
             "best_rule": "largest V(x0) among controllers with a != 0 and b != 0 (zero gains ignore an "
                          "estimate; (0, 0) is open loop)",
-            "original": {"a": config.gains[0], "b": config.gains[1], "value_x0": v_orig}}
+            "original": {"a": config.gains[0], "b": config.gains[1], "value_x0": v_orig},
+            "units": res.report()}
 
 
 def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:

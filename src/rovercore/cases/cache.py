@@ -1,0 +1,54 @@
+"""Run-directory helpers shared by the case studies: content-keyed caches of expensive
+artefacts (MPC tables, trained nets) and atomic writes of JSON and figures."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+
+import numpy as np
+
+__all__ = ["key", "cached", "save_npz", "save_json", "save_figure"]
+
+
+def key(*parts) -> str:
+    """A short hash of everything an artefact depends on."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def cached(cache_dir: str | None, name: str, k: str, compute, save, load):
+    """(object, hit): load ``<cache_dir>/<name>-<k>.npz`` if present, else compute and save it."""
+    if cache_dir is None:
+        return compute(), False
+    os.makedirs(cache_dir, exist_ok=True)
+    path = os.path.join(cache_dir, f"{name}-{k}.npz")
+    if os.path.exists(path):
+        return load(path), True
+    obj = compute()
+    save(obj, path)
+    return obj, False
+
+
+def save_npz(arrays: dict, path: str) -> str:
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+    return path
+
+
+def save_json(obj, path: str) -> str:
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, default=str)
+    os.replace(tmp, path)
+    return path
+
+
+def save_figure(fig, path: str, dpi: int = 110) -> str:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path + ".tmp.png", dpi=dpi, bbox_inches="tight")
+    os.replace(path + ".tmp.png", path)
+    plt.close(fig)
+    return path
