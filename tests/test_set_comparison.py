@@ -144,7 +144,7 @@ def test_compare_quick_end_to_end(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     res = CliRunner().invoke(app, ["compare", "--quick", "--json", "--out", "run"])
     assert res.exit_code == 0, res.output
-    s = json.loads(res.output)
+    s = json.loads(res.stdout)
     for key in ("T", "volume", "published", "timings"):
         assert key in s
     assert set(s["volume"]) >= {"rovercore", "box_crown", "box_crown_ibp", "immrax", "falsified"}

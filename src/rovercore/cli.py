@@ -29,8 +29,8 @@ def main(verbose: bool = typer.Option(False, "-v", "--verbose", help="Log what i
 
 
 SCHEDULER_HELP = ("Where sweeps, tiles and batches run: auto (DASK_SCHEDULER_ADDRESS if set, else a local "
-                  "Dask cluster for big jobs on 3+ cores, in-process otherwise), inprocess, local, or a scheduler "
-                  "address such as tcp://host:8786.")
+                  "Dask cluster when a job has many heavy units, in-process otherwise), inprocess, local, or a "
+                  "scheduler address such as tcp://host:8786.")
 RESUME_HELP = "Reuse the finished units in --out (a run that was stopped part-way) and compute only the rest."
 
 
@@ -55,6 +55,13 @@ def _out(out, resume, name):
     if resume and not out:
         raise typer.BadParameter("--resume needs --out: the run directory of the run to continue")
     return out or os.path.join("runs", f"{name}-" + _time.strftime("%Y%m%d-%H%M%S"))
+
+
+def _units_line(u: dict) -> str:
+    t = u["timings"]
+    return (f"{u['units']} units ({u['resumed']} resumed, {u['computed']} computed) on {u['scheduler']}: "
+            f"{t['total_s']:.1f} s wall, {t['setup_s']:.1f} s cluster start, {t['compute_sum_s']:.1f} s summed over "
+            f"units, slowest {t['slowest_unit']} ({t['slowest_unit_s']:.1f} s)")
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -132,6 +139,7 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
         typer.echo(f"design sweep ({len(d['a'])}x{len(d['b'])} gains at coverage {d['coverage']}): safest "
                    f"a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, V(x0) = {d['best']['value_x0']:.3f} "
                    f"(original: {d['original']['value_x0']:.3f})")
+        typer.echo("  " + _units_line(d["units"]))
     typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
     typer.echo(f"results, figures and report: {out}/report.html")
 

@@ -9,7 +9,12 @@ A job is a pure function ``fn(**params) -> dict of arrays`` and a list of ``Unit
 * an address (``tcp://host:8786``) or ``DASK_SCHEDULER_ADDRESS``: an existing cluster
   (dask-jobqueue, dask-kubernetes, ``dask scheduler`` + ``dask worker`` by hand);
 * ``"auto"`` (default): the address in ``DASK_SCHEDULER_ADDRESS`` if set, else in-process
-  when fewer than ``min_cluster_units`` units are left, else a local cluster.
+  when fewer than ``min_cluster_units`` units are left (or the machine has one core),
+  else a local cluster. Callers set ``min_cluster_units`` by the weight of a unit: a
+  cluster costs a few seconds to start, a compile per worker and the transfer of the
+  shared inputs, which pays off for many heavy units (the 21 x 21 taxiing design sweep
+  ran 1.22x faster on a 2-worker local cluster than in-process on 2 cores, see
+  benchmarks/dask_design_sweep.py) and not for a handful of light ones.
 
 Whatever runs them, every unit goes through the same ``fn`` and the results are
 written by the calling process, each to ``<run_dir>/units/<name>.npz`` through a
@@ -210,7 +215,7 @@ def run_units(fn, units, run_dir: str | None = None, *, key: str = "", shared: d
 
     sched = describe_scheduler(scheduler)
     if sched == "auto":
-        sched = "inprocess" if len(todo) < min_cluster_units else "local"
+        sched = "inprocess" if len(todo) < min_cluster_units or (os.cpu_count() or 1) < 2 else "local"
     if sched not in ("inprocess", "local") and "://" not in sched and ":" not in sched:
         raise ValueError(f"scheduler must be 'auto', 'inprocess', 'local' or an address like tcp://host:8786, "
                          f"got {scheduler!r}")

@@ -117,10 +117,11 @@ def bound_tile(engine: str, ctrl, lo, hi) -> dict:
 def _bound_in_chunks(engine: str, ctrl, lo, hi, progress, chunk: int = 65536, parallel_options=None):
     """Bounds of many boxes as tiles of ``chunk`` boxes, each a unit of
     ``rovercore.parallel.run_units`` (in-process unless parallel_options say otherwise:
-    {"scheduler", "run_dir", "resume"})."""
+    {"scheduler", "run_dir", "resume", "tile_cells", "min_cluster_units"})."""
     from .. import parallel
 
     opts = {"scheduler": "inprocess", "run_dir": None, "resume": False, **(parallel_options or {})}
+    chunk = int(opts.get("tile_cells", chunk))
     lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
     N = lo.shape[0]
     units = [parallel.Unit(f"bounds-{engine}-{i:06d}", {"lo": lo[s:s + chunk], "hi": hi[s:s + chunk]})
@@ -129,7 +130,7 @@ def _bound_in_chunks(engine: str, ctrl, lo, hi, progress, chunk: int = 65536, pa
                             ctrl.describe(), engine, chunk, lo, hi)
     res = parallel.run_units(bound_tile, units, opts["run_dir"], key=wdig, shared={"engine": engine, "ctrl": ctrl},
                              scheduler=opts["scheduler"], resume=opts["resume"], progress=progress,
-                             desc="NN cell bounds", min_cluster_units=opts.get("min_cluster_units", 4))
+                             desc="NN cell bounds", min_cluster_units=opts.get("min_cluster_units", 64))
     res.raise_failed()
     return (jnp.asarray(np.concatenate([res.results[u.name]["lo"] for u in units])),
             jnp.asarray(np.concatenate([res.results[u.name]["hi"] for u in units])))
