@@ -52,3 +52,24 @@ def test_taxiing_falsifier_never_breaks_a_safe_state():
     rep = falsify.soundness_report(ver, adv)
     assert rep["falsified_outside_brt"] == 0, rep
     assert rep["falsified"] > 0  # the BRT is not empty here, and the search finds some of it
+
+
+@pytest.mark.parametrize("method", ["monte_carlo", "adversarial"])
+def test_batches_of_states_equal_one_call(method):
+    """Random signals are keyed by the global state index: units of 7 states reproduce one
+    call on all 39 (what makes Dask batches identical to a serial run)."""
+    dyn, ctrl, fail, _ = scalar_problem()
+    states = np.linspace(-0.95, 0.95, 39)[:, None]
+    opts = {"samples": 120, "batch": 64} if method == "monte_carlo" else {"iterations": 15, "batch": 16}
+    fn = getattr(falsify, method)
+    whole = fn(dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, progress=False, **opts)
+    parts = falsify.in_batches(method, dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, states_per_unit=7,
+                               scheduler="inprocess", progress=False, **opts)
+    np.testing.assert_array_equal(parts.min_l, whole.min_l)
+    np.testing.assert_array_equal(parts.errors, whole.errors)
+    if method == "monte_carlo":
+        assert set(parts.snapshots) == {10, 100, 120}
+        for k in whole.snapshots:
+            np.testing.assert_array_equal(parts.snapshots[k], whole.snapshots[k])
+        # the running minimum is monotone in the number of samples
+        assert np.all(parts.snapshots[100] <= parts.snapshots[10])

@@ -59,6 +59,14 @@ def test_tiny_run_keys_soundness_and_cache(tiny):
     assert first["cache"] == {"mpc_table": "computed", "nn": "computed"}
     assert second["cache"] == {"mpc_table": "hit", "nn": "hit"}
     assert second["brt_volume"] == first["brt_volume"]
+    # the run directory: report, figures (NN bounds + nominal rollouts, MC, lights), results
+    import os
+
+    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "nn_bounds.png", "monte_carlo.png",
+              "lights.png", "lights_runs.json"):
+        assert os.path.isfile(os.path.join(first["run_dir"], f)), f
+    nom = first["nn_nominal"]
+    assert 0 <= nom["reached_goal"] <= 6 and 0 <= nom["collisions"] <= 6
     # counterexamples are real: a rollout that collides has min l <= 0 on the simulated trajectory
     for name in ("mpc", "nn"):
         rs = first["rollouts"][name]

@@ -57,6 +57,14 @@ def _out(out, resume, name):
     return out or os.path.join("runs", f"{name}-" + _time.strftime("%Y%m%d-%H%M%S"))
 
 
+def _out_option(name: str):
+    return typer.Option(None, "--out", help=f"Run directory (default runs/{name}-<time>).")
+
+
+JSON_OPTION = typer.Option(False, "--json", help="Print the summary as JSON.")
+NO_CACHE_HELP = "Recompute the cached artefacts (MPC table or labels, the NN)."
+
+
 def _units_line(u: dict) -> str:
     t = u["timings"]
     return (f"{u['units']} units ({u['resumed']} resumed, {u['computed']} computed) on {u['scheduler']}: "
@@ -91,10 +99,10 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             design_n: str = typer.Option("21,21", help="Design sweep size: number of a values, b values."),
             design_coverage: float = typer.Option(0.997, help="Coverage of the design sweep's error bound."),
             quick: bool = typer.Option(False, "--quick", help="Coarser grids and a smaller sweep."),
-            out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/taxinet-<time>)."),
+            out: Optional[str] = _out_option("taxinet"),
             scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
             resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
-            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+            as_json: bool = JSON_OPTION):
     """Aircraft taxiing (TaxiNet): verification across error coverage, error budget, robust design."""
 
     from .cases import taxinet as case
@@ -146,11 +154,11 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
 
 @app.command()
 def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer samples, short training."),
-          no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the MPC table and the NN."),
-          out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/rover-<time>)."),
+          no_cache: bool = typer.Option(False, "--no-cache", help=NO_CACHE_HELP),
+          out: Optional[str] = _out_option("rover"),
           scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
           resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
-          as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+          as_json: bool = JSON_OPTION):
     """Rover in the dark (first part): MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines."""
 
     from .cases import rover as case
@@ -172,17 +180,23 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
         typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
                    f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")
     typer.echo(f"worst-case rollouts from the six start states that collide: {result['counterexamples']}")
-    typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; cache {result['cache']}")
+    for name, L in result.get("lights", {}).items():
+        typer.echo(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights on "
+                   f"{100 * L['lights_on_fraction']:.0f} % of the time (always on: {L['always_on_collisions']} "
+                   "collisions)")
+    nom = result["nn_nominal"]
+    typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 reach the "
+               f"goal, {nom['collisions']}/6 collide; cache {result['cache']}")
     typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-    typer.echo(f"results: {out}/summary.json, {out}/brts.png, {out}/counterexamples.png")
+    typer.echo(f"results: {out}/report.html, {out}/summary.json and the PNG figures there")
 
 
 @app.command()
 def compare(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer labels, fewer immrax boxes."),
-            no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the MPC labels and the NN."),
+            no_cache: bool = typer.Option(False, "--no-cache", help=NO_CACHE_HELP),
             horizons: Optional[str] = typer.Option(None, "--horizons", help="Comma-separated horizons T (s)."),
-            out: Optional[str] = typer.Option(None, "--out", help="Run directory (default runs/compare-<time>)."),
-            as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON.")):
+            out: Optional[str] = _out_option("compare"),
+            as_json: bool = JSON_OPTION):
     """HJ verification vs set-based verification (immrax) on one network: the paper's appendix table."""
     from dataclasses import replace
 

@@ -44,11 +44,17 @@ class Rollout:
 
     @property
     def collided(self) -> bool:
-        return bool(np.min(self.l) <= 0)
+        # nanmin: a trajectory that later leaves the domain (a table controller is undefined
+        # there, l becomes NaN) still counts the collision it had before
+        return bool(np.nanmin(self.l) <= 0) if np.any(np.isfinite(self.l)) else False
 
     @property
     def min_l(self) -> float:
-        return float(np.min(self.l))
+        return float(np.nanmin(self.l)) if np.any(np.isfinite(self.l)) else float("nan")
+
+    @property
+    def left_domain(self) -> bool:
+        return bool(np.any(~np.isfinite(self.x)))
 
     def to_dict(self) -> dict:
         return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "l")} | {
@@ -115,13 +121,34 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
     return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label)
 
 
+def worst_error(dynamics, pi, p, x, eb, signs, search: bool):
+    """The error in the box |e| <= eb minimising p . G(x) pi(x + e) (traceable): the best
+    corner, then for non-monotone laws (networks, tables) a short projected-gradient
+    search inside the box from it, kept only if it improves. p: grad V at x (n,)."""
+    Gx = dynamics.G(x, 0.0, *dynamics._args())
+    cands = signs * eb
+    score = lambda e: p @ Gx @ pi(x + e)
+    e = cands[jnp.argmin(jax.vmap(score)(cands))]
+    if search:
+        g_score = jax.grad(score)
+        e_s = e
+        for _ in range(8):
+            e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
+        e = jnp.where(score(e_s) < score(e), e_s, e)
+    return e
+
+
+def corner_signs(n: int):
+    return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
+
+
 def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
     args = dynamics._args()
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
     f = lambda x, u, d: dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u + (
         0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
-    signs = jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
+    signs = corner_signs(n)
     has_d = dynamics.Gd is not None and policy == "worst"
 
     @jax.jit
@@ -132,19 +159,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
             if policy == "worst":
                 p = grid.interpolate(grads[k], x, out_of_bounds="nan")
                 p = jnp.where(jnp.isfinite(p), p, 0.0)
-                Gx = dynamics.G(x, 0.0, *args)
-                cands = signs * eb
-                score = lambda e: p @ Gx @ pi(x + e)
-                scores = jax.vmap(score)(cands)
-                e = cands[jnp.argmin(scores)]
-                if search:
-                    # non-monotone laws (networks, tables): projected-gradient search inside the
-                    # box from the best corner; kept only if it improves
-                    g_score = jax.grad(score)
-                    e_s = e
-                    for _ in range(8):
-                        e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
-                    e = jnp.where(score(e_s) < score(e), e_s, e)
+                e = worst_error(dynamics, pi, p, x, eb, signs, search)
                 if has_d:
                     c = p @ dynamics.Gd(x, 0.0, *args)
                     lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)

@@ -3,13 +3,25 @@ artefacts (MPC tables, trained nets) and atomic writes of JSON and figures."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import time
 
 import numpy as np
 
-__all__ = ["key", "cached", "save_npz", "save_json", "save_figure"]
+__all__ = ["key", "cached", "save_npz", "save_json", "save_figure", "stage"]
+
+
+@contextlib.contextmanager
+def stage(timings: dict, name: str):
+    """Time a stage of a run into ``timings[name + "_s"]`` (seconds)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[name + "_s"] = time.perf_counter() - t0
 
 
 def key(*parts) -> str:

@@ -8,9 +8,12 @@ This module computes: the MPC expert's table (batched JAX solver, deterministic,
 the grid extended by the largest error), the imitation NN (2 x 128 ReLU on
 (p_x, p_y, sin theta, cos theta)), both control sets on the state-time grid, the BRTs
 for T = 1..5 s with their volumes, a Monte Carlo baseline and the adversarial
-falsifier on the theta = 0 slice with soundness counts. Expensive artefacts are cached
-by a hash of everything they depend on. Not yet here (see the issue): the
-counterexample figures from the six start states and the lights policy.
+falsifier on the theta = 0 slice with soundness counts, worst-case rollouts from the six
+start states, NN rollouts under perfect estimation, and the lights policy (one BRT per
+lights-off horizon, simulated as one compiled scan). Figures and the HTML report are in
+``rover_report``. Expensive artefacts are cached by a hash of everything they depend on;
+the lights horizons, NN bound tiles and falsifier batches are units of
+``rovercore.parallel`` (resumable).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ __all__ = ["RoverConfig", "run", "quick"]
 
 OBSTACLES = ((3.0, 2.0, 1.0), (6.0, -1.0, 0.3), (9.0, 0.8, 0.5), (12.0, -1.5, 0.7), (14.0, 1.0, 0.4),
              (17.0, -0.5, 0.6), (18.5, 1.5, 0.4))
+GOAL = (20.0, 0.0)
 STARTS = ((4.00, 0.50, 0.0), (4.35, 1.57, 0.0), (12.14, 0.77, 0.0), (14.30, -0.55, 0.0), (13.89, 3.56, 0.0),
           (9.60, 2.30, 0.0))
 
@@ -57,6 +61,10 @@ class RoverConfig:
     lights: bool = True
     lights_taus: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
     lights_duration: float = 20.0
+    nominal_duration: float = 30.0  # NN rollouts under perfect estimation (s)
+    goal_radius: float = 0.5  # m: a rollout that comes this close to the goal reaches it
+    nn_figure_time: float = 1.5  # s: the time slice of the NN bound figure (the paper's)
+    exact_counterexamples: bool = True  # MPC: the table's extreme nodes (exact provenance), not corners + search
     cache_dir: str | None = "runs/cache"
     seed: int = 0
     # where the units run (rovercore.parallel): "auto", "inprocess", "local" or an address
@@ -66,9 +74,9 @@ class RoverConfig:
 
 
 def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
-    return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(64, 64), nn_epochs=15, mc_states=12,
+    return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(128, 128), nn_epochs=30, mc_states=12,
                    mc_samples=100, adversarial_iterations=25, dt=0.02, lights_taus=(1.0, 2.0, 3.0, 4.0, 5.0),
-                   lights_duration=10.0)
+                   lights_duration=10.0, exact_counterexamples=False)
 
 
 def failure(x):
@@ -156,12 +164,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     T_max = max(cfg.horizons)
     cs_times = np.linspace(0.0, T_max, cfg.time_slices)
 
-    t0 = time.perf_counter()
-    table, hit = mpc_table(cfg)
-    timings["mpc_table_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    net, nn_report, nn_hit = nn_policy(cfg, table)
-    timings["nn_training_s"] = time.perf_counter() - t0
+    with cache.stage(timings, "mpc_table"):
+        table, hit = mpc_table(cfg)
+    with cache.stage(timings, "nn_training"):
+        net, nn_report, nn_hit = nn_policy(cfg, table)
 
     controllers = {"mpc": table, "nn": net}
     sets, vols, vers = {}, {}, {}
@@ -212,11 +218,25 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         ces[name] = []
         for x0 in STARTS:
             r = rollout(dyn, ctrl, err, failure, np.asarray(x0), T_max, policy="worst",
-                        verification=vers[(name, T_max)], dt=cfg.dt)
+                        verification=vers[(name, T_max)], dt=cfg.dt, fast=not cfg.exact_counterexamples)
             ces[name].append({"x0": list(x0), "collided": r.collided, "min_l": r.min_l, "policy": r.policy,
                               "value_x0": float(vers[(name, T_max)].at(np.asarray(x0))),
                               "x": r.x.tolist(), "x_hat": r.x_hat.tolist()})
     timings["counterexamples_s"] = time.perf_counter() - t0
+    # the NN under perfect estimation: it should reach the goal around the obstacles
+    t0 = time.perf_counter()
+    from ..errors import BoxError
+
+    nominal = []
+    for x0 in STARTS:
+        r = rollout(dyn, net, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.nominal_duration,
+                    policy="zero", dt=cfg.dt)
+        d_goal = np.hypot(r.x[:, 0] - GOAL[0], r.x[:, 1] - GOAL[1])
+        reached = bool(np.nanmin(d_goal) <= cfg.goal_radius)
+        end = int(np.argmax(d_goal <= cfg.goal_radius)) + 1 if reached else len(r.x)  # the run ends at the goal
+        nominal.append({"x0": list(x0), "collided": bool(np.nanmin(r.l[:end]) <= 0), "reached_goal": reached,
+                        "x": r.x[:end].tolist()})
+    timings["nn_nominal_s"] = time.perf_counter() - t0
     lights = {}
     if cfg.lights:
         t0 = time.perf_counter()
@@ -232,20 +252,30 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
+        "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
+                       "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
+                       "goal_radius_m": cfg.goal_radius},
         "rollouts": ces,
         "lights": {k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in lights.items()},
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
-        "not_yet": ["NN bound/nominal figure and NN rollouts under perfect estimation", "HTML report",
-                    "lights-policy figure"],
         "config": asdict(cfg),
     }
     timings["total_s"] = time.perf_counter() - t_all
     summary["timings"] = timings
     if out is not None:
         os.makedirs(out, exist_ok=True)
-        _figure_brts(out, grid, vers, cfg)
-        _figure_rollouts(out, ces)
+        from . import rover_report as rep
+
+        t0 = time.perf_counter()
+        figs = [_figure_brts(out, grid, vers, cfg), _figure_rollouts(out, ces),
+                rep.figure_nn(out, grid, net, sets["nn"], cfg.nn_figure_time, nominal, OBSTACLES, GOAL),
+                rep.figure_mc(out, grid, ver, states, mc, adv, cfg.mc_states, OBSTACLES, GOAL)]
+        if lights:
+            figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL))
+            cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
+        summary["timings"]["report_s"] = time.perf_counter() - t0
+        rep.write_html(out, summary, figs)
         cache.save_json(summary, os.path.join(out, "summary.json"))
         summary["run_dir"] = out
     return summary
@@ -276,7 +306,7 @@ def _figure_brts(out, grid, vers, cfg):
     ax.set_ylabel("p_y (m)")
     ax.set_title("BRT boundaries at theta = 0 (lights off from t = 0)")
     ax.legend(fontsize=7, ncol=2)
-    cache.save_figure(fig, os.path.join(out, "brts.png"))
+    return cache.save_figure(fig, os.path.join(out, "brts.png"))
 
 
 def _figure_rollouts(out, ces):
@@ -302,7 +332,7 @@ def _figure_rollouts(out, ces):
         ax.set_xlabel("p_x (m)")
         ax.legend(fontsize=6)
     axes[0].set_ylabel("p_y (m)")
-    cache.save_figure(fig, os.path.join(out, "counterexamples.png"))
+    return cache.save_figure(fig, os.path.join(out, "counterexamples.png"))
 
 
 def _parallel(cfg: RoverConfig, out):
@@ -326,6 +356,95 @@ def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accu
                                accuracy=accuracy, progress=False, saved_slices=11))
 
 
+def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float) -> dict:
+    """The lights policy from every start at once, as one compiled scan (vmapped).
+
+    At each step with no off-period running: d = the largest tau with V_tau(x, 0) > 0; if
+    there is one the lights go off for d (error growing as rate * t from 0, the worst case
+    of V_tau at time to go d - t, as in ``rollout(policy="worst")``), else they stay on
+    for the step (zero error). The switch-on instant at the end of an off-period counts
+    one step of lights on.
+    """
+    import jax
+
+    from ..rollout import corner_signs, value_gradient, worst_error
+
+    grid = vers[taus[0]].grid
+    S = {len(vers[t].value.times) for t in taus}
+    if len(S) != 1:
+        raise ValueError(f"the lights-off value functions need the same number of saved slices, got {S}")
+    n = grid.ndim
+    V0 = jnp.asarray(np.stack([np.asarray(vers[t].value.values[-1]) for t in taus]), jnp.float32)
+    grads = jnp.asarray(np.stack([np.stack([value_gradient(grid, np.asarray(v)) for v in vers[t].value.values])
+                                  for t in taus]), jnp.float32)
+    s_times = jnp.asarray(np.stack([np.asarray(vers[t].value.times, float) for t in taus]), jnp.float32)
+    tau_arr = jnp.asarray(taus, jnp.float32)
+    tau_steps = jnp.asarray([int(round(t / dt)) for t in taus], jnp.int32)
+    K = int(round(duration / dt))
+    args = dyn._args()
+    u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
+    pi = lambda xh: jnp.clip(ctrl.one(xh), u_lo, u_hi)
+    f = lambda x, u: dyn.f0(x, 0.0, *args) + dyn.G(x, 0.0, *args) @ u
+    signs = corner_signs(n)
+    search = not getattr(ctrl, "monotone", False)
+    rate = jnp.asarray(rate, jnp.float32)
+    n_tau = len(taus)
+
+    def one(x0):
+        def step(carry, _):
+            x, rem, ti, el = carry
+            vals = jax.vmap(lambda V: grid.interpolate(V, x, out_of_bounds="nan"))(V0)
+            ok = jnp.where(jnp.isfinite(vals), vals > 0, False)
+            best = jnp.where(ok.any(), n_tau - 1 - jnp.argmax(ok[::-1]), -1)
+            start = (rem == 0) & (best >= 0)
+            rem = jnp.where(start, tau_steps[jnp.maximum(best, 0)], rem)
+            ti = jnp.where(start, best, ti)
+            el = jnp.where(start, 0, el)
+            off = rem > 0
+            t_el = el.astype(jnp.float32) * dt
+            s = t_el - tau_arr[ti]
+            st = s_times[ti]
+            k = jnp.argmin(jnp.where(st >= s - 1e-6, st - s, jnp.inf))
+            p = grid.interpolate(grads[ti, k], x, out_of_bounds="nan")
+            p = jnp.where(jnp.isfinite(p), p, 0.0)
+            e = jnp.where(off, worst_error(dyn, pi, p, x, rate * t_el, signs, search), 0.0)
+            u = pi(x + e)
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * dt * k1, u)
+            k3 = f(x + 0.5 * dt * k2, u)
+            k4 = f(x + dt * k3, u)
+            x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            rem_new = jnp.where(off, rem - 1, 0)
+            return (x_new, rem_new, ti, el + 1), (x_new, x + e, off, off & (rem_new == 0), failure(x_new), ti)
+
+        init = (x0, jnp.int32(0), jnp.int32(0), jnp.int32(0))
+        return jax.lax.scan(step, init, None, length=K)[1]
+
+    xs, xh, off, switch, ls, ti = (np.asarray(a) for a in jax.jit(jax.vmap(one))(
+        jnp.asarray(starts, jnp.float32)))
+    runs = []
+    for b, x0 in enumerate(starts):
+        X = np.concatenate([np.asarray(x0, np.float32)[None], xs[b]], 0)
+        on_pts = np.concatenate([X[:-1][~off[b]], xs[b][switch[b]]], 0)
+        segs, k = [], 0
+        while k < K:  # run-length segments of the lights state
+            j = k
+            while j < K and off[b, j] == off[b, k] and (not off[b, k] or ti[b, j] == ti[b, k]) and not (
+                    j > k and off[b, k] and switch[b, j - 1]):
+                j += 1
+            segs.append({"t0": k * dt, "duration": (j - k) * dt, "lights": "off" if off[b, k] else "on",
+                         **({"tau": float(taus[ti[b, k]])} if off[b, k] else {}),
+                         "min_l": float(np.nanmin(ls[b, k:j])) if np.isfinite(ls[b, k:j]).any() else None})
+            k = j
+        on_steps = int((~off[b]).sum()) + int(switch[b].sum())
+        fin = np.isfinite(ls[b])
+        runs.append({"x0": list(x0), "collided": bool(fin.any() and np.nanmin(ls[b]) <= 0),
+                     "left_domain": bool(not np.all(np.isfinite(X))), "segments": segs, "x": X.tolist(),
+                     "x_hat": xh[b].tolist(), "lights_on_points": on_pts.tolist(),
+                     "lights_on_fraction": on_steps / K})
+    return {"runs": runs}
+
+
 def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ctrl") -> dict:
     """The longest safe lights-off duration d(x) and its closed-loop test.
 
@@ -344,7 +463,13 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     T_on = max(cfg.horizons)
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
                    progress=False, saved_slices=2)
-    l_off = np.asarray(on.value.values[-1])  # lights-on value: its BRT is the new failure set
+    # the lights-on BRT is the new failure set, inflated by the grid's numerical error (one
+    # cell diagonal x |grad V|, the margin of the soundness reports): err towards "unsafe"
+    from ..rollout import value_gradient
+
+    v_on = np.asarray(on.value.values[-1])
+    margin = float(np.linalg.norm(grid.spacing)) * np.linalg.norm(value_gradient(grid, v_on), axis=-1)
+    l_off = v_on - margin
     from .. import parallel
     from ..verification import from_arrays
 
@@ -358,43 +483,14 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     res.raise_failed()
     vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
-
-    def d_of(x):
-        d = 0.0
-        for tau in taus:
-            if float(vers[tau].at(x, out_of_bounds="nan")) > 0:
-                d = tau
-        return d
-
-    runs, collisions, on_time = [], 0, 0.0
-    step_on = cfg.dt
-    for x0 in STARTS:
-        x = np.asarray(x0, float)
-        t, segs, hit, lights_on = 0.0, [], False, 0.0
-        while t < cfg.lights_duration - 1e-9 and not hit:
-            d_full = d_of(x)
-            if d_full < step_on:  # no safe off-time: keep the lights on for a step (zero error)
-                dur = min(step_on, cfg.lights_duration - t)
-                r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, x, dur, policy="zero", dt=cfg.dt)
-                lights_on += dur
-                state = "on"
-            else:
-                dur = min(d_full, cfg.lights_duration - t)
-                if dur < cfg.dt:
-                    break
-                r = rollout(dyn, ctrl, err, failure, x, dur, policy="worst", verification=vers[d_full], dt=cfg.dt,
-                            fast=True)
-                lights_on += cfg.dt  # the switch-on instant that resets the error
-                state = "off"
-            hit = hit or r.collided
-            segs.append({"t0": t, "duration": dur, "lights": state})
-            x = r.x[-1]
-            t += dur
-        collisions += int(hit)
-        on_time += lights_on / max(t, 1e-9)
-        runs.append({"x0": list(x0), "collided": hit, "segments": segs})
+    sim = simulate_lights(dyn, ctrl, np.asarray(cfg.error_rate, np.float32), taus, vers, STARTS,
+                          cfg.lights_duration, cfg.dt)
+    runs = sim["runs"]
+    collisions = sum(r["collided"] for r in runs)
+    on_time = sum(r["lights_on_fraction"] for r in runs)
     always_on = sum(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
                             policy="zero", dt=cfg.dt).collided for x0 in STARTS)
     return {"collisions": collisions, "lights_on_fraction": on_time / len(STARTS), "runs": runs,
             "always_on_collisions": int(always_on), "always_on_fraction": 1.0, "taus": taus,
-            "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid)"}
+            "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "
+                    "the lights-off BRTs: the lights-on BRT inflated by one cell diagonal x |grad V|"}

@@ -170,12 +170,10 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
     horizons = tuple(sorted(float(T) for T in cfg.horizons))
     T_max = horizons[-1]
 
-    t0 = time.perf_counter()
-    data, data_hit = training_data(cfg)
-    timings["mpc_labels_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    net, nn_report, nn_hit = network(cfg, data)
-    timings["nn_training_s"] = time.perf_counter() - t0
+    with cache.stage(timings, "mpc_labels"):
+        data, data_hit = training_data(cfg)
+    with cache.stage(timings, "nn_training"):
+        net, nn_report, nn_hit = network(cfg, data)
 
     pipelines = {"rovercore": ("cells+box", "crown"), "box_crown": ("box", "crown"), "box_crown_ibp": ("box", "ibp")}
     masks, vers, answers = {}, {}, {}

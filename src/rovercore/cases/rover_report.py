@@ -1,0 +1,159 @@
+"""Figures and the HTML report of the rover case (``rovercore.cases.rover``).
+
+Every figure is written through a temporary name and a rename (``cache.save_figure``).
+"""
+
+from __future__ import annotations
+
+import html
+import os
+
+import numpy as np
+
+from . import cache
+
+__all__ = ["figure_nn", "figure_mc", "figure_lights", "write_html"]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _scene(ax, obstacles, goal, plt):
+    for (cx, cy, r) in obstacles:
+        ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.5))
+    ax.plot(*goal, "*", color="gold", ms=12, mec="k")
+    ax.set_aspect("equal")
+    ax.set_xlim(0, 20)
+    ax.set_ylim(-5, 5)
+    ax.set_xlabel("p_x (m)")
+
+
+def figure_nn(out, grid, net, cs, t: float, nominal_runs, obstacles, goal) -> str:
+    """The NN's control-set lower bound, nominal output and upper bound over (p_x, p_y) at
+    theta = 0 and forward time t, and NN rollouts under perfect estimation."""
+    import jax.numpy as jnp
+
+    plt = _plt()
+    k0 = int(np.argmin(np.abs(grid.axes[2])))
+    ti = int(np.argmin(np.abs(np.asarray(cs.times) - t)))
+    lo = np.asarray(cs.lo[ti])[:, :, k0, 0]
+    hi = np.asarray(cs.hi[ti])[:, :, k0, 0]
+    X, Y = np.meshgrid(grid.axes[0], grid.axes[1], indexing="ij")
+    nom = np.clip(np.asarray(net(jnp.asarray(np.stack([X, Y, np.zeros_like(X)], -1), jnp.float32)))[..., 0], -1, 1)
+    fig, axes = plt.subplots(2, 2, figsize=(13, 6.5), layout="constrained")
+    for ax, (title, F) in zip(axes.flat, (("lower bound", lo), ("nominal output", nom), ("upper bound", hi))):
+        im = ax.pcolormesh(grid.axes[0], grid.axes[1], F.T, vmin=-1, vmax=1, cmap="coolwarm", shading="auto")
+        _scene(ax, obstacles, goal, plt)
+        ax.set_title(f"NN {title}, theta = 0, t = {float(np.asarray(cs.times)[ti]):.2f} s")
+        ax.set_ylabel("p_y (m)")
+    fig.colorbar(im, ax=axes[:, 0].tolist() + [axes[0, 1]], label="turn rate w (rad/s)", shrink=0.8)
+    ax = axes[1, 1]
+    _scene(ax, obstacles, goal, plt)
+    for k, r in enumerate(nominal_runs):
+        x = np.asarray(r["x"])
+        ax.plot(x[:, 0], x[:, 1], color=plt.get_cmap("tab10")(k),
+                label=f"start {k + 1}: " + ("collides" if r["collided"] else
+                                            "reaches goal" if r["reached_goal"] else "safe, goal not reached"))
+        ax.plot(*r["x0"][:2], "o", color=plt.get_cmap("tab10")(k))
+    ax.set_title("NN under perfect estimation")
+    ax.legend(fontsize=6)
+    return cache.save_figure(fig, os.path.join(out, "nn_bounds.png"))
+
+
+def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal) -> str:
+    """The T-max value function at theta = 0 with our BRT boundary and the Monte Carlo and
+    adversarial unsafe boundaries on the sampled states."""
+    plt = _plt()
+    k0 = int(np.argmin(np.abs(grid.axes[2])))
+    V = np.asarray(ver.value.values[-1])[:, :, k0]
+    fig, ax = plt.subplots(figsize=(11, 5.2), layout="constrained")
+    lim = float(np.max(np.abs(V)))
+    im = ax.pcolormesh(grid.axes[0], grid.axes[1], V.T, cmap="RdBu", vmin=-lim, vmax=lim, shading="auto")
+    fig.colorbar(im, ax=ax, label=f"V(x, 0), horizon {ver.horizon:g} s")
+    ax.contour(grid.axes[0], grid.axes[1], V.T, levels=[0.0], colors="k", linewidths=1.5)
+    xs = np.linspace(0, 20, n_side)
+    ys = np.linspace(-5, 5, n_side)
+    for res, col, name in ((mc, "lime", "Monte Carlo"), (adv, "magenta", "adversarial")):
+        M = np.zeros((n_side, n_side))
+        ix = np.clip(np.rint((states[:, 0] - xs[0]) / (xs[1] - xs[0])).astype(int), 0, n_side - 1)
+        iy = np.clip(np.rint((states[:, 1] - ys[0]) / (ys[1] - ys[0])).astype(int), 0, n_side - 1)
+        M[ix, iy] = res.falsified.astype(float)
+        M[M == 0] = 0.0
+        if M.any():
+            ax.contour(xs, ys, M.T, levels=[0.5], colors=[col], linewidths=1.2, linestyles="--")
+        ax.plot([], [], "--", color=col, label=f"{name}: unsafe states found")
+    ax.plot([], [], "k-", label="rovercore BRT boundary (V = 0)")
+    _scene(ax, obstacles, goal, plt)
+    ax.set_ylabel("p_y (m)")
+    ax.set_title("MPC, lights off: value function, BRT and sampling baselines at theta = 0")
+    ax.legend(fontsize=7, loc="lower left")
+    return cache.save_figure(fig, os.path.join(out, "monte_carlo.png"))
+
+
+def figure_lights(out, lights: dict, obstacles, goal) -> str:
+    """Lights-policy rollouts (worst-case errors while off); yellow dots: lights switched on."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(lights), figsize=(7 * len(lights), 4.2), squeeze=False, layout="constrained")
+    for ax, (name, L) in zip(axes.flat, lights.items()):
+        _scene(ax, obstacles, goal, plt)
+        for k, r in enumerate(L["runs"]):
+            x = np.asarray(r["x"])
+            ax.plot(x[:, 0], x[:, 1], color=plt.get_cmap("tab10")(k), lw=1.2,
+                    label=f"start {k + 1}" + (" (collides)" if r["collided"] else ""))
+            p = np.asarray(r["lights_on_points"]).reshape(-1, 3)
+            if len(p):
+                ax.plot(p[:, 0], p[:, 1], "o", color="yellow", mec="k", mew=0.4, ms=4)
+        ax.plot([], [], "o", color="yellow", mec="k", label="lights on")
+        ax.set_title(f"{name.upper()} lights policy: {L['collisions']} collisions, lights on "
+                     f"{100 * L['lights_on_fraction']:.0f} % of the time")
+        ax.set_ylabel("p_y (m)")
+        ax.legend(fontsize=6)
+    return cache.save_figure(fig, os.path.join(out, "lights.png"))
+
+
+def write_html(out, summary: dict, figures: list[str]) -> str:
+    esc = html.escape
+    vol = summary["brt_volume"]
+    Ts = list(vol["mpc"])
+    rows = "".join(f"<tr><td>{T}</td><td>{vol['mpc'][T]:.2f}</td><td>{vol['nn'][T]:.2f}</td></tr>" for T in Ts)
+
+    def counts(d):
+        return (f"{d['falsified']} of {d['states']} states falsified; {d['falsified_outside_brt']} outside the BRT "
+                f"(beyond the grid margin {d['margin']:.3f}; must be 0); {d['brt_not_falsified']} BRT states not "
+                "falsified")
+
+    lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs, "
+                     f"lights on {100 * v['lights_on_fraction']:.1f} % of the time (always on: "
+                     f"{v['always_on_collisions']} collisions)</li>" for k, v in summary.get("lights", {}).items())
+    t = summary["timings"]
+    imgs = "".join(f'<p><img src="{esc(os.path.basename(f))}" style="max-width:100%"></p>' for f in figures)
+    doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>rovercore rover</title>
+<style>body{{font-family:sans-serif;max-width:70em;margin:auto}} td,th{{padding:2px 10px;text-align:right}}
+table{{border-collapse:collapse}} tr:nth-child(even){{background:#f2f2f2}}</style></head><body>
+<h1>Rover navigation in the dark</h1>
+<p>Dubins rover, 7 obstacles, perception error growing as {esc(str(summary['config']['error_rate']))} t.
+Grid {esc(str(summary['grid']['shape']))}, {esc(summary['accuracy'])}.</p>
+<h2>BRT volumes (m<sup>2</sup> rad)</h2><table><tr><th>T (s)</th><th>MPC</th><th>NN</th></tr>{rows}</table>
+<p>MPC: {esc(summary['answer']['mpc'])}.<br>NN: {esc(summary['answer']['nn'])}.<br>
+Both BRTs are conservative (sound over-approximations) up to the grid's numerical error.</p>
+<h2>Baselines on the theta = 0 slice (MPC, {summary['mc']['samples']} samples per state)</h2>
+<ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>adversarial: {esc(counts(summary['adversarial']))}</li>
+<li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
+<h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
+{esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
+<h2>NN imitation</h2><p>Validation MSE {summary['nn_mse']:.4f}; under perfect estimation
+{summary['nn_nominal']['reached_goal']} of 6 runs reach the goal, {summary['nn_nominal']['collisions']} collide.</p>
+<h2>Lights policy</h2><ul>{lights}</ul>
+{imgs}
+<p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
+    path = os.path.join(out, "report.html")
+    with open(path + ".tmp", "w") as fh:
+        fh.write(doc)
+    os.replace(path + ".tmp", path)
+    return path
