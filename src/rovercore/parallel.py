@@ -154,7 +154,12 @@ def describe_scheduler(scheduler: str | None) -> str:
 
 
 def _client(scheduler, n_workers):
+    import logging
+
     from dask.distributed import Client, LocalCluster
+
+    # distributed logs every connection at INFO in this process; keep the terminal for our progress
+    logging.getLogger("distributed").setLevel(logging.WARNING)
 
     if scheduler == "local":
         # loopback only, no dashboards (nothing to open, no port clashes between runs)
