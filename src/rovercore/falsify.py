@@ -243,15 +243,11 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     K = int(round(T / dt))
     if K <= 0:
         raise ValueError(f"horizon ({T} s) must be at least one step dt = {dt} s")
-    from .rollout import value_gradient
+    from .rollout import saved_slice_indices, value_gradient
 
     vf = verification.value
     grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
-    s_times = np.asarray(vf.times, float)
-    ts = np.arange(K) * dt
-    # the saved slice at or after solver time s = t - T (time to go T - t)
-    idx = jnp.asarray([int(np.argmin(np.where(s_times >= t - T - 1e-9, s_times - (t - T), np.inf))) for t in ts],
-                      jnp.int32)
+    idx = jnp.asarray(saved_slice_indices(vf.times, np.arange(K) * dt, T), jnp.int32)
     ebar = _ebar_schedule(err, K, dt, n)
     keys = jax.random.split(jax.random.PRNGKey(0), K)
     if search is None:

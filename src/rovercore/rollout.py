@@ -73,6 +73,14 @@ def value_gradient(grid: Grid, values: np.ndarray) -> np.ndarray:
     return np.stack(out, -1)
 
 
+def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
+    """For forward times ts (s), the index of the saved slice at or after solver time
+    s = t - horizon (time to go horizon - t): the value the worst-case policy uses."""
+    st = np.asarray(solver_times, float)
+    return np.asarray([int(np.argmin(np.where(st >= t - horizon - 1e-9, st - (t - horizon), np.inf)))
+                       for t in np.asarray(ts, float)], np.int64)
+
+
 def _rk4(f, x, dt):
     k1 = f(x)
     k2 = f(x + 0.5 * dt * k1)
@@ -96,12 +104,7 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         vf = verification.value
         grid = vf.grid
         grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
-        s_times = np.asarray(vf.times, float)
-        idx = []
-        for t in ts[:-1]:
-            s = t - verification.horizon
-            idx.append(int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf))))
-        idx = jnp.asarray(idx, jnp.int32)
+        idx = jnp.asarray(saved_slice_indices(vf.times, ts[:-1], verification.horizon), jnp.int32)
     else:
         grads = jnp.zeros((1,) + (1,) * n + (n,), jnp.float32)
         idx = jnp.zeros(K, jnp.int32)
@@ -170,11 +173,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
             else:
                 e = jnp.zeros(n, jnp.float32)
             u = pi(x + e)
-            k1 = f(x, u, d)
-            k2 = f(x + 0.5 * dt * k1, u, d)
-            k3 = f(x + 0.5 * dt * k2, u, d)
-            k4 = f(x + dt * k3, u, d)
-            x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x_new = _rk4(lambda y: f(y, u, d), x, dt)
             return x_new, (x_new, x + e, u, e, failure(x_new))
 
         return jax.lax.scan(step, x0, (ebar, idx, keys))[1]

@@ -4,7 +4,6 @@ artefacts (MPC tables, trained nets) and atomic writes of JSON and figures."""
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import time
@@ -26,7 +25,9 @@ def stage(timings: dict, name: str):
 
 def key(*parts) -> str:
     """A short hash of everything an artefact depends on."""
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    from ..parallel import job_key
+
+    return job_key(*parts)  # one hashing rule for caches and unit files (arrays by digest)
 
 
 def cached(cache_dir: str | None, name: str, k: str, compute, save, load):

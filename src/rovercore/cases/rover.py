@@ -18,7 +18,6 @@ the lights horizons, NN bound tiles and falsifier batches are units of
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -122,7 +121,7 @@ def mpc_table(cfg: RoverConfig):
 def nn_policy(cfg: RoverConfig, table: TabulatedController):
     from ..controllers.training import fit_mlp
 
-    key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, hashlib.sha256(np.asarray(table.table).tobytes()).hexdigest())
+    key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(table.table))
     report = {}
 
     def compute():
@@ -197,8 +196,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     states = states[np.asarray(jax.vmap(failure)(jnp.asarray(states, jnp.float32))) > 0]
     ver = vers[("mpc", T_max)]
     par = _parallel(cfg, out)
-    mkey = cache.key("rover-mc", _digest(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
-                     hashlib.sha256(states.tobytes()).hexdigest()[:16])
+    mkey = cache.key("rover-mc", _fingerprint(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
+                     states)
     mc = falsify.in_batches("monte_carlo", dyn, table, err, failure, states, T_max, samples=cfg.mc_samples,
                             dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
     rep_mc = falsify.soundness_report(ver, mc)
@@ -340,11 +339,11 @@ def _parallel(cfg: RoverConfig, out):
     return {"scheduler": cfg.scheduler, "run_dir": out, "resume": cfg.resume}
 
 
-def _digest(ctrl) -> str:
+def _fingerprint(ctrl):
+    """What a controller's results depend on, for cache keys (arrays enter by digest)."""
     if isinstance(ctrl, TabulatedController):
-        return hashlib.sha256(np.asarray(ctrl.table).tobytes()).hexdigest()[:16]
-    return hashlib.sha256(b"".join(np.asarray(W).tobytes() + np.asarray(b).tobytes()
-                                   for W, b in ctrl.weights)).hexdigest()[:16]
+        return np.asarray(ctrl.table)
+    return [(np.asarray(W), np.asarray(b)) for W, b in ctrl.weights]
 
 
 def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy) -> dict:
@@ -367,7 +366,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     """
     import jax
 
-    from ..rollout import corner_signs, value_gradient, worst_error
+    from ..rollout import _rk4, corner_signs, value_gradient, worst_error
 
     grid = vers[taus[0]].grid
     S = {len(vers[t].value.times) for t in taus}
@@ -409,11 +408,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
             p = jnp.where(jnp.isfinite(p), p, 0.0)
             e = jnp.where(off, worst_error(dyn, pi, p, x, rate * t_el, signs, search), 0.0)
             u = pi(x + e)
-            k1 = f(x, u)
-            k2 = f(x + 0.5 * dt * k1, u)
-            k3 = f(x + 0.5 * dt * k2, u)
-            k4 = f(x + dt * k3, u)
-            x_new = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            x_new = _rk4(lambda y: f(y, u), x, dt)
             rem_new = jnp.where(off, rem - 1, 0)
             return (x_new, rem_new, ti, el + 1), (x_new, x + e, off, off & (rem_new == 0), failure(x_new), ti)
 
@@ -474,7 +469,7 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     from ..verification import from_arrays
 
     units = [parallel.Unit(f"lights-{name}-tau{tau:g}", {"tau": float(tau)}) for tau in cfg.lights_taus]
-    key = cache.key("rover-lights", name, _digest(ctrl), cfg.error_rate, cfg.grid, cfg.accuracy, cfg.time_slices,
+    key = cache.key("rover-lights", name, _fingerprint(ctrl), cfg.error_rate, cfg.grid, cfg.accuracy, cfg.time_slices,
                     T_on)
     res = parallel.run_units(lights_unit, units, out, key=key, shared={
         "dynamics": dyn, "controller": ctrl, "error": err, "grid": grid, "l_off": l_off, "control_set": cs,

@@ -111,10 +111,8 @@ def network(cfg: SetComparisonConfig, data):
     from ..controllers import MLPController
     from ..controllers.training import fit_mlp
 
-    import hashlib
-
-    digest = hashlib.sha256(np.asarray(data["X"]).tobytes() + np.asarray(data["Y"]).tobytes()).hexdigest()
-    k = cache.key("set-comparison-nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, digest)
+    k = cache.key("set-comparison-nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(data["X"]),
+                  np.asarray(data["Y"]))
     path = None if cfg.cache_dir is None else os.path.join(cfg.cache_dir, f"setcmp-nn-{k}")
     if path and os.path.exists(path + ".npz"):
         return MLPController.load(path + ".npz"), json.load(open(path + ".json")), True
