@@ -34,6 +34,28 @@ def test_mpc_is_deterministic_across_batchings_and_matches_scipy():
     assert max(worse) < 1e-3  # the batched solver is never meaningfully worse
 
 
+def test_mpc_nearest_obstacles_is_exact_and_guarded():
+    from dataclasses import replace
+
+    mpc = RoverMPC(obstacles=rover.OBSTACLES)
+    rng = np.random.default_rng(1)
+    X = rng.uniform([-1, -5.5, -np.pi], [21, 5.5, np.pi], (256, 3)).astype(np.float32)
+    u4, c4 = mpc.table(X, progress=False)
+    u7, c7 = replace(mpc, nearest_obstacles=7).table(X, progress=False)
+    np.testing.assert_allclose(u4, u7, atol=1e-6)
+    np.testing.assert_allclose(c4, c7, rtol=1e-6)
+    assert float(jnp.max(mpc.truncation_bound(X))) < 1e-9
+    # the bound really bounds the dropped terms: full cost minus truncated cost at random sequences
+    U = rng.uniform(-1, 1, (256, 5)).astype(np.float32)
+    full = jax.vmap(mpc.cost)(jnp.asarray(U), jnp.asarray(X))
+    part = jax.vmap(lambda u, x: mpc.cost(u, x, mpc.nearest(x)))(jnp.asarray(U), jnp.asarray(X))
+    assert np.all(np.asarray(full - part) <= np.asarray(mpc.truncation_bound(X)) + 1e-4 * np.abs(np.asarray(full)))
+    with pytest.raises(ValueError, match="nearest_obstacles"):
+        replace(mpc, nearest_obstacles=1).table(X, progress=False)
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        mpc.table(np.full((4, 3), np.nan), progress=False)
+
+
 TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5, mc_states=5,
             mc_samples=10, adversarial_iterations=10, dt=0.05, lights_taus=(1.0, 2.0), lights_duration=4.0,
             progress=False)
