@@ -73,3 +73,48 @@ def test_batches_of_states_equal_one_call(method):
             np.testing.assert_array_equal(parts.snapshots[k], whole.snapshots[k])
         # the running minimum is monotone in the number of samples
         assert np.all(parts.snapshots[100] <= parts.snapshots[10])
+
+
+def test_dubins_exact_step_matches_fine_rk4():
+    import jax
+
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car()
+    rng = np.random.default_rng(0)
+    for dt in (0.01, 0.3, 2.0):  # small arcs (the series) and large ones (sin z / z)
+        x = jnp.asarray(rng.uniform([-5, -5, -np.pi], [5, 5, np.pi], (64, 3)), jnp.float32)
+        u = jnp.asarray(rng.uniform(-1, 1, (64, 1)), jnp.float32).at[0].set(0.0)
+        exact = jax.vmap(lambda a, b: dyn.exact_step(a, b, dt, *dyn._args()))(x, u)
+        y = np.asarray(x, np.float64)
+        h = dt / 2000
+        for _ in range(2000):  # RK4 in float64 with tiny steps as the reference
+            f = lambda z: np.stack([np.cos(z[:, 2]), np.sin(z[:, 2]), np.asarray(u[:, 0], np.float64)], -1)
+            k1 = f(y); k2 = f(y + h / 2 * k1); k3 = f(y + h / 2 * k2); k4 = f(y + h * k3)
+            y = y + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        np.testing.assert_allclose(np.asarray(exact), y, atol=2e-5 * max(1.0, dt))
+
+
+def test_monte_carlo_signal_reproduces_its_minimum_and_keeps_collisions_before_nan():
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car()
+    obs = (3.0, 0.0, 0.5)
+    failure = lambda x: jnp.sqrt((x[0] - obs[0]) ** 2 + (x[1] - obs[1]) ** 2) - obs[2]
+
+    class Straight:  # drives straight; NaN (outside its domain) once p_x > 4
+        monotone = True
+
+        def one(self, xhat):
+            return jnp.where(xhat[0] > 4.0, jnp.nan, 0.0) * jnp.ones(1)
+
+    states = np.array([[1.0, 0.0, 0.0], [1.0, 2.0, 0.0], [1.0, 0.45, 0.0]], np.float32)
+    r = falsify.monte_carlo(dyn, Straight(), rc.BoxError([0.2, 0.2, 0.05]), failure, states, 5.0, samples=20,
+                            progress=False)
+    # state 0 drives through the obstacle, then leaves the controller's domain: still falsified
+    assert r.falsified[0] and not r.falsified[1]
+    for i in range(3):
+        m, _ = falsify.simulate(dyn, Straight(), failure, jnp.asarray(states[i]), jnp.asarray(r.errors[i]), r.dt)
+        assert float(m) == pytest.approx(float(r.min_l[i]), abs=1e-6)
+    e = r.errors.reshape(-1, 3) / np.array([0.2, 0.2, 0.05])
+    assert np.all(np.abs(e) <= 1 + 1e-6) and np.abs(e).mean() == pytest.approx(0.5, abs=0.05)  # uniform in the box

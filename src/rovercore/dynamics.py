@@ -71,7 +71,9 @@ class ControlAffineDynamics:
         control: "max" or "min" (what the control does to the value).
         disturbance: "min" or "max".
         params: optional pytree of arrays passed as a third argument to f0, G, Gd.
-        n: state dimension (inferred by the solver from the grid when None).
+        exact_step: optional closed-form flow under a control held over a step,
+            (x (n,), u (m,), dt, *params) -> x(t + dt); the falsifiers use it instead of
+            RK4 (exact and about 3x cheaper for the Dubins car).
     """
 
     f0: Callable = field(metadata=dict(static=True))
@@ -84,6 +86,7 @@ class ControlAffineDynamics:
     control: str = field(default="max", metadata=dict(static=True))
     disturbance: str = field(default="min", metadata=dict(static=True))
     params: Any = None
+    exact_step: Callable | None = field(default=None, metadata=dict(static=True))
 
     def __post_init__(self):
         if self.control not in ("max", "min") or self.disturbance not in ("max", "min"):

@@ -2,11 +2,16 @@
 
 They give the other side of the answer: a state falsified here is proven unsafe (a
 concrete trajectory enters {l <= 0}), so the true BRT contains it; the BRT of
-verify() must then contain it too (soundness). Both are vectorised over states and
-samples in JAX and use RK4 with the error held over each step (dt, default 0.01 s).
+verify() must then contain it too (soundness). They are vectorised over states and
+samples in JAX; the error is held over each step (dt, default 0.01 s) and the state
+follows the dynamics' exact flow when it has one (the Dubins car), else RK4.
 
 * ``monte_carlo``: N rollouts per state with e drawn uniformly in the box at every
   step (the paper's baseline); running minima are reported at N = 10, 100, 1000, ...
+  Its uniforms come from a hand-written counter hash evaluated inside the rollout
+  loop: jax.random's threefry (with one key per rollout and a (K, n) signal in memory)
+  cost more than the whole closed-loop step on a CPU, and 10^4 samples x 10^4 states
+  x 500 steps is the paper's default.
 * ``adversarial``: projected-gradient descent on a soft minimum of l along the
   rollout over the whole error signal, from several random starts; stronger than
   sampling.
@@ -48,14 +53,19 @@ class Falsification:
 
 
 def _closed_loop_step(dynamics, controller):
+    """x_{k+1} from x_k and the error e_k held over the step: the dynamics' exact flow
+    when it has one (``exact_step``), else RK4."""
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     args = dynamics._args()
+    exact = getattr(dynamics, "exact_step", None)
 
     def f(x, u):
         return dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u
 
     def step(x, e, dt):
         u = jnp.clip(controller.one(x + e), u_lo, u_hi)
+        if exact is not None:
+            return exact(x, u, dt, *args)
         k1 = f(x, u)
         k2 = f(x + 0.5 * dt * k1, u)
         k3 = f(x + 0.5 * dt * k2, u)
@@ -72,10 +82,34 @@ def simulate(dynamics, controller, failure, x0, errors, dt: float):
     def body(carry, e):
         x, m = carry
         x = step(x, e, dt)
-        return (x, jnp.minimum(m, failure(x))), failure(x)
+        lx = failure(x)
+        # fmin: a rollout that leaves the controller's domain (NaN from there on) keeps
+        # the collision it may have had before
+        return (x, jnp.fmin(m, lx)), lx
 
     (_, m), ls = jax.lax.scan(body, (x0, failure(x0)), errors)
     return m, ls
+
+
+def _hash32(h):
+    """A 32-bit integer mix (Wellons' lowbias32): counter -> well-spread bits, elementwise."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x7FEB352D)
+    h = h ^ (h >> 15)
+    h = h * jnp.uint32(0x846CA68B)
+    return h ^ (h >> 16)
+
+
+def _stream(seed, sid, j):
+    """The counter base of (seed, state id, sample id): one 32-bit word per rollout."""
+    h = _hash32(jnp.uint32(seed) * jnp.uint32(0x9E3779B9) + jnp.asarray(sid).astype(jnp.uint32))
+    return _hash32(h ^ (jnp.asarray(j).astype(jnp.uint32) * jnp.uint32(0x85EBCA6B)))
+
+
+def _uniform_pm1(base, k, n):
+    """n uniforms on [-1, 1) (a 2^24 lattice) for step k of the rollout with counter base ``base``."""
+    c = _hash32(base + jnp.asarray(k).astype(jnp.uint32) * jnp.uint32(n) + jnp.arange(n, dtype=jnp.uint32))
+    return (c >> 8).astype(jnp.float32) * jnp.float32(2.0 / 16777216.0) - 1.0
 
 
 def _ebar_schedule(error, K, dt, n):
@@ -85,14 +119,15 @@ def _ebar_schedule(error, K, dt, n):
 
 
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
-                dt: float = 0.01, seed: int = 0, batch: int = 4096, index_offset: int = 0,
+                dt: float = 0.01, seed: int = 0, batch: int = 32768, index_offset: int = 0,
                 progress: bool = True) -> Falsification:
     """Uniform random errors at every step; snapshots of the running minimum at 10^k samples.
 
-    The error signal of (state i, sample j) comes from a key of (seed, index_offset + i, j),
-    so a batch of states starting at ``index_offset`` gets exactly what the whole set
-    would (batches on Dask agree with one serial run). Memory is O(states): the minimum
-    runs over samples instead of keeping every sample's result.
+    The error e_k of (state i, sample j) is a hash of (seed, index_offset + i, j, k), so a
+    batch of states starting at ``index_offset`` gets exactly what the whole set would
+    (batches on Dask agree with one serial run), and ``errors`` (B, K, n), the signal of
+    each state's best sample, reproduces its ``min_l`` through ``simulate``. Memory is
+    O(states): the minimum runs over samples instead of keeping every sample's result.
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
@@ -100,16 +135,26 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     if K <= 0 or samples < 1:
         raise ValueError(f"need horizon >= dt ({dt} s) and samples >= 1, got {horizon}, {samples}")
     ebar = _ebar_schedule(error, K, dt, n)
-    key = jax.random.PRNGKey(seed)
+    step = _closed_loop_step(dynamics, controller)
 
     def signal(sid, j):
-        k = jax.random.fold_in(jax.random.fold_in(key, sid), j)
-        return jax.random.uniform(k, (K, n), minval=-1.0, maxval=1.0) * ebar
+        base = _stream(seed, sid, j)
+        return jax.vmap(lambda k: _uniform_pm1(base, k, n))(jnp.arange(K)) * ebar
 
-    @jax.jit
-    def run(xs, state_ids, sample_ids):
-        return jax.vmap(lambda x0, sid, j: simulate(dynamics, controller, failure, x0, signal(sid, j), dt)[0])(
-            xs, state_ids, sample_ids)
+    def one(x0, sid, j):
+        # the errors are drawn inside the loop from a counter hash (no (K, n) signal in
+        # memory, and several times cheaper than jax.random's threefry on a CPU)
+        base = _stream(seed, sid, j)
+
+        def body(carry, k):
+            x, m = carry
+            x = step(x, _uniform_pm1(base, k, n) * ebar[k], dt)
+            return (x, jnp.fmin(m, failure(x))), None
+
+        (_, m), _ = jax.lax.scan(body, (x0, failure(x0)), jnp.arange(K))
+        return m
+
+    run = jax.jit(jax.vmap(one))
 
     marks = []
     N = 10
@@ -131,17 +176,20 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     for j0, j1 in plan:
         for sidx in state_chunks:
             S = j1 - j0
-            st = np.tile(sidx, S)
-            sm = np.repeat(np.arange(j0, j1), len(sidx))
-            pad = batch - len(st)
+            # state-major: the samples of one state are neighbours in the batch, so their
+            # table lookups hit nearby memory
+            st = np.repeat(sidx, S)
+            sm = np.tile(np.arange(j0, j1), len(sidx))
+            # pad to a power of two (a few compiled shapes, little wasted work)
+            pad = min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
             if pad > 0:
                 st_p, sm_p = np.concatenate([st, np.repeat(st[-1:], pad)]), np.concatenate([sm, np.repeat(sm[-1:], pad)])
             else:
                 st_p, sm_p = st, sm
             out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
-            out = out.reshape(S, len(sidx))
-            arg = out.argmin(0)
-            m = out[arg, np.arange(len(sidx))]
+            out = out.reshape(len(sidx), S)
+            arg = out.argmin(1)
+            m = out[np.arange(len(sidx)), arg]
             better = m < min_l[sidx]  # strict: the first sample reaching the minimum wins
             min_l[sidx[better]] = m[better]
             best[sidx[better]] = j0 + arg[better]

@@ -142,7 +142,9 @@ class Grid:
         pos = (x - lo) / jnp.asarray(self.spacing, lo.dtype)
         per = np.array([self.is_periodic(i) for i in range(self.ndim)])
         if per.any():
-            pos = jnp.where(per, jnp.mod(pos, jnp.asarray(self.shape, pos.dtype)), pos)
+            # floor form, not jnp.mod: XLA's float remainder is a scalar library call on a CPU
+            n = jnp.asarray(self.shape, pos.dtype)
+            pos = jnp.where(per, pos - n * jnp.floor(pos / n), pos)
         return pos
 
     def in_domain(self, x) -> jax.Array:
@@ -211,7 +213,9 @@ class Grid:
                 n = self.shape[i]
                 j = base[..., i] + c
                 if self.is_periodic(i):
-                    j = jnp.mod(j, n)
+                    # base is in [0, n] (pos was wrapped): a select, not an integer modulo;
+                    # NaN states' indices are clipped into range (their result is NaN anyway)
+                    j = jnp.clip(jnp.where(j >= n, j - n, j), 0, n - 1)
                 else:
                     # A state exactly on hi has frac 0 at base n-1; clip only the
                     # index whose weight is zero there (and the weights of NaN states).

@@ -51,6 +51,18 @@ def _dubins_G(x, t, p):
     return jnp.array([[0.0], [0.0], [1.0]], dtype=x.dtype)
 
 
+def _dubins_exact_step(x, u, dt, p):
+    """The Dubins flow with w held for dt: an arc, p += v dt sinc(w dt / 2) (cos, sin)(theta + w dt / 2)."""
+    z = 0.5 * dt * u[0]
+    # sin(z) / z; its series to z^4 is exact in float32 for |z| < 0.05 (remainder < z^6 / 5040)
+    series = 1.0 - z * z / 6.0 + z ** 4 / 120.0
+    sinc = jnp.where(jnp.abs(z) < 0.05, series, jnp.sin(z) / jnp.where(jnp.abs(z) < 0.05, 1.0, z))
+    mid = x[2] + z
+    s = p["v"] * dt * sinc
+    return jnp.stack([x[0] + s * jnp.cos(mid), x[1] + s * jnp.sin(mid), x[2] + 2.0 * z])
+
+
 def dubins_car(v: float = 1.0, w_max: float = 1.0) -> ControlAffineDynamics:
     """Dubins car: (p_x [m], p_y [m], theta [rad]); p_x' = v cos, p_y' = v sin, theta' = w, |w| <= w_max."""
-    return ControlAffineDynamics(_dubins_f0, _dubins_G, [-w_max], [w_max], params={"v": jnp.float32(v)})
+    return ControlAffineDynamics(_dubins_f0, _dubins_G, [-w_max], [w_max], params={"v": jnp.float32(v)},
+                                 exact_step=_dubins_exact_step)

@@ -80,7 +80,8 @@ def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
 
 def failure(x):
     obs = jnp.asarray(OBSTACLES, jnp.float32)
-    return jnp.min(jnp.hypot(x[0] - obs[:, 0], x[1] - obs[:, 1]) - obs[:, 2])
+    # sqrt of the squares: XLA's overflow-safe hypot costs twice as much, for nothing at these scales
+    return jnp.min(jnp.sqrt(jnp.square(x[0] - obs[:, 0]) + jnp.square(x[1] - obs[:, 1])) - obs[:, 2])
 
 
 def _grids(cfg: RoverConfig):
