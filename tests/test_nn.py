@@ -171,6 +171,35 @@ def test_nn_control_set_contains_sampled_outputs_and_beats_one_call_per_box():
     assert w_cells < w_box
 
 
+def test_split_cells_are_sound_and_tighter():
+    from rovercore.bounds.nn_control_set import auto_subdivision, covered_fraction
+
+    # theta is a raw input here (no sin/cos): the cells must not wrap round the periodic
+    # grid axis, or estimates just below -pi would be bounded by cells just below +pi
+    net = random_net(3, [3, 32, 32, 1], "relu", u_lo=[-1.0], u_hi=[1.0])
+    g = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [21, 21, 16], periodic_dims=2)
+    err = rc.BoxError([0.5, 0.5, 0.1])
+    whole = rc.control_set(net, err, g, progress=False)
+    split = rc.control_set(net, err, g, progress=False, cell_subdivision=(2, 3, 2))
+    auto = rc.control_set(net, err, g, progress=False, cell_subdivision="auto")
+    rng = np.random.default_rng(0)
+    x = g.states().reshape(-1, 3)
+    for cs in (split, auto):
+        for _ in range(5):
+            u = np.asarray(net(x + rng.uniform(-1, 1, x.shape) * np.array([0.5, 0.5, 0.1])))[:, 0].reshape(g.shape)
+            assert np.all(u >= np.asarray(cs.lo[0, ..., 0]) - 1e-6) and np.all(u <= np.asarray(cs.hi[0, ..., 0]) + 1e-6)
+    # finer cells inside the same touched region: never looser, here strictly tighter on average
+    w = lambda cs: np.asarray(cs.hi - cs.lo)
+    assert np.all(w(split) <= w(whole) + 1e-5) and w(split).mean() < 0.95 * w(whole).mean()
+    s = auto_subdivision(g, np.array([[0.5, 0.5, 0.1]]))
+    assert np.prod(s) <= 12 and "split" in auto.method
+    for k in range(3):  # the chosen split never covers more than the whole cells
+        assert covered_fraction([0.5, 0.5, 0.1][k], g.spacing[k] / s[k]) <= covered_fraction([0.5, 0.5, 0.1][k],
+                                                                                            g.spacing[k]) + 1e-12
+    with pytest.raises(ValueError, match="cell_subdivision"):
+        rc.control_set(net, err, g, progress=False, cell_subdivision=0)
+
+
 def test_imitation_training_is_deterministic_and_fits():
     from rovercore.controllers.training import fit_mlp
 

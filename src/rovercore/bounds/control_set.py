@@ -141,7 +141,8 @@ def _check_between_samples(error, times, n) -> None:
 
 
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_method: str = "cells",
-                nn_bound: str = "crown", progress: bool = True, parallel: dict | None = None) -> ControlSet:
+                nn_bound: str = "crown", progress: bool = True, parallel: dict | None = None,
+                cell_subdivision=1) -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     Args:
@@ -156,6 +157,9 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
             and it is the tighter of the two wherever the cells are coarse next to the box;
             costs one extra bound call per node and time slice).
         nn_bound: "crown" (default), "ibp", or "auto_lirpa" (optional backend, if installed).
+        cell_subdivision: networks, "cells": split each grid cell this many times per axis
+            (an int, one int per axis, or "auto") so the touched cells reach less past
+            the error box; costs that factor more cell bounds (the window is unchanged).
         parallel: where the network's bound tiles run, {"scheduler": "inprocess" (default),
             "auto", "local" or an address, "run_dir": folder for tile files, "resume": bool}
             (``rovercore.parallel``); the window min/max runs here after gathering.
@@ -204,8 +208,12 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
         if controller.n_inputs != grid.ndim:
             raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {grid.ndim} axes")
         if nn_method in ("cells", "cells+box"):
-            lo, hi, stats = nn_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel)
-            how = f"{nn_bound.upper()} bound of every grid cell, then window min/max over touched cells"
+            lo, hi, stats = nn_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel,
+                                              subdivision=cell_subdivision)
+            split = stats["cell_subdivision"]
+            how = (f"{nn_bound.upper()} bound of every grid cell" + (f" (split {'x'.join(map(str, split))})"
+                                                                    if any(v > 1 for v in split) else "")
+                   + ", then window min/max over touched cells")
             if nn_method == "cells+box":
                 blo, bhi = box_control_slices(controller, grid, ebars, u_lo, u_hi, nn_bound, progress, parallel)
                 stats = dict(stats, box_tighter_fraction=float(jnp.mean((blo > lo) | (bhi < hi))))

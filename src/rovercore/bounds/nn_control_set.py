@@ -23,18 +23,62 @@ from .control_set import windowed_bounds
 __all__ = ["nn_control_slices", "cell_axis", "box_control_slices"]
 
 
-def cell_axis(grid: Grid, k: int, emax: float):
+def cell_axis(grid: Grid, k: int, emax: float, subdivision: int = 1, wrap: bool | None = None):
     """(c0, width, n_cells): cells of axis k covering the domain plus a margin of emax.
 
-    Zero error: the nodes themselves (width 0). Periodic axes: one cell per node, wrapping.
+    Cells are the grid cells split ``subdivision`` times along the axis (boundaries on
+    the nodes). Zero error: the nodes themselves (width 0). A periodic axis wraps when
+    ``wrap`` (default: the grid's periodicity); a network that is not periodic in that
+    input must not wrap (net(theta - 0.1) is not net(theta + 2 pi - 0.1)), so its cells
+    extend past the domain like a bounded axis.
     """
+    wrap = grid.is_periodic(k) if wrap is None else bool(wrap)
     n, lo, dx = grid.shape[k], grid.lo[k], grid.spacing[k]
+    s = int(subdivision)
     if emax <= 0:
         return lo, 0.0, n
-    if grid.is_periodic(k):
-        return lo, dx, n
-    M = int(np.ceil(emax / dx - 1e-6)) + 1
-    return lo - M * dx, dx, n - 1 + 2 * M
+    w = dx / s
+    if wrap:
+        return lo, w, n * s
+    M = int(np.ceil(emax / w - 1e-6)) + 1
+    return lo - M * w, w, s * (n - 1) + 2 * M
+
+
+def covered_fraction(e: float, width: float) -> float:
+    """Length of the node-aligned cells that a box of half-width e around a node touches,
+    over the box's own length 2e (>= 1; 1 means the cells tile the box exactly)."""
+    if e <= 0:
+        return 1.0
+    return 2 * np.ceil(e / width - 1e-6) * width / (2 * e)
+
+
+def auto_subdivision(grid: Grid, ebars: np.ndarray, max_factor: int = 12, max_split: int = 6) -> tuple:
+    """Per-axis splits of the grid cells that make the touched cells hug the error boxes.
+
+    The window of whole cells reaches past an error box by up to a cell on each side;
+    splitting axis k into s_k pieces shrinks that. Picks, greedily by the largest mean
+    gain, s_k in 1..max_split with prod(s_k) <= max_factor (that many more cells to bound).
+    """
+    ebars = np.atleast_2d(ebars)
+    s = [1] * grid.ndim
+
+    def cover(k, sk):
+        return float(np.mean([covered_fraction(float(e[k]), grid.spacing[k] / sk) for e in ebars]))
+
+    while True:
+        best = None
+        for k in range(grid.ndim):
+            if not np.any(ebars[:, k] > 0):
+                continue
+            for sk in range(s[k] + 1, max_split + 1):
+                if np.prod(s) // s[k] * sk > max_factor:
+                    break
+                gain = (cover(k, s[k]) - cover(k, sk)) / (sk / s[k])  # per unit of extra cost
+                if gain > 1e-3 and (best is None or gain > best[0]):
+                    best = (gain, k, sk)
+        if best is None:
+            return tuple(s)
+        s[best[1]] = best[2]
 
 
 def _cell_windows(x, c0, width, n_cells, ebar, periodic, axis):
@@ -55,8 +99,11 @@ def _cell_windows(x, c0, width, n_cells, ebar, periodic, axis):
 
 
 def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: str = "crown",
-                      progress: bool = True, parallel_options: dict | None = None):
+                      progress: bool = True, parallel_options: dict | None = None, subdivision=1):
     """lo, hi (n_times, *grid.shape, m) for an MLPController over the error boxes ebars (n_times, n).
+
+    ``subdivision``: an int or one int per axis (split the grid cells that many times
+    along each axis), or "auto" (``auto_subdivision``).
 
     The cell bounds are computed by tiles (units of ``rovercore.parallel``; see
     ``_bound_in_chunks`` for ``parallel_options``), the windows after gathering them.
@@ -64,13 +111,22 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
 
     _engine(bound)  # fail early on an unknown or missing engine
     emax = ebars.max(axis=0)
+    if isinstance(subdivision, str):
+        if subdivision != "auto":
+            raise ValueError(f"cell_subdivision must be an int, one int per axis or 'auto', got {subdivision!r}")
+        subdivision = auto_subdivision(grid, ebars)
+    sub = tuple(int(v) for v in np.broadcast_to(np.asarray(subdivision), (grid.ndim,)))
+    if any(v < 1 for v in sub) or not np.allclose(np.broadcast_to(np.asarray(subdivision), (grid.ndim,)), sub):
+        raise ValueError(f"cell_subdivision must be positive integers, got {subdivision!r}")
+    # wrap a periodic axis only where the network itself is periodic in that input
+    wrap = tuple(grid.is_periodic(k) and k in tuple(getattr(ctrl, "periodic_inputs", ())) for k in range(grid.ndim))
     patterns = {}
     out_lo, out_hi = [], []
-    stats = {"cells_bounded": 0}
+    stats = {"cells_bounded": 0, "cell_subdivision": list(sub), "wrapped_axes": [k for k in range(grid.ndim) if wrap[k]]}
     for e in ebars:
         pat = tuple(bool(v > 0) for v in e)
         if pat not in patterns:
-            axes = [cell_axis(grid, k, emax[k] if pat[k] else 0.0) for k in range(grid.ndim)]
+            axes = [cell_axis(grid, k, emax[k] if pat[k] else 0.0, sub[k], wrap[k]) for k in range(grid.ndim)]
             lo_edges = [c0 + w * np.arange(nc) if w > 0 else grid.axes[k] for k, (c0, w, nc) in enumerate(axes)]
             mesh = np.meshgrid(*lo_edges, indexing="ij")
             clo = np.stack(mesh, -1).astype(np.float32)
@@ -87,10 +143,10 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
         axes, bl, bh = patterns[pat]
         starts, lengths = [], []
         for k, (c0, w, nc) in enumerate(axes):
-            st, L = _cell_windows(grid.axes[k], c0, w, nc, float(e[k]), grid.is_periodic(k), k)
+            st, L = _cell_windows(grid.axes[k], c0, w, nc, float(e[k]), wrap[k], k)
             starts.append(st)
             lengths.append(L)
-        periodic = tuple(grid.is_periodic(k) and axes[k][1] > 0 for k in range(grid.ndim))
+        periodic = tuple(wrap[k] and axes[k][1] > 0 for k in range(grid.ndim))
         lo, hi = windowed_bounds(bl, bh, starts, tuple(lengths), periodic, u_lo, u_hi)
         out_lo.append(lo)
         out_hi.append(hi)
