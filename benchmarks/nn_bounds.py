@@ -3,8 +3,10 @@
 1. Throughput of CROWN cell bounds for a 3-128-128-1 ReLU net (cells/s), with IBP and
    a straightforward one-box-at-a-time NumPy CROWN (the peer, measured on a sample).
 2. Tightness: mean control-set width clamped to [-1, 1] for error half-widths
-   (0.5, 0.5, 0.1) on a trained 3-128-128-1 net over the rover domain: per-cell window
-   vs one CROWN call per box vs one IBP call per box vs a sampled inner estimate.
+   (0.5, 0.5, 0.1) on a trained 3-128-128-1 net over the rover domain (the paper's
+   appendix recipe: 500,000 random states labelled by the single-obstacle MPC): per-cell
+   window (whole grid cells, and cells split by ``cell_subdivision="auto"``) vs one
+   CROWN call per box vs one CROWN-IBP call per box vs IBP vs a sampled inner estimate.
 3. Control set of the net on a 100^3 grid (10^6 cells) for all 100 time slices of the
    rover error growth (0.1 t, 0.1 t, 0.02 t).
 
@@ -25,9 +27,10 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 
-def trained_net(seed=0, n_states=60000):
+def trained_net(seed=0, n_states=500_000, epochs=150):
     """A 3-128-128-1 ReLU net on the raw state imitating the single-obstacle MPC of the
-    set-comparison case (obstacle (16, 0), radius 1, margin 0.5), as in the paper's appendix."""
+    set-comparison case (obstacle (16, 0), radius 1, margin 0.5), as in the paper's appendix
+    (500,000 random states; cosine learning-rate decay)."""
     from rovercore.controllers.mpc import RoverMPC
     from rovercore.controllers.training import fit_mlp
 
@@ -35,8 +38,8 @@ def trained_net(seed=0, n_states=60000):
     X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (n_states, 3)).astype(np.float32)
     mpc = RoverMPC(obstacles=((16.0, 0.0, 1.0),), margin=0.5)
     Y, _ = mpc.table(X, progress=False)
-    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=150, batch_size=256, learning_rate=2e-3, patience=15,
-                       progress=False, u_lo=[-1], u_hi=[1])
+    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=epochs, batch_size=1024, learning_rate=2e-3, patience=15,
+                       progress=False, u_lo=[-1], u_hi=[1], schedule="cosine")
     return net, rep
 
 
@@ -86,24 +89,37 @@ def main():
     t0 = time.perf_counter()
     cs = rc.control_set(tnet, rc.BoxError(ebar), grid, progress=False)
     t_cells = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    cs_split = rc.control_set(tnet, rc.BoxError(ebar), grid, progress=False, cell_subdivision="auto")
+    t_split = time.perf_counter() - t0
     sub = rng.choice(grid.size, 2000, replace=False)
     x = grid.states(np.float32).reshape(-1, 3)[sub]
-    cl, cu = nn.crown(tnet, x - ebar.astype(np.float32), x + ebar.astype(np.float32))
-    il, iu = nn.ibp(tnet, x - ebar.astype(np.float32), x + ebar.astype(np.float32))
-    samples = x[:, None] + rng.uniform(-1, 1, (2000, 400, 3)) * ebar
+    e32 = ebar.astype(np.float32)
+    cl, cu = nn.crown(tnet, x - e32, x + e32)
+    kl, ku = nn.crown_ibp(tnet, x - e32, x + e32)
+    il, iu = nn.ibp(tnet, x - e32, x + e32)
+    # inner estimate: 4000 uniform samples plus the 8 corners of each box
+    samples = x[:, None] + rng.uniform(-1, 1, (2000, 4000, 3)) * ebar
+    corners = np.array(np.meshgrid(*[[-1, 1]] * 3, indexing="ij")).reshape(3, -1).T
+    samples = np.concatenate([samples, x[:, None] + corners[None] * ebar], 1).astype(np.float32)
     ys = np.asarray(tnet(samples))[..., 0]
     inner = ys.max(1) - ys.min(1)
     clip = lambda a: np.clip(np.asarray(a)[:, 0], -1, 1)
-    w_cells = (np.asarray(cs.hi[0, ..., 0]).reshape(-1) - np.asarray(cs.lo[0, ..., 0]).reshape(-1))[sub]
-    w_box = clip(cu) - clip(cl)
-    w_ibp = clip(iu) - clip(il)
-    print(f"   mean width: per-cell window {w_cells.mean():.4f} | one CROWN per box {w_box.mean():.4f} | "
-          f"one IBP per box {w_ibp.mean():.4f} | sampled inner {inner.mean():.4f}")
-    print(f"   per-cell / sampled = {w_cells.mean() / inner.mean():.2f}x (target <= 1.5); "
-          f"box CROWN / per-cell = {w_box.mean() / w_cells.mean():.2f}x (target >= 1.5)")
-    print(f"   whole interval [-1, 1]: per-cell {np.mean(w_cells >= 2 - 1e-6):.1%}, CROWN box "
-          f"{np.mean(w_box >= 2 - 1e-6):.1%}, IBP box {np.mean(w_ibp >= 2 - 1e-6):.1%}")
-    print(f"   (per-cell control set of the {args.n}^3 grid took {t_cells:.1f} s)")
+    width = lambda c: (np.asarray(c.hi[0, ..., 0]).reshape(-1) - np.asarray(c.lo[0, ..., 0]).reshape(-1))[sub]
+    w_cells, w_split = width(cs), width(cs_split)
+    w_box, w_kibp, w_ibp = clip(cu) - clip(cl), clip(ku) - clip(kl), clip(iu) - clip(il)
+    print(f"   mean width: per-cell window {w_cells.mean():.4f} | split cells "
+          f"{'x'.join(map(str, cs_split.provenance['stats']['cell_subdivision']))} {w_split.mean():.4f} | "
+          f"one CROWN per box {w_box.mean():.4f} | one CROWN-IBP per box {w_kibp.mean():.4f} | one IBP per box "
+          f"{w_ibp.mean():.4f} | sampled inner {inner.mean():.4f}")
+    for name, w in (("per-cell", w_cells), ("split cells", w_split)):
+        print(f"   {name}: / sampled = {w.mean() / inner.mean():.2f}x (target <= 1.5); box CROWN / {name} = "
+              f"{w_box.mean() / w.mean():.2f}x (target >= 1.5); box CROWN-IBP / {name} = "
+              f"{w_kibp.mean() / w.mean():.2f}x")
+    print(f"   whole interval [-1, 1]: split cells {np.mean(w_split >= 2 - 1e-6):.1%}, CROWN box "
+          f"{np.mean(w_box >= 2 - 1e-6):.1%}, CROWN-IBP box {np.mean(w_kibp >= 2 - 1e-6):.1%}, IBP box "
+          f"{np.mean(w_ibp >= 2 - 1e-6):.1%}")
+    print(f"   ({args.n}^3 grid: per-cell control set {t_cells:.1f} s, split cells {t_split:.1f} s)")
 
     # 3. control set over all time slices
     times = np.linspace(0, 5, args.slices)

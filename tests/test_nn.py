@@ -31,17 +31,19 @@ def test_sampled_outputs_lie_within_ibp_and_crown(seed, act, periodic, width):
     hi = lo + rng.uniform(0, width, (16, 3)).astype(np.float32)
     il, iu = (np.asarray(v) for v in nn.ibp(net, lo, hi))
     cl, cu = (np.asarray(v) for v in nn.crown(net, lo, hi))
+    kl, ku = (np.asarray(v) for v in nn.crown_ibp(net, lo, hi))
     x = lo[:, None] + (hi - lo)[:, None] * rng.uniform(0, 1, (16, 500, 3))
     x[:, :8] = lo[:, None] + (hi - lo)[:, None] * rng.integers(0, 2, (16, 8, 3))  # corners too
     y = np.asarray(net(x))
-    for l, u in ((il, iu), (cl, cu)):
+    for l, u in ((il, iu), (cl, cu), (kl, ku)):
         assert np.all(y >= l[:, None]) and np.all(y <= u[:, None])
     if act in ("relu", "leaky_relu"):
         assert np.all(cl >= il - 1e-6) and np.all(cu <= iu + 1e-6)  # CROWN never looser than IBP
 
 
-def numpy_crown(net, lo, hi):
-    """An independent, straightforward CROWN for one box (ReLU net, no embedding)."""
+def numpy_crown(net, lo, hi, intermediate="crown"):
+    """An independent, straightforward CROWN for one box (ReLU net, no embedding);
+    intermediate="ibp" gives CROWN-IBP (IBP for hidden layers, CROWN for the output)."""
     Ws = [np.asarray(W, np.float64) for W, _ in net.weights]
     bs = [np.asarray(b, np.float64) for _, b in net.weights]
     mean, std = np.asarray(net.in_mean, np.float64), np.asarray(net.in_std, np.float64)
@@ -57,6 +59,8 @@ def numpy_crown(net, lo, hi):
         if k == 0:
             c, r = (zl + zu) / 2, (zu - zl) / 2
             l, u = Ws[0] @ c + bs[0] - np.abs(Ws[0]) @ r, Ws[0] @ c + bs[0] + np.abs(Ws[0]) @ r
+        elif intermediate == "ibp" and k < len(Ws) - 1:
+            l, u = ibp_next(k)
         else:
             out = []
             for sign in (1, -1):
@@ -87,9 +91,12 @@ def test_crown_equals_an_independent_numpy_implementation():
     lo = rng.uniform(-1, 1, (40, 3)).astype(np.float32)
     hi = lo + rng.uniform(0, 0.8, (40, 3)).astype(np.float32)
     cl, cu = (np.asarray(v)[:, 0] for v in nn.crown(net, lo, hi))
+    kl, ku = (np.asarray(v)[:, 0] for v in nn.crown_ibp(net, lo, hi))
     for b in range(40):
         l, u = numpy_crown(net, lo[b].astype(np.float64), hi[b].astype(np.float64))
         assert cl[b] == pytest.approx(l[0], abs=1e-4) and cu[b] == pytest.approx(u[0], abs=1e-4)
+        l, u = numpy_crown(net, lo[b].astype(np.float64), hi[b].astype(np.float64), intermediate="ibp")
+        assert kl[b] == pytest.approx(l[0], abs=1e-4) and ku[b] == pytest.approx(u[0], abs=1e-4)
 
 
 def test_nnet_reader_on_real_tinytaxinet(shared_dir):

@@ -1,4 +1,4 @@
-"""Rover case (first part): deterministic MPC, agreement with scipy, a tiny end-to-end run."""
+"""Rover case: deterministic MPC, agreement with scipy, a tiny run (cache), `rover --quick` via the CLI."""
 
 
 import jax
@@ -108,3 +108,35 @@ def test_tiny_lights_policy(tiny):
         # run, report, and really switch the lights off for part of the time
         assert isinstance(lp["collisions"], int) and isinstance(lp["always_on_collisions"], int)
         assert 0.0 < lp["lights_on_fraction"] < 1.0
+
+
+def test_quick_cli_end_to_end(tmp_path, monkeypatch):
+    import json
+    import os
+
+    from typer.testing import CliRunner
+
+    from rovercore.cli import app
+
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["rover", "--quick", "--json", "--out", "run", "--scheduler", "inprocess"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    for key in ("brt_volume", "mc", "adversarial", "counterexamples", "lights", "nn_mse", "timings"):
+        assert key in s, key
+    assert set(s["brt_volume"]) == {"mpc", "nn"} and set(s["brt_volume"]["nn"]) == {"1.0", "2.0", "3.0", "4.0", "5.0"}
+    for k in ("states", "samples", "falsified", "falsified_outside_brt", "brt_not_falsified"):
+        assert k in s["mc"] and k in s["adversarial"]
+    assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
+    assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
+    assert set(s["counterexamples"]) == {"mpc", "nn"}
+    # the lights policy: the MPC never collides; the quick NN collides even with the lights
+    # always on from some starts (a coarse imitation), and the policy adds no collision
+    assert s["lights"]["mpc"]["collisions"] == 0
+    nn = s["lights"]["nn"]
+    assert all(a for c, a in zip(nn["collided"], nn["always_on_collided"]) if c)
+    for name in ("mpc", "nn"):
+        assert 0.0 < s["lights"][name]["lights_on_fraction"] < 1.0
+    assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0
+    for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png"):
+        assert os.path.isfile(os.path.join("run", f)), f

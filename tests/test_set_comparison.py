@@ -147,7 +147,7 @@ def test_compare_quick_end_to_end(tmp_path, monkeypatch):
     s = json.loads(res.stdout)
     for key in ("T", "volume", "published", "timings"):
         assert key in s
-    assert set(s["volume"]) >= {"rovercore", "box_crown", "box_crown_ibp", "immrax", "falsified"}
+    assert set(s["volume"]) >= {"rovercore", "box_crown", "box_crown_ibp", "box_ibp", "immrax", "falsified"}
     assert s["T"] == [0.5, 1.0, 1.5, 2.0, 2.5]
     v = {m: np.asarray(x) for m, x in s["volume"].items()}
     cyl = s["obstacle_cylinder_volume"]
@@ -155,6 +155,7 @@ def test_compare_quick_end_to_end(tmp_path, monkeypatch):
     assert np.all(v["falsified"] <= v["rovercore"] + 1e-9)
     assert np.all(v["rovercore"] <= v["box_crown"] + 1e-9)
     assert np.all(v["box_crown"] <= v["box_crown_ibp"] + 1e-9)
+    assert np.all(v["box_crown_ibp"] <= v["box_ibp"] + 1e-9)
     assert np.all(v["immrax"] > v["rovercore"])
     assert all(o["beyond_margin"] == 0 for o in s["falsified_outside_rovercore"].values())
     assert s["published"]["nnv"][0] == 50.9 and "NOT recomputed" in s["published"]["note"]

@@ -158,8 +158,15 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
           out: Optional[str] = _out_option("rover"),
           scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
           resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
+          mc_samples: Optional[int] = typer.Option(None, "--mc-samples", min=1,
+                                                   help="Monte Carlo rollouts per state (default 10^4; --quick 100)."),
+          mc_states: Optional[int] = typer.Option(None, "--mc-states", min=2,
+                                                  help="Monte Carlo states per axis of the theta = 0 slice "
+                                                       "(default 100; --quick 12)."),
           as_json: bool = JSON_OPTION):
-    """Rover in the dark (first part): MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines."""
+    """Rover in the dark: MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines,
+    counterexamples, the lights policy."""
+    from dataclasses import replace
 
     from .cases import rover as case
 
@@ -167,6 +174,10 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
                            resume=resume)
     if quick:
         cfg = case.quick(cfg)
+    if mc_samples is not None:
+        cfg = replace(cfg, mc_samples=mc_samples)
+    if mc_states is not None:
+        cfg = replace(cfg, mc_states=mc_states)
     out = _out(out, resume, "rover")
     result = _run_case(case.run, cfg, out)
     if as_json:

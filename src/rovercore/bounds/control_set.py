@@ -156,7 +156,8 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
             "cells+box" (the intersection of both: each is sound, so their intersection is,
             and it is the tighter of the two wherever the cells are coarse next to the box;
             costs one extra bound call per node and time slice).
-        nn_bound: "crown" (default), "ibp", or "auto_lirpa" (optional backend, if installed).
+        nn_bound: "crown" (default), "crown_ibp", "ibp", or "auto_lirpa" (optional backend, if
+            installed).
         cell_subdivision: networks, "cells": split each grid cell this many times per axis
             (an int, one int per axis, or "auto") so the touched cells reach less past
             the error box; costs that factor more cell bounds (the window is unchanged).
@@ -201,9 +202,10 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
     if isinstance(controller, MLPController):
         from .nn_control_set import box_control_slices, nn_control_slices
 
-        if nn_method not in ("cells", "box", "cells+box") or nn_bound not in ("crown", "ibp", "auto_lirpa"):
-            raise ValueError(f"nn_method must be 'cells', 'box' or 'cells+box' and nn_bound 'crown', 'ibp' or "
-                             f"'auto_lirpa', "
+        if nn_method not in ("cells", "box", "cells+box") or nn_bound not in ("crown", "crown_ibp", "ibp",
+                                                                                "auto_lirpa"):
+            raise ValueError(f"nn_method must be 'cells', 'box' or 'cells+box' and nn_bound 'crown', 'crown_ibp', "
+                             f"'ibp' or 'auto_lirpa', "
                              f"got {nn_method!r}, {nn_bound!r}")
         if controller.n_inputs != grid.ndim:
             raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {grid.ndim} axes")

@@ -12,6 +12,8 @@ normalisation, the network, output scaling, actuator clamp):
   ReLU likewise; tanh and sigmoid: chord and tangent on the convex or concave side,
   constant bounds across the inflection point), with every intermediate bound
   intersected with IBP's, so CROWN is never looser than IBP;
+* CROWN-IBP (Zhang et al. 2020, what the paper's reference code ran): IBP for every
+  intermediate bound, one CROWN backward pass for the output only; kept as the peer;
 * outputs are widened outward by a float32 round-off margin (or float64 on request).
 
 Hand-written because auto_LiRPA cannot be installed here (its PyPI release needs
@@ -28,7 +30,7 @@ import jax.numpy as jnp
 
 from .interval import _periodic_extrema
 
-__all__ = ["ibp", "crown", "feature_box"]
+__all__ = ["ibp", "crown", "crown_ibp", "feature_box"]
 
 
 def feature_box(ctrl, lo, hi):
@@ -218,6 +220,21 @@ def _crown(ctrl, lo, hi):
     return _widen(*_output(ctrl, yl, yu))
 
 
+@jax.jit
+def _crown_ibp(ctrl, lo, hi):
+    zl, zu = feature_box(ctrl, lo, hi)
+    ibp_pre, _ = _ibp_layers(ctrl, zl, zu)
+    L = len(ctrl.weights)
+    relax = [_relax(ctrl.activations[k], *ibp_pre[k], ctrl.leaky_slope) for k in range(L - 1)]
+    if L == 1:
+        l, u = ibp_pre[0]
+    else:
+        l, u = _backward(ctrl, L - 1, relax, zl, zu)
+        l, u = jnp.maximum(l, ibp_pre[-1][0]), jnp.minimum(u, ibp_pre[-1][1])
+    yl, yu = _act_interval(ctrl.activations[-1], l, u, ctrl.leaky_slope)
+    return _widen(*_output(ctrl, yl, yu))
+
+
 def _boxes(controller, lo, hi):
     lo = jnp.asarray(lo, jnp.float32)
     hi = jnp.asarray(hi, jnp.float32)
@@ -233,6 +250,15 @@ def _boxes(controller, lo, hi):
 
 def crown(controller, lo, hi, batch: int = 1024):
     """CROWN bounds (lower, upper) (..., m) for boxes (..., n), in batches."""
+    return _batched(_crown, controller, lo, hi, batch)
+
+
+def crown_ibp(controller, lo, hi, batch: int = 1024):
+    """CROWN-IBP bounds (lower, upper) (..., m): IBP intermediates, CROWN output layer."""
+    return _batched(_crown_ibp, controller, lo, hi, batch)
+
+
+def _batched(fn, controller, lo, hi, batch):
     lo, hi = _boxes(controller, lo, hi)
     shape = lo.shape[:-1]
     flo, fhi = lo.reshape(-1, lo.shape[-1]), hi.reshape(-1, hi.shape[-1])
@@ -244,7 +270,7 @@ def crown(controller, lo, hi, batch: int = 1024):
         if pad:
             l = jnp.concatenate([l, jnp.repeat(l[-1:], pad, 0)])
             h = jnp.concatenate([h, jnp.repeat(h[-1:], pad, 0)])
-        a, b = _crown(controller, l, h)
+        a, b = fn(controller, l, h)
         outs_l.append(a[: l.shape[0] - pad])
         outs_u.append(b[: h.shape[0] - pad])
     m = controller.m

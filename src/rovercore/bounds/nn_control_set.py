@@ -156,7 +156,7 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
 def _engine(name: str):
     from . import lirpa, nn
 
-    engines = {"crown": nn.crown, "ibp": nn.ibp, "auto_lirpa": lirpa.crown_auto_lirpa}
+    engines = {"crown": nn.crown, "crown_ibp": nn.crown_ibp, "ibp": nn.ibp, "auto_lirpa": lirpa.crown_auto_lirpa}
     if name not in engines:
         raise ValueError(f"bound engine must be one of {sorted(engines)}, got {name!r}")
     if name == "auto_lirpa" and not lirpa.available():

@@ -475,7 +475,9 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     res = parallel.run_units(lights_unit, units, out, key=key, shared={
         "dynamics": dyn, "controller": ctrl, "error": err, "grid": grid, "l_off": l_off, "control_set": cs,
         "accuracy": cfg.accuracy}, scheduler=cfg.scheduler, resume=cfg.resume, progress=cfg.progress,
-        desc=f"lights-off BRTs ({name})")
+        desc=f"lights-off BRTs ({name})",
+        # a solve on a small grid takes a second or two: less than starting workers and compiling there
+        min_cluster_units=4 if int(np.prod(cfg.grid)) >= 200_000 else 1 << 30)
     res.raise_failed()
     vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
@@ -484,9 +486,10 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     runs = sim["runs"]
     collisions = sum(r["collided"] for r in runs)
     on_time = sum(r["lights_on_fraction"] for r in runs)
-    always_on = sum(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
-                            policy="zero", dt=cfg.dt).collided for x0 in STARTS)
+    always_on = [bool(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
+                              policy="zero", dt=cfg.dt).collided) for x0 in STARTS]
     return {"collisions": collisions, "lights_on_fraction": on_time / len(STARTS), "runs": runs,
-            "always_on_collisions": int(always_on), "always_on_fraction": 1.0, "taus": taus,
+            "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
+            "always_on_collisions": int(sum(always_on)), "always_on_fraction": 1.0, "taus": taus,
             "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "
                     "the lights-off BRTs: the lights-on BRT inflated by one cell diagonal x |grad V|"}

@@ -11,7 +11,8 @@ T = 0.5 ... 2.5 s and 5 s by:
    (both are sound; on coarse grids a window of whole cells reaches past the error box
    and the box bound is the tighter one), HJ BRT (conservative);
 2. ``box_crown``: one CROWN call per whole error box (the paper's pipeline), HJ BRT;
-   ``box_crown_ibp``: one IBP call per box (what the authors' code ran);
+   ``box_crown_ibp``: one CROWN-IBP call per box (IBP intermediates, CROWN output: what
+   the authors' code ran); ``box_ibp``: one IBP call per box;
 3. ``immrax``: the set-based peer (``rovercore.setbased``): interval / mixed-monotone
    embedding reachability of the time-reversed closed loop from the obstacle, boxes
    rasterised outward;
@@ -38,7 +39,7 @@ __all__ = ["SetComparisonConfig", "run", "quick", "PUBLISHED", "METHODS"]
 
 # REFERENCE 2.3 / the paper's appendix table: T -> (paper's HJ result, NNV 2.0), m^2 rad
 PUBLISHED = {0.5: (27.4, 50.9), 1.0: (39.9, 94.9), 1.5: (58.1, 162.2), 2.0: (82.8, 260.9), 2.5: (115.3, 365.3)}
-METHODS = ("falsified", "rovercore", "box_crown", "box_crown_ibp", "immrax")
+METHODS = ("falsified", "rovercore", "box_crown", "box_crown_ibp", "box_ibp", "immrax")
 
 
 @dataclass(frozen=True)
@@ -173,7 +174,8 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
     with cache.stage(timings, "nn_training"):
         net, nn_report, nn_hit = network(cfg, data)
 
-    pipelines = {"rovercore": ("cells+box", "crown"), "box_crown": ("box", "crown"), "box_crown_ibp": ("box", "ibp")}
+    pipelines = {"rovercore": ("cells+box", "crown"), "box_crown": ("box", "crown"),
+                 "box_crown_ibp": ("box", "crown_ibp"), "box_ibp": ("box", "ibp")}
     masks, vers, answers = {}, {}, {}
     fwd = [T_max - T for T in horizons]
     for name, (how, bound) in pipelines.items():
@@ -232,6 +234,7 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
         "falsified<=rovercore": volume["falsified"][i] <= volume["rovercore"][i] + 1e-12,
         "rovercore<=box_crown": volume["rovercore"][i] <= volume["box_crown"][i] + 1e-12,
         "box_crown<=box_crown_ibp": volume["box_crown"][i] <= volume["box_crown_ibp"][i] + 1e-12,
+        "box_crown_ibp<=box_ibp": volume["box_crown_ibp"][i] <= volume["box_ibp"][i] + 1e-12,
         "rovercore<=immrax": volume["rovercore"][i] <= volume["immrax"][i] + 1e-12,
     } for i, T in enumerate(horizons)}
     summary = {
@@ -296,7 +299,7 @@ def _figure(out, grid, horizons, masks, cfg):
 
     k0 = int(np.argmin(np.abs(grid.axes[2])))
     colors = {"falsified": "tab:green", "rovercore": "tab:blue", "box_crown": "tab:orange",
-              "box_crown_ibp": "tab:red", "immrax": "tab:purple"}
+              "box_crown_ibp": "tab:red", "box_ibp": "tab:brown", "immrax": "tab:purple"}
     n = len(horizons)
     cols = min(3, n)
     rows = (n + cols - 1) // cols

@@ -35,11 +35,13 @@ class TrainingReport:
 def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", periodic_inputs=(),
             epochs: int = 200, batch_size: int = 1024, learning_rate: float = 1e-3, val_fraction: float = 0.1,
             patience: int = 20, seed: int = 0, u_lo=None, u_hi=None, progress: bool = True,
-            name: str = "imitation mlp") -> tuple[MLPController, TrainingReport]:
+            name: str = "imitation mlp", schedule: str = "constant") -> tuple[MLPController, TrainingReport]:
     """Fit u = MLP(x) to (inputs (N, n), targets (N, m)) by MSE.
 
     Inputs are embedded (sin/cos of ``periodic_inputs``) and normalised by the training
-    mean/std; targets are standardised, and the output layer undoes it. Returns the
+    mean/std; targets are standardised, and the output layer undoes it. ``schedule``:
+    "constant" learning rate or "cosine" decay to 1 % over ``epochs``. Each epoch's full
+    minibatches run as one compiled scan (per-step dispatch dominated small nets). Returns the
     controller (clamped to [u_lo, u_hi] if given) and a TrainingReport.
     """
     import optax
@@ -83,14 +85,29 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
         return z
 
     loss = lambda p, z, y: jnp.mean(jnp.square(forward(p, z) - y))
-    opt = optax.adam(learning_rate)
+    if schedule not in ("constant", "cosine"):
+        raise ValueError(f"schedule must be 'constant' or 'cosine', got {schedule!r}")
+    steps_per_epoch = -(-len(tr) // batch_size)
+    lr = learning_rate if schedule == "constant" else optax.cosine_decay_schedule(
+        learning_rate, max(1, epochs * steps_per_epoch), alpha=0.01)
+    opt = optax.adam(lr)
     state = opt.init(params)
 
-    @jax.jit
-    def step(p, s, z, y):
+    def _step(p, s, z, y):
         l, g = jax.value_and_grad(loss)(p, z, y)
         upd, s = opt.update(g, s, p)
         return optax.apply_updates(p, upd), s, l
+
+    step = jax.jit(_step)
+
+    @jax.jit
+    def epoch_scan(p, s, batches):
+        def body(c, idx):
+            p, s, _ = _step(*c, Fn[idx], Yn[idx])
+            return (p, s), None
+
+        (p, s), _ = jax.lax.scan(body, (p, s), batches)
+        return p, s
 
     eval_loss = jax.jit(loss)
     from tqdm.auto import tqdm
@@ -102,8 +119,11 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
     epoch = 0
     for epoch in bar:
         order = tr_idx[np.random.default_rng(seed + 1 + epoch).permutation(len(tr_idx))]
-        for s in range(0, len(order), batch_size):
-            idx = order[s:s + batch_size]
+        full = len(order) // batch_size * batch_size
+        if full:
+            params, state = epoch_scan(params, state, jnp.asarray(order[:full].reshape(-1, batch_size)))
+        if full < len(order):  # the last, partial minibatch
+            idx = order[full:]
             params, state, _ = step(params, state, Fn[idx], Yn[idx])
         v = float(eval_loss(params, Fn[val], Yn[val]))
         bar.set_postfix(val_mse=f"{v * float(np.mean(y_std ** 2)):.4g}")

@@ -1,0 +1,90 @@
+"""Monte Carlo falsifier throughput on the rover (MPC table controller, growing error).
+
+rovercore's ``falsify.monte_carlo`` (uniforms from a counter hash inside the rollout
+loop, the Dubins car's exact arc step) against a straightforward JAX peer written here:
+one threefry key per rollout, the (K, n) error signal drawn up front, RK4 steps. Both
+run the same states, samples, dt = 0.01 s and 5 s horizon in this process; printed:
+rollout steps per second, the ratio, and what the paper's default (100 x 100 states x
+10^4 samples x 500 steps) would take at the measured rate.
+
+    python benchmarks/monte_carlo.py [--states 1000] [--samples 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def peer(dyn, ctrl, ebar, failure, states, samples, dt, K):
+    """Threefry + RK4, the plain way (the shape of rovercore's MC before its rewrite)."""
+    args = dyn._args()
+    f = lambda x, u: dyn.f0(x, 0.0, *args) + dyn.G(x, 0.0, *args) @ u
+
+    def one(x0, key):
+        e = jax.random.uniform(key, (K, 3), minval=-1.0, maxval=1.0) * ebar
+
+        def body(c, ek):
+            x, m = c
+            u = jnp.clip(ctrl.one(x + ek), -1.0, 1.0)
+            k1 = f(x, u)
+            k2 = f(x + 0.5 * dt * k1, u)
+            k3 = f(x + 0.5 * dt * k2, u)
+            k4 = f(x + dt * k3, u)
+            x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+            return (x, jnp.minimum(m, failure(x))), None
+
+        return jax.lax.scan(body, (x0, failure(x0)), e)[0][1]
+
+    run = jax.jit(jax.vmap(one))
+    xs = jnp.repeat(jnp.asarray(states), samples, 0)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(xs))
+    run(xs[:8], keys[:8]).block_until_ready()
+    t0 = time.perf_counter()
+    m = run(xs, keys).block_until_ready()
+    return time.perf_counter() - t0, np.asarray(m).reshape(len(states), samples).min(1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--states", type=int, default=1000)
+    ap.add_argument("--samples", type=int, default=32)
+    args = ap.parse_args()
+    import rovercore as rc
+    from rovercore import falsify
+    from rovercore.cases import rover
+
+    cfg = rover.RoverConfig(progress=False)
+    table, _ = rover.mpc_table(cfg)
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car()
+    err = rc.GrowingBoxError(cfg.error_rate)
+    rng = np.random.default_rng(0)
+    S, N, dt, T = args.states, args.samples, 0.01, 5.0
+    K = int(round(T / dt))
+    states = np.stack([rng.uniform(0, 20, S), rng.uniform(-5, 5, S), np.zeros(S)], -1).astype(np.float32)
+    states = states[np.asarray(jax.vmap(rover.failure)(jnp.asarray(states))) > 0]
+    S = len(states)
+    falsify.monte_carlo(dyn, table, err, rover.failure, states[:4], T, samples=2, progress=False)  # compile
+    t0 = time.perf_counter()
+    ours = falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False)
+    t_ours = time.perf_counter() - t0
+    ebar = jnp.asarray(np.stack([np.asarray(err(k * dt)) for k in range(K)]), jnp.float32)
+    t_peer, m_peer = peer(dyn, table, ebar, rover.failure, states, N, dt, K)
+    steps = S * N * K
+    print(f"Monte Carlo, {S} states x {N} samples x {K} steps (rover, MPC table, 2 cores)")
+    print(f"  rovercore: {steps / t_ours:.3g} steps/s ({t_ours:.1f} s); peer (threefry + RK4): "
+          f"{steps / t_peer:.3g} steps/s ({t_peer:.1f} s) -> {t_peer / t_ours:.2f}x")
+    print(f"  falsified states: rovercore {int(ours.falsified.sum())}, peer {int((m_peer <= 0).sum())} "
+          f"(different random streams; same distribution)")
+    full = 100 * 100 * 10_000 * K
+    print(f"  the paper's default MC ({full:.1e} steps) at this rate: {full / (steps / t_ours) / 60:.0f} min")
+
+
+if __name__ == "__main__":
+    main()
