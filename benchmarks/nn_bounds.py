@@ -27,20 +27,41 @@ import numpy as np
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 
 
-def trained_net(seed=0, n_states=500_000, epochs=150):
+def trained_net(seed=0, n_states=500_000, epochs=150, cache_dir="runs/cache"):
     """A 3-128-128-1 ReLU net on the raw state imitating the single-obstacle MPC of the
     set-comparison case (obstacle (16, 0), radius 1, margin 0.5), as in the paper's appendix
-    (500,000 random states; cosine learning-rate decay)."""
+    (500,000 random states; cosine learning-rate decay). Cached by its recipe."""
+    from rovercore.cases import cache
+    from rovercore.controllers.mlp import MLPController
     from rovercore.controllers.mpc import RoverMPC
     from rovercore.controllers.training import fit_mlp
 
-    rng = np.random.default_rng(seed)
-    X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (n_states, 3)).astype(np.float32)
     mpc = RoverMPC(obstacles=((16.0, 0.0, 1.0),), margin=0.5)
-    Y, _ = mpc.table(X, progress=False)
-    net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=epochs, batch_size=1024, learning_rate=2e-3, patience=15,
-                       progress=False, u_lo=[-1], u_hi=[1], schedule="cosine")
-    return net, rep
+    report = {}
+
+    def compute():
+        rng = np.random.default_rng(seed)
+        X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (n_states, 3)).astype(np.float32)
+        Y, _ = mpc.table(X, progress=False)
+        net, rep = fit_mlp(X, Y, hidden=(128, 128), epochs=epochs, batch_size=1024, learning_rate=2e-3,
+                           patience=15, progress=False, u_lo=[-1], u_hi=[1], schedule="cosine")
+        report.update(val_mse=rep.val_mse, epochs=rep.epochs)
+        return net
+
+    def save(net, path):
+        net.save(path)
+        cache.save_json(report, path + ".json")
+
+    def load(path):
+        import json
+
+        with open(path + ".json") as fh:
+            report.update(json.load(fh))
+        return MLPController.load(path)
+
+    key = cache.key("bench-net", str(mpc), seed, n_states, epochs)
+    net, _ = cache.cached(cache_dir, "bench-net", key, compute, save, load)
+    return net, report
 
 
 def main():
@@ -58,7 +79,7 @@ def main():
     N = 200_000
     lo = rng.uniform(-1, 1, (N, 3)).astype(np.float32)
     hi = lo + np.array([0.2, 0.1, 0.063], np.float32)
-    nn.crown(net, lo[:2048], hi[:2048])
+    nn.crown(net, lo[:4096], hi[:4096])
     t0 = time.perf_counter()
     jax.block_until_ready(nn.crown(net, lo, hi))
     t_crown = time.perf_counter() - t0
@@ -83,7 +104,7 @@ def main():
     # 2. tightness
     tnet, rep = trained_net()
     print(f"\n2. tightness on a 3-128-128-1 net trained on the single-obstacle MPC (validation MSE "
-          f"{rep.val_mse:.4f}, {rep.epochs} epochs)")
+          f"{rep['val_mse']:.4f}, {rep['epochs']} epochs)")
     grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [args.n, args.n, args.n], periodic_dims=2)
     ebar = np.array([0.5, 0.5, 0.1])
     t0 = time.perf_counter()

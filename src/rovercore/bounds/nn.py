@@ -165,9 +165,11 @@ def _backward(ctrl, k, relax, zl, zu):
         mid_a, rad_a = (al + au) / 2, (au - al) / 2
         mid_b, rad_b = (bl + bu) / 2, (bu - bl) / 2
         absW = jnp.abs(W)
-        if W.shape[0] > Wj.shape[1]:  # many rows: scale the (w, v) factor per box, one big product
-            S = _shared_matmul(W, mid_a[..., None] * Wj)
-            D = _shared_matmul(absW, rad_a[..., None] * Wj)
+        if W.shape[0] > Wj.shape[1]:  # many rows: one (B v, w) x (w, r) product per part, then (B, r, v)
+            B_, w_, v_ = mid_a.shape[0], Wj.shape[0], Wj.shape[1]
+            cols = Wj.T[None]  # (1, v, w): column c of Wj scaled per box is a row of the big product
+            S = jnp.swapaxes(((mid_a[:, None, :] * cols).reshape(B_ * v_, w_) @ W.T).reshape(B_, v_, -1), 1, 2)
+            D = jnp.swapaxes(((rad_a[:, None, :] * cols).reshape(B_ * v_, w_) @ absW.T).reshape(B_, v_, -1), 1, 2)
         else:  # few rows: scale the rows per box, then a batched product
             S = (W[None] * mid_a[:, None, :]) @ Wj
             D = (absW[None] * rad_a[:, None, :]) @ Wj
@@ -248,12 +250,12 @@ def _boxes(controller, lo, hi):
     return lo, hi
 
 
-def crown(controller, lo, hi, batch: int = 1024):
+def crown(controller, lo, hi, batch: int = 2048):
     """CROWN bounds (lower, upper) (..., m) for boxes (..., n), in batches."""
     return _batched(_crown, controller, lo, hi, batch)
 
 
-def crown_ibp(controller, lo, hi, batch: int = 1024):
+def crown_ibp(controller, lo, hi, batch: int = 2048):
     """CROWN-IBP bounds (lower, upper) (..., m): IBP intermediates, CROWN output layer."""
     return _batched(_crown_ibp, controller, lo, hi, batch)
 
