@@ -24,9 +24,12 @@ jitted JAX, the same on CPU and GPU.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .interval import _periodic_extrema
 
@@ -250,12 +253,12 @@ def _boxes(controller, lo, hi):
     return lo, hi
 
 
-def crown(controller, lo, hi, batch: int = 2048):
+def crown(controller, lo, hi, batch: int = 1024):
     """CROWN bounds (lower, upper) (..., m) for boxes (..., n), in batches."""
     return _batched(_crown, controller, lo, hi, batch)
 
 
-def crown_ibp(controller, lo, hi, batch: int = 2048):
+def crown_ibp(controller, lo, hi, batch: int = 1024):
     """CROWN-IBP bounds (lower, upper) (..., m): IBP intermediates, CROWN output layer."""
     return _batched(_crown_ibp, controller, lo, hi, batch)
 
@@ -263,17 +266,28 @@ def crown_ibp(controller, lo, hi, batch: int = 2048):
 def _batched(fn, controller, lo, hi, batch):
     lo, hi = _boxes(controller, lo, hi)
     shape = lo.shape[:-1]
-    flo, fhi = lo.reshape(-1, lo.shape[-1]), hi.reshape(-1, hi.shape[-1])
+    m, n = controller.m, lo.shape[-1]
+    # chunks are cut from host copies: slicing a device array costs a dispatch per chunk,
+    # which cost more than the bounds themselves at these sizes
+    flo, fhi = np.asarray(lo).reshape(-1, n), np.asarray(hi).reshape(-1, n)
     N = flo.shape[0]
-    outs_l, outs_u = [], []
-    for s in range(0, N, batch):
-        l, h = flo[s:s + batch], fhi[s:s + batch]
-        pad = batch - l.shape[0] if N > batch else 0
-        if pad:
-            l = jnp.concatenate([l, jnp.repeat(l[-1:], pad, 0)])
-            h = jnp.concatenate([h, jnp.repeat(h[-1:], pad, 0)])
-        a, b = fn(controller, l, h)
-        outs_l.append(a[: l.shape[0] - pad])
-        outs_u.append(b[: h.shape[0] - pad])
-    m = controller.m
-    return jnp.concatenate(outs_l).reshape(shape + (m,)), jnp.concatenate(outs_u).reshape(shape + (m,))
+    if N <= batch:
+        a, b = fn(controller, flo, fhi)
+        return a.reshape(shape + (m,)), b.reshape(shape + (m,))
+    pad = -N % batch
+    if pad:  # repeat the last box: padded rows are computed and dropped
+        flo = np.concatenate([flo, np.repeat(flo[-1:], pad, 0)])
+        fhi = np.concatenate([fhi, np.repeat(fhi[-1:], pad, 0)])
+    a, b = np.empty((N + pad, m), np.float32), np.empty((N + pad, m), np.float32)
+
+    def run(s):
+        r = fn(controller, flo[s:s + batch], fhi[s:s + batch])
+        a[s:s + batch], b[s:s + batch] = np.asarray(r[0]), np.asarray(r[1])
+
+    # XLA runs one of these programs on about one core; a thread per core, each waiting for
+    # its chunk, keeps them all busy (queueing every chunk asynchronously was slower)
+    workers = max(1, min(4, os.cpu_count() or 1))
+    with ThreadPoolExecutor(workers) as pool:
+        list(pool.map(run, range(0, N + pad, batch)))
+    a, b = a[:N], b[:N]
+    return jnp.asarray(a.reshape(shape + (m,))), jnp.asarray(b.reshape(shape + (m,)))
