@@ -125,8 +125,9 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for key in ("brt_volume", "mc", "adversarial", "counterexamples", "lights", "nn_mse", "timings"):
         assert key in s, key
     assert set(s["brt_volume"]) == {"mpc", "nn"} and set(s["brt_volume"]["nn"]) == {"1.0", "2.0", "3.0", "4.0", "5.0"}
-    for k in ("states", "samples", "falsified", "falsified_outside_brt", "brt_not_falsified"):
+    for k in ("states", "falsified", "falsified_outside_brt", "brt_not_falsified"):
         assert k in s["mc"] and k in s["adversarial"]
+    assert s["mc"]["samples"] == 100 and s["adversarial"]["iterations"] > 0
     assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
     assert set(s["counterexamples"]) == {"mpc", "nn"}
