@@ -91,6 +91,16 @@ class Grid:
     def is_periodic(self, axis: int) -> bool:
         return axis in self.periodic_dims
 
+    def wrap(self, x) -> jax.Array:
+        """States (..., ndim) with periodic components mapped into [lo, hi) (others unchanged)."""
+        x = jnp.asarray(x)
+        if not self.periodic_dims:
+            return x
+        lo = jnp.asarray(self.lo, x.dtype)
+        period = jnp.asarray([h - l for l, h in zip(self.lo, self.hi)], x.dtype)
+        per = np.array([self.is_periodic(i) for i in range(self.ndim)])
+        return jnp.where(per, x - period * jnp.floor((x - lo) / period), x)
+
     @property
     def spacing(self) -> tuple[float, ...]:
         """Node spacing per axis (state units)."""

@@ -153,6 +153,9 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
         0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
     signs = corner_signs(n)
     has_d = dynamics.Gd is not None and policy == "worst"
+    # the state lives on the grid's state space: periodic components stay in [lo, hi), so a
+    # controller that is not periodic in them sees x + e exactly as the control set bounded it
+    wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
 
     @jax.jit
     def run(x0, ebar, idx, keys, grads):
@@ -173,7 +176,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
             else:
                 e = jnp.zeros(n, jnp.float32)
             u = pi(x + e)
-            x_new = _rk4(lambda y: f(y, u, d), x, dt)
+            x_new = wrap(_rk4(lambda y: f(y, u, d), x, dt))
             return x_new, (x_new, x + e, u, e, failure(x_new))
 
         return jax.lax.scan(step, x0, (ebar, idx, keys))[1]
