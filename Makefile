@@ -18,7 +18,7 @@ demo: $(STAMP)
 	$(BIN)/rovercore taxinet
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=12
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver_vs_hj_reachability.py
