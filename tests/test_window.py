@@ -2,6 +2,7 @@
 
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -18,7 +19,8 @@ def test_window_extreme_equals_brute_force(n, seed, kind, data):
     rng = np.random.default_rng(seed)
     a = rng.integers(-5, 5, (3, n)).astype(np.float32)  # ties on purpose
     idx = np.broadcast_to(np.arange(n), a.shape).astype(np.int32)
-    v, i = window_extreme_1d(jnp.asarray(a), L, 1, kind, jnp.asarray(idx))
+    # jitted: one compilation per drawn shape instead of one per primitive in eager mode
+    v, i = jax.jit(window_extreme_1d, static_argnums=(1, 2, 3))(jnp.asarray(a), L, 1, kind, jnp.asarray(idx))
     op = np.min if kind == "min" else np.max
     brute = np.stack([op(a[:, j:j + L], axis=1) for j in range(n - L + 1)], 1)
     np.testing.assert_array_equal(np.asarray(v), brute)
