@@ -143,13 +143,6 @@ def _relax(name, l, u, slope):
     return al, bl, au, bu
 
 
-def _shared_matmul(A, X):
-    """A (r, w) times each X[b] (w, v) -> (B, r, v), as one large matrix product."""
-    B, w, v = X.shape
-    out = A @ jnp.transpose(X, (1, 0, 2)).reshape(w, B * v)
-    return jnp.transpose(out.reshape(A.shape[0], B, v), (1, 0, 2))
-
-
 def _backward(ctrl, k, relax, zl, zu):
     """CROWN bounds of layer k's pre-activation over the feature box (batched).
 
