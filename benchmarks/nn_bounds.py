@@ -68,6 +68,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--slices", type=int, default=100)
+    ap.add_argument("--repeats", type=int, default=7, help="throughput repeats (median reported)")
     args = ap.parse_args()
     import rovercore as rc
     from rovercore.bounds import nn
@@ -80,21 +81,28 @@ def main():
     lo = rng.uniform(-1, 1, (N, 3)).astype(np.float32)
     hi = lo + np.array([0.2, 0.1, 0.063], np.float32)
     nn.crown(net, lo[:4096], hi[:4096])
-    t0 = time.perf_counter()
-    jax.block_until_ready(nn.crown(net, lo, hi))
-    t_crown = time.perf_counter() - t0
     nn.ibp(net, lo[:10], hi[:10])
-    t0 = time.perf_counter()
-    jax.block_until_ready(nn.ibp(net, lo, hi))
-    t_ibp = time.perf_counter() - t0
     k = 200
-    t0 = time.perf_counter()
-    for b in range(k):
-        numpy_crown(net, lo[b].astype(np.float64), hi[b].astype(np.float64))
-    t_np = (time.perf_counter() - t0) / k
+    # this VM's speed drifts by up to 2-3x within minutes: interleave our runs and the peer's
+    # and report the median and the spread of several repeats rather than one timing
+    r_crown, r_ibp, r_np = [], [], []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(nn.crown(net, lo, hi))
+        r_crown.append(N / (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        jax.block_until_ready(nn.ibp(net, lo, hi))
+        r_ibp.append(N / (time.perf_counter() - t0))
+        t0 = time.perf_counter()
+        for b in range(k):
+            numpy_crown(net, lo[b].astype(np.float64), hi[b].astype(np.float64))
+        r_np.append(k / (time.perf_counter() - t0))
+    med = lambda r: float(np.median(r))
     print("1. CROWN cell bounds, 3-128-128-1 ReLU")
-    print(f"   rovercore CROWN: {N / t_crown:10.0f} cells/s   (IBP {N / t_ibp:.0f} cells/s)")
-    print(f"   NumPy one-box CROWN peer: {1 / t_np:10.0f} boxes/s  -> ratio {t_np * N / t_crown:.0f}x")
+    print(f"   rovercore CROWN: {med(r_crown):10.0f} cells/s median of {args.repeats} "
+          f"(min {min(r_crown):.0f}, max {max(r_crown):.0f}; target >= 100,000)   (IBP {med(r_ibp):.0f} cells/s)")
+    print(f"   NumPy one-box CROWN peer: {med(r_np):10.0f} boxes/s median (min {min(r_np):.0f}, max {max(r_np):.0f})"
+          f"  -> ratio of medians {med(r_crown) / med(r_np):.0f}x")
     try:
         import auto_LiRPA  # noqa: F401
         print("   auto_LiRPA is importable (not benchmarked here)")

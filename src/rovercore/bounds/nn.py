@@ -170,8 +170,8 @@ def _backward(ctrl, k, relax, zl, zu):
             S = (W[None] * mid_a[:, None, :]) @ Wj
             D = (absW[None] * rad_a[:, None, :]) @ Wj
         lam_l, lam_u = S - D, S + D
-        s_b = mid_b @ W.T + (mid_a * bj) @ W.T
-        d_b = rad_b @ absW.T + (rad_a * bj) @ absW.T
+        s_b = (mid_b + mid_a * bj) @ W.T
+        d_b = (rad_b + rad_a * bj) @ absW.T
         bias_l, bias_u = b + s_b - d_b, b + s_b + d_b
         for j in range(k - 2, -1, -1):
             al, bl, au, bu = relax[j]
