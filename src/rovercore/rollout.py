@@ -134,9 +134,9 @@ def worst_error(dynamics, pi, p, x, eb, signs, search: bool):
     e = cands[jnp.argmin(jax.vmap(score)(cands))]
     if search:
         g_score = jax.grad(score)
-        e_s = e
-        for _ in range(8):
-            e_s = jnp.clip(e_s - 0.25 * eb * jnp.sign(g_score(e_s)), -eb, eb)
+        # a loop, not 8 unrolled copies of the controller's gradient: XLA took half a minute
+        # to compile the unrolled table interpolant inside a rollout scan
+        e_s = jax.lax.fori_loop(0, 8, lambda _, v: jnp.clip(v - 0.25 * eb * jnp.sign(g_score(v)), -eb, eb), e)
         e = jnp.where(score(e_s) < score(e), e_s, e)
     return e
 
