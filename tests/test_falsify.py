@@ -118,3 +118,22 @@ def test_monte_carlo_signal_reproduces_its_minimum_and_keeps_collisions_before_n
         assert float(m) == pytest.approx(float(r.min_l[i]), abs=1e-6)
     e = r.errors.reshape(-1, 3) / np.array([0.2, 0.2, 0.05])
     assert np.all(np.abs(e) <= 1 + 1e-6) and np.abs(e).mean() == pytest.approx(0.5, abs=0.05)  # uniform in the box
+
+
+def test_trajectories_follow_the_dubins_arc_and_check_shapes():
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car(1.0, 1.0)
+    turn = rc.AnalyticController(lambda xh: jnp.array([0.5]) + 0 * xh[:1])
+    x0 = np.array([[1.0, 2.0, 0.3], [0.0, 0.0, -1.0]])
+    xs = falsify.trajectories(dyn, turn, x0, 2.0, 0.1)
+    assert xs.shape == (2, 21, 3) and np.allclose(xs[:, 0], x0)
+    t = np.arange(21) * 0.1
+    th = x0[:, 2:3] + 0.5 * t  # constant turn rate w: a circle of radius v / w = 2
+    assert np.allclose(xs[..., 2], th, atol=1e-5)
+    assert np.allclose(xs[..., 0], x0[:, :1] + 2 * (np.sin(th) - np.sin(x0[:, 2:3])), atol=1e-4)
+    assert np.allclose(xs[..., 1], x0[:, 1:2] - 2 * (np.cos(th) - np.cos(x0[:, 2:3])), atol=1e-4)
+    with pytest.raises(ValueError, match="errors must be"):
+        falsify.trajectories(dyn, turn, x0, 2.0, 0.1, errors=np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match="duration"):
+        falsify.trajectories(dyn, turn, x0, 0.0, 0.1)

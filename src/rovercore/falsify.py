@@ -91,6 +91,33 @@ def simulate(dynamics, controller, failure, x0, errors, dt: float):
     return m, ls
 
 
+def trajectories(dynamics, controller, x0s, duration: float, dt: float, errors=None):
+    """Closed-loop states (B, K + 1, n) from starts x0s (B, n) over K = duration / dt steps,
+    with perfect estimation or the error signals ``errors`` (B, K, n) held over each step;
+    the dynamics' exact flow when it has one, else RK4. Batched, compiled."""
+    x0s = jnp.asarray(x0s, jnp.float32)
+    if x0s.ndim != 2:
+        raise ValueError(f"x0s must be (B, n), got {x0s.shape}")
+    if duration <= 0 or dt <= 0:
+        raise ValueError(f"duration and dt must be > 0, got {duration} and {dt}")
+    K = int(round(duration / dt))
+    if errors is None:
+        errors = jnp.zeros((x0s.shape[0], K, x0s.shape[1]), jnp.float32)
+    errors = jnp.asarray(errors, jnp.float32)
+    if errors.shape != (x0s.shape[0], K, x0s.shape[1]):
+        raise ValueError(f"errors must be (B, K, n) = {(x0s.shape[0], K, x0s.shape[1])}, got {errors.shape}")
+    step = _closed_loop_step(dynamics, controller)
+
+    def one(x0, es):
+        def body(x, e):
+            x = step(x, e, dt)
+            return x, x
+
+        return jnp.concatenate([x0[None], jax.lax.scan(body, x0, es)[1]], 0)
+
+    return np.asarray(jax.jit(jax.vmap(one))(x0s, errors))
+
+
 def _hash32(h):
     """A 32-bit integer mix (Wellons' lowbias32): counter -> well-spread bits, elementwise."""
     h = h ^ (h >> 16)
