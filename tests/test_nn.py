@@ -219,6 +219,34 @@ def test_imitation_training_is_deterministic_and_fits():
     assert ra.val_mse < 0.1 * np.var(Y)
 
 
+def test_dagger_adds_the_students_states_and_fits_them():
+    """The first fit sees x in [0, 1] only; the student's 'closed loop' visits [1, 2]:
+    after a DAgger round the fit there is far better, and the data grew by what was visited."""
+    from rovercore.controllers.training import dagger, fit_mlp
+
+    expert = lambda S: np.sin(4 * np.asarray(S)[:, :1])
+    X = np.linspace(0, 1, 400)[:, None]
+    far = np.linspace(1, 2, 300)[:, None]
+    visited = []
+
+    def visit(student, r):
+        visited.append(student)
+        return far
+
+    kw = dict(hidden=(32, 32), batch_size=128, learning_rate=3e-3, progress=False)
+    first, _ = fit_mlp(X, expert(X), epochs=60, **kw)
+    net, rep = dagger(expert, X, expert(X), visit, rounds=1, round_epochs=80, epochs=60, **kw)
+    assert len(rep["rounds"]) == 1 and rep["rounds"][0]["added_states"] == len(far)
+    assert rep["rounds"][0]["n_train"] + rep["rounds"][0]["n_val"] == len(X) + len(far)
+    # the round started from the first fit (same normalisation), not from scratch
+    assert np.allclose(np.asarray(visited[0].in_mean), np.asarray(net.in_mean))
+    assert np.allclose(np.asarray(visited[0](X[:5])), np.asarray(first(X[:5])), atol=1e-5)
+    err = lambda c: float(np.mean((np.asarray(c(far)) - expert(far)) ** 2))
+    assert err(net) < 0.2 * err(first)
+    with pytest.raises(ValueError, match="init maps"):
+        fit_mlp(np.zeros((10, 2)), np.zeros(10), epochs=1, init=first, progress=False)
+
+
 def test_bad_boxes_raise():
     net = random_net(0, [3, 4, 1], "relu")
     with pytest.raises(ValueError, match="lo > hi"):

@@ -2,6 +2,10 @@
 
 Seeded and deterministic (JAX PRNG, fixed shuffles), minibatch Adam (optax), early
 stopping on a held-out split, a progress bar, and a report of train/validation MSE.
+``dagger`` adds the states the student itself visits, labelled by the expert, round by
+round (Ross et al. 2011): a fit to the expert's table alone averages the expert's sharp
+left/right decisions in front of obstacles into "straight on", and its closed loop then
+drifts into states the table fit never weighted.
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ import numpy as np
 
 from .mlp import MLPController
 
-__all__ = ["fit_mlp", "TrainingReport"]
+__all__ = ["fit_mlp", "dagger", "TrainingReport"]
 
 
 @dataclass(frozen=True)
@@ -35,11 +39,14 @@ class TrainingReport:
 def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", periodic_inputs=(),
             epochs: int = 200, batch_size: int = 1024, learning_rate: float = 1e-3, val_fraction: float = 0.1,
             patience: int = 20, seed: int = 0, u_lo=None, u_hi=None, progress: bool = True,
-            name: str = "imitation mlp", schedule: str = "constant") -> tuple[MLPController, TrainingReport]:
+            name: str = "imitation mlp", schedule: str = "constant",
+            init: MLPController | None = None) -> tuple[MLPController, TrainingReport]:
     """Fit u = MLP(x) to (inputs (N, n), targets (N, m)) by MSE.
 
     Inputs are embedded (sin/cos of ``periodic_inputs``) and normalised by the training
-    mean/std; targets are standardised, and the output layer undoes it. ``schedule``:
+    mean/std; targets are standardised, and the output layer undoes it. ``init``: continue
+    from this controller (its layers, activations, periodic inputs and normalisation are
+    kept; ``hidden``, ``activation`` and ``periodic_inputs`` are then ignored). ``schedule``:
     "constant" learning rate or "cosine" decay to 1 % over ``epochs``. Each epoch's full
     minibatches run as one compiled scan (per-step dispatch dominated small nets). Returns the
     controller (clamped to [u_lo, u_hi] if given) and a TrainingReport.
@@ -62,21 +69,33 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
     n_val = max(1, int(round(val_fraction * len(X))))
     val, tr = perm[:n_val], perm[n_val:]
 
+    if init is not None:
+        if init.n_inputs != n or init.m != m:
+            raise ValueError(f"init maps {init.n_inputs} inputs to {init.m} outputs; the data have {n} and {m}")
+        periodic_inputs = init.periodic_inputs
     shell = MLPController([(np.zeros((m, n + len(periodic_inputs))), np.zeros(m))], ("identity",), n,
                           tuple(periodic_inputs))
     F = np.asarray(shell.embed(jnp.asarray(X)))
-    f_mean, f_std = F[tr].mean(0), F[tr].std(0) + 1e-6
-    y_mean, y_std = Y[tr].mean(0), Y[tr].std(0) + 1e-6
+    if init is None:
+        f_mean, f_std = F[tr].mean(0), F[tr].std(0) + 1e-6
+        y_mean, y_std = Y[tr].mean(0), Y[tr].std(0) + 1e-6
+    else:
+        f_mean, f_std = np.asarray(init.in_mean), np.asarray(init.in_std)
+        y_mean, y_std = np.asarray(init.out_offset), np.asarray(init.out_scale)
     Fn = jnp.asarray((F - f_mean) / f_std)
     Yn = jnp.asarray((Y - y_mean) / y_std)
 
-    sizes = [F.shape[1], *hidden, m]
-    key = jax.random.PRNGKey(seed)
-    params = []
-    for a, b in zip(sizes[:-1], sizes[1:]):
-        key, sub = jax.random.split(key)
-        params.append((jax.random.normal(sub, (b, a)) * jnp.sqrt(2.0 / a), jnp.zeros(b)))
-    acts = tuple([activation] * len(hidden) + ["identity"])
+    if init is None:
+        sizes = [F.shape[1], *hidden, m]
+        key = jax.random.PRNGKey(seed)
+        params = []
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            key, sub = jax.random.split(key)
+            params.append((jax.random.normal(sub, (b, a)) * jnp.sqrt(2.0 / a), jnp.zeros(b)))
+        acts = tuple([activation] * len(hidden) + ["identity"])
+    else:
+        params = [(jnp.asarray(W), jnp.asarray(b)) for W, b in init.weights]
+        acts = tuple(init.activations)
     from .mlp import activate
 
     def forward(p, z):
@@ -142,3 +161,35 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
     rep = TrainingReport(float(np.mean((pred[tr] - Y[tr]) ** 2)), float(np.mean((pred[val] - Y[val]) ** 2)),
                          epoch + 1, best_epoch + 1, time.perf_counter() - t0, len(tr), len(val))
     return ctrl, rep
+
+
+def dagger(expert, X, Y, visit, *, rounds: int = 3, round_epochs: int = 10, seed: int = 0, progress: bool = True,
+           **fit_kwargs) -> tuple[MLPController, dict]:
+    """DAgger: fit to (X (N, n), Y (N, m)), then ``rounds`` times add the states the
+    student visits, labelled by the expert, and continue training on everything.
+
+    ``expert``: states (K, n) -> controls (K, m) (the imitated controller, e.g. the
+    table's interpolant). ``visit``: (student, round) -> states (K, n) the student's own
+    closed loop reaches (the caller keeps them inside the expert's domain). The first
+    fit uses ``fit_kwargs`` (epochs included); each round continues from the current
+    student for ``round_epochs`` epochs. Returns the student and a report: the first fit's and
+    each round's TrainingReport as dicts, the number of states added, and the last
+    round's train/validation MSE (on the aggregated data) at the top level.
+    """
+    if rounds < 0:
+        raise ValueError(f"rounds must be >= 0, got {rounds}")
+    X = np.asarray(X, np.float32)
+    Y = np.asarray(Y, np.float32).reshape(len(X), -1)
+    net, rep = fit_mlp(X, Y, seed=seed, progress=progress, **fit_kwargs)
+    report = {"initial": rep.to_dict(), "rounds": []}
+    kw = {k: v for k, v in fit_kwargs.items() if k not in ("epochs", "hidden", "activation", "periodic_inputs")}
+    for r in range(rounds):
+        S = np.asarray(visit(net, r), np.float32).reshape(-1, X.shape[1])
+        if not np.all(np.isfinite(S)):
+            raise ValueError("visit() returned non-finite states: drop the rollouts that left the domain")
+        L = np.asarray(expert(S), np.float32).reshape(len(S), -1)
+        X, Y = np.concatenate([X, S]), np.concatenate([Y, L])
+        net, rep = fit_mlp(X, Y, epochs=round_epochs, seed=seed + 1 + r, progress=progress, init=net, **kw)
+        report["rounds"].append({**rep.to_dict(), "added_states": int(len(S))})
+    report.update(rep.to_dict())
+    return net, report
