@@ -56,7 +56,8 @@ def test_mpc_nearest_obstacles_is_exact_and_guarded():
         mpc.table(np.full((4, 3), np.nan), progress=False)
 
 
-TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5, mc_states=5,
+TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5,
+            nn_dagger_rounds=1, nn_dagger_starts=50, nn_dagger_epochs=2, nn_dagger_horizon=4.0, mc_states=5,
             mc_samples=10, adversarial_iterations=10, dt=0.05, lights_taus=(1.0, 2.0), lights_duration=4.0,
             progress=False)
 

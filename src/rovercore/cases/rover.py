@@ -53,6 +53,11 @@ class RoverConfig:
     accuracy: str = "very_high"
     nn_hidden: tuple[int, int] = (128, 128)
     nn_epochs: int = 60
+    # DAgger (controllers.training.dagger): rounds of NN closed-loop states labelled by the table
+    nn_dagger_rounds: int = 3
+    nn_dagger_starts: int = 2000  # random starts per round (plus the six start states)
+    nn_dagger_epochs: int = 10  # epochs per round, on all data so far
+    nn_dagger_horizon: float = 10.0  # s of each closed-loop rollout, sampled every 0.05 s
     mc_states: int = 100  # per axis on the theta = 0 slice
     mc_samples: int = 10_000
     adversarial_iterations: int = 60
@@ -74,6 +79,7 @@ class RoverConfig:
 
 def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
     return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(128, 128), nn_epochs=30, mc_states=12,
+                   nn_dagger_rounds=2, nn_dagger_starts=2000, nn_dagger_epochs=4,
                    mc_samples=100, adversarial_iterations=25, dt=0.02, lights_taus=(1.0, 2.0, 3.0, 4.0, 5.0),
                    lights_duration=10.0, exact_counterexamples=False)
 
@@ -120,17 +126,38 @@ def mpc_table(cfg: RoverConfig):
 
 
 def nn_policy(cfg: RoverConfig, table: TabulatedController):
-    from ..controllers.training import fit_mlp
+    """The NN imitation of the MPC table: a fit to the table's nodes, then DAgger rounds on
+    the states the NN's own closed loop (perfect estimation) visits, labelled by the table."""
+    import jax
 
-    key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(table.table))
+    from ..controllers.training import dagger
+    from ..falsify import trajectories
+
+    key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(table.table), cfg.nn_dagger_rounds,
+               cfg.nn_dagger_starts, cfg.nn_dagger_epochs, cfg.nn_dagger_horizon, cfg.lo, cfg.hi)
     report = {}
+    dyn = dubins_car(1.0, 1.0)
+    tlo, thi = np.asarray(table.grid.lo), np.asarray(table.grid.hi)
+
+    def visit(net, r):
+        rng = np.random.default_rng([cfg.seed, 7, r])
+        x0 = rng.uniform(cfg.lo, cfg.hi, (cfg.nn_dagger_starts, 3)).astype(np.float32)
+        x0 = x0[np.asarray(jax.vmap(failure)(jnp.asarray(x0))) > 0]
+        x0 = np.concatenate([x0, np.asarray(STARTS, np.float32)])
+        xs = trajectories(dyn, net, x0, cfg.nn_dagger_horizon, 0.05)[:, 1:].reshape(-1, 3)
+        xs = np.asarray(table.grid.wrap(xs[np.all(np.isfinite(xs), 1)]))
+        keep = np.all((xs[:, :2] >= tlo[:2]) & (xs[:, :2] <= thi[:2]), 1)  # the table's domain
+        return xs[keep]
 
     def compute():
         X = table.grid.states(np.float32).reshape(-1, 3)
-        net, rep = fit_mlp(X, np.asarray(table.table).reshape(-1), hidden=cfg.nn_hidden, periodic_inputs=(2,),
-                           epochs=cfg.nn_epochs, batch_size=1024, seed=cfg.seed, u_lo=[-1.0], u_hi=[1.0],
-                           progress=cfg.progress, name="NN imitation of the MPC")
-        report.update(rep.to_dict())
+        label = jax.jit(jax.vmap(lambda tab, x: table.grid.interpolate(tab, x, out_of_bounds="nan"), (None, 0)))
+        expert = lambda S: np.asarray(label(table.table, jnp.asarray(S)))
+        net, rep = dagger(expert, X, np.asarray(table.table).reshape(-1, 1), visit, rounds=cfg.nn_dagger_rounds,
+                          round_epochs=cfg.nn_dagger_epochs, seed=cfg.seed, progress=cfg.progress,
+                          hidden=cfg.nn_hidden, periodic_inputs=(2,), epochs=cfg.nn_epochs, batch_size=1024,
+                          u_lo=[-1.0], u_hi=[1.0], name="NN imitation of the MPC")
+        report.update(rep)
         return net
 
     def save(net, path):
