@@ -143,3 +143,20 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0
     for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png"):
         assert os.path.isfile(os.path.join("run", f)), f
+
+
+@pytest.mark.slow  # ~6 min on 2 cores: the full default MPC table and NN training (with DAgger)
+def test_full_default_nn_reaches_the_goal_without_collision(tmp_path):
+    from rovercore.falsify import trajectories
+    from rovercore.systems import dubins_car
+
+    cfg = rover.RoverConfig(cache_dir=str(tmp_path), progress=False)
+    table, _ = rover.mpc_table(cfg)
+    net, rep, _ = rover.nn_policy(cfg, table)
+    assert len(rep["rounds"]) == cfg.nn_dagger_rounds and rep["val_mse"] < rep["initial"]["val_mse"]
+    xs = trajectories(dubins_car(1.0, 1.0), net, np.asarray(rover.STARTS), cfg.nominal_duration, cfg.dt)
+    ls = np.asarray(jax.vmap(jax.vmap(rover.failure))(jnp.asarray(xs, jnp.float32)))
+    for x, l in zip(xs, ls):
+        d = np.hypot(x[:, 0] - rover.GOAL[0], x[:, 1] - rover.GOAL[1])
+        assert d.min() <= cfg.goal_radius  # reaches the goal ...
+        assert l[:np.argmax(d <= cfg.goal_radius) + 1].min() > 0  # ... without touching an obstacle

@@ -217,3 +217,18 @@ def test_max_safe_scale_with_a_table_matches_the_analytic_law():
     fail = lambda x: 1.0 - jnp.abs(x[0])
     res = rc.max_safe_scale(integrator(), table, rc.BoxError([1.0]), g, fail, 1.0, np.array([0.0]), tol=5e-3)
     assert res["scale"] == pytest.approx(1.0 / (1.0 - np.exp(-1.0)), rel=0.04)
+
+
+def test_check_stable_refuses_nan_and_flags_blow_ups():
+    import warnings as _w
+
+    from rovercore.verification import check_stable
+
+    l = np.linspace(-1.0, 2.0, 50)
+    assert check_stable(np.stack([l, l - 0.5]), l, "very_high")["stable"]
+    with pytest.raises(FloatingPointError, match="non-finite"):
+        check_stable(np.stack([l, np.where(l > 1, np.nan, l)]), l, "very_high")
+    with _w.catch_warnings(record=True) as rec:
+        _w.simplefilter("always")
+        out = check_stable(np.stack([l, l - 1e4]), l, "medium")
+    assert not out["stable"] and out["min_value"] < -1e3 and any("unstable" in str(r.message) for r in rec)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import jax
@@ -210,16 +211,45 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, progress=progress)
     log.info("HJ solve (%s, BRT): %d steps, %.1f s in all", accuracy, vf.metadata.get("steps") or -1,
              time.perf_counter() - t0)
+    stability = check_stable(vf.values, l, accuracy)
     desc = {
         "answer": "exact" if exact else "conservative (sound over-approximation of the BRT)",
         "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
         "error": describe_error(error), "controller": getattr(controller, "describe", lambda: str(controller))(),
         "method": how, "horizon_s": T, "forward_times_s": fwd.tolist(),
         "control_set": None if cs is None else cs.describe(), "seconds": time.perf_counter() - t0,
+        "stability": stability,
     }
     return Verification(vf, T, bool(exact), desc, cs,
                         problem={"dynamics": dynamics, "controller": controller, "error": error,
                                  "failure": failure, "l": l, "accuracy": accuracy})
+
+
+def check_stable(values, l, accuracy: str) -> dict:
+    """Refuse a diverged solve (non-finite values: an error, since NaN would read as
+    "safe") and flag a blown-up one (a RuntimeWarning and ``stable: False`` in the
+    verification's description): V is l at some point of a trajectory, so values far
+    below l's range mean the scheme blew up. (V may go somewhat
+    below the grid's min l: trajectories leave the grid, where the extrapolated l can be
+    lower; the floor is one whole range of l below its minimum.) Seen with the high-order
+    schemes (ENO2 and up) where a table control set jumps between neighbouring nodes (the
+    rover MPC near the theta = +-pi seam): V falls exponentially there, to -1e7 in 3 s."""
+    v = np.asarray(values)
+    lv = np.asarray(l)
+    if not np.all(np.isfinite(v)):
+        raise FloatingPointError(
+            f"the HJ solve diverged: {int((~np.isfinite(v)).sum())} non-finite values (accuracy {accuracy!r}). "
+            "Rerun with accuracy='low' (first order, monotone), which stays bounded for control sets that jump "
+            "between neighbouring nodes.")
+    lmin, lmax = float(lv.min()), float(lv.max())
+    floor = lmin - max(lmax - lmin, 1e-6)
+    if float(v.min()) < floor:
+        msg = (f"the HJ solve looks unstable: V fell to {float(v.min()):.4g}, far below the range of l on the grid "
+               f"[{lmin:.4g}, {lmax:.4g}] (accuracy {accuracy!r}); the BRT errs towards unsafe there but its "
+               "boundary is not trustworthy. Rerun with accuracy='low' (first order, monotone) or refine the grid.")
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        return {"stable": False, "min_value": float(v.min()), "warning": msg}
+    return {"stable": True, "min_value": float(v.min())}
 
 
 def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0, *, tol: float = 1e-3,

@@ -50,6 +50,9 @@ class RoverConfig:
     horizons: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
     error_rate: tuple[float, float, float] = (0.1, 0.1, 0.02)
     time_slices: int = 100
+    # very_high: first order ("low") is stable here but its numerical diffusion shrinks the BRT
+    # (the quick run's falsifiers then break states outside it); the high-order schemes blow up
+    # near theta = +-pi where the MPC table's control set jumps (flagged: "unstable_solves")
     accuracy: str = "very_high"
     nn_hidden: tuple[int, int] = (128, 128)
     nn_epochs: int = 60
@@ -286,6 +289,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "lights": {k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in lights.items()},
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
+        # solves whose values fell far below l's range (verification.check_stable)
+        "unstable_solves": [{"controller": n, "horizon": T, **v.description.get("stability", {})}
+                            for (n, T), v in vers.items() if not v.description.get("stability", {}).get("stable", True)]
+        + [u for v in lights.values() for u in v.get("unstable_solves", [])],
         "config": asdict(cfg),
     }
     timings["total_s"] = time.perf_counter() - t_all
@@ -515,7 +522,12 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     on_time = sum(r["lights_on_fraction"] for r in runs)
     always_on = [bool(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
                               policy="zero", dt=cfg.dt).collided) for x0 in STARTS]
-    return {"collisions": collisions, "lights_on_fraction": on_time / len(STARTS), "runs": runs,
+    unstable = [{"controller": name, "lights_off_tau": tau, **v.description.get("stability", {})}
+                for tau, v in vers.items() if not v.description.get("stability", {}).get("stable", True)]
+    if not on.description.get("stability", {}).get("stable", True):
+        unstable.append({"controller": name, "lights_on": True, **on.description["stability"]})
+    return {"unstable_solves": unstable, "collisions": collisions, "lights_on_fraction": on_time / len(STARTS),
+            "runs": runs,
             "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
             "always_on_collisions": int(sum(always_on)), "always_on_fraction": 1.0, "taus": taus,
             "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "

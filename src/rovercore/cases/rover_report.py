@@ -131,6 +131,13 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
     lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs, "
                      f"lights on {100 * v['lights_on_fraction']:.1f} % of the time (always on: "
                      f"{v['always_on_collisions']} collisions)</li>" for k, v in summary.get("lights", {}).items())
+    bad = summary.get("unstable_solves", [])
+    unstable = "" if not bad else (
+        f'<p style="color:#b00"><b>{len(bad)} solve(s) look unstable</b> (V fell far below the range of l; '
+        "their boundaries are not trustworthy): " + esc("; ".join(
+            f"{b['controller']} " + (f"T = {b['horizon']} s" if "horizon" in b else "lights on" if b.get("lights_on")
+                                     else f"lights-off tau = {b['lights_off_tau']} s") + f" (min V {b['min_value']:.3g})"
+            for b in bad)) + "</p>")
     t = summary["timings"]
     imgs = "".join(f'<p><img src="{esc(os.path.basename(f))}" style="max-width:100%"></p>' for f in figures)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>rovercore rover</title>
@@ -142,6 +149,7 @@ Grid {esc(str(summary['grid']['shape']))}, {esc(summary['accuracy'])}.</p>
 <h2>BRT volumes (m<sup>2</sup> rad)</h2><table><tr><th>T (s)</th><th>MPC</th><th>NN</th></tr>{rows}</table>
 <p>MPC: {esc(summary['answer']['mpc'])}.<br>NN: {esc(summary['answer']['nn'])}.<br>
 Both BRTs are conservative (sound over-approximations) up to the grid's numerical error.</p>
+{unstable}
 <h2>Baselines on the theta = 0 slice (MPC, {summary['mc']['samples']} samples per state)</h2>
 <ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>adversarial: {esc(counts(summary['adversarial']))}</li>
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
