@@ -153,3 +153,37 @@ def test_float64_on_request():
     with pytest.raises(ValueError, match="jax_enable_x64"):
         rc.solve(rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-1.0], [1.0]),
                  rc.Grid([0], [1], [11]), np.ones(11), [0, -1], dtype="float64", progress=False)
+
+
+def test_max_principle_limiter_stops_the_blow_up_where_the_control_set_jumps():
+    """x' = u on a periodic axis, u = -1 left of 2.5, +1 right of it, and a two-node island
+    where the error leaves u anywhere in [-1, 1] (the rover MPC's turn choice near
+    theta = +-pi). The exact V is l at some reachable point, so V >= min l = 0.5. WENO5
+    breaks that bound at the island and the break feeds on itself; the limiter keeps it."""
+    import warnings
+
+    from rovercore.bounds.control_set import ControlSet
+    from rovercore.closed_loop import closed_loop_hamiltonian
+    from rovercore.verification import check_stable
+
+    g = rc.Grid([-np.pi, 0.0], [np.pi, 1.0], [64, 8], periodic_dims=0)
+    x = g.states(np.float32)[..., 0]
+    lo = np.where(x < 2.5, -1.0, 1.0)
+    hi = lo.copy()
+    island = (x >= 2.5) & (x < 2.5 + 2 * g.spacing[0])
+    lo[island], hi[island] = -1.0, 1.0
+    cs = ControlSet(jnp.asarray(lo[None, ..., None], jnp.float32), jnp.asarray(hi[None, ..., None], jnp.float32),
+                    jnp.zeros(1), True, "test", None)
+    dyn = rc.ControlAffineDynamics(lambda s, t: 0.0 * s, lambda s, t: jnp.array([[1.0], [0.0]]), [-1.0], [1.0])
+    l = 1.0 + 0.5 * np.cos(x)
+    ham = closed_loop_hamiltonian(dyn, 3.0, control_set=cs, n=2)
+    times = np.linspace(0, -3, 7)
+    free = np.asarray(rc.solve(ham, g, l, times, accuracy="very_high", progress=False).values)
+    limited = rc.solve(ham, g, l, times, accuracy="very_high", max_principle=True, progress=False)
+    assert free.min() < -10  # the scheme blew up ...
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        assert not check_stable(free, l, "very_high")["stable"]  # ... and verify() would flag it
+    v = np.asarray(limited.values)
+    assert v.min() >= 0.5 - 1e-5 and v.max() <= l.max() + 1e-5
+    assert "neighbourhood" in limited.metadata["scheme"]["max_principle"]

@@ -170,7 +170,8 @@ def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
 
 def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,
            accuracy: str = "very_high", method: str = "auto", control_set_times=None,
-           control_set: ControlSet | None = None, saved_slices: int = 21, progress: bool = True) -> Verification:
+           control_set: ControlSet | None = None, saved_slices: int = 21, max_principle: bool = False,
+           progress: bool = True) -> Verification:
     """Verify a fixed controller under perception error; see the module docstring.
 
     Args:
@@ -208,7 +209,8 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
              time.perf_counter() - t0)
     extra = np.linspace(0.0, T, max(int(saved_slices), 2))
     solver_times = np.unique(np.concatenate([[0.0, -T], fwd - T, extra - T]))[::-1]  # 0 down to -T
-    vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, progress=progress)
+    vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, max_principle=max_principle,
+               progress=progress)
     log.info("HJ solve (%s, BRT): %d steps, %.1f s in all", accuracy, vf.metadata.get("steps") or -1,
              time.perf_counter() - t0)
     stability = check_stable(vf.values, l, accuracy)

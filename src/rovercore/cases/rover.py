@@ -50,10 +50,13 @@ class RoverConfig:
     horizons: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 5.0)
     error_rate: tuple[float, float, float] = (0.1, 0.1, 0.02)
     time_slices: int = 100
-    # very_high: first order ("low") is stable here but its numerical diffusion shrinks the BRT
-    # (the quick run's falsifiers then break states outside it); the high-order schemes blow up
-    # near theta = +-pi where the MPC table's control set jumps (flagged: "unstable_solves")
     accuracy: str = "very_high"
+    # the MPC table's control set jumps from "turn left" to "turn right" near theta = +-pi; there
+    # the high-order schemes broke the discrete maximum principle and V fell exponentially
+    # (-1e7 within 3 s on 100^3). The limiter keeps each step within the old neighbourhood range
+    # (SolverSettings.max_principle). (First order is stable too, but its diffusion shrinks the
+    # BRT until the quick run's falsifiers break states outside it.)
+    max_principle: bool = True
     nn_hidden: tuple[int, int] = (128, 128)
     nn_epochs: int = 60
     # DAgger (controllers.training.dagger): rounds of NN closed-loop states labelled by the table
@@ -211,6 +214,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         for T in cfg.horizons:
             # the longest horizon keeps 21 slices: the worst-case error policy needs V at every time to go
             ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=sets[name], accuracy=cfg.accuracy,
+                            max_principle=cfg.max_principle,
                             progress=cfg.progress, saved_slices=21 if T == T_max else 2)
             vols[name][f"{T:.1f}"] = ver.volume(0.0)
             vers[(name, T)] = ver
@@ -277,7 +281,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             "brt_not_falsified", "margin")
     summary = {
         "grid": grid.describe(), "table_grid": tg.describe(), "accuracy": cfg.accuracy,
-        "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
+        "max_principle": cfg.max_principle, "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
@@ -381,13 +385,13 @@ def _fingerprint(ctrl):
     return [(np.asarray(W), np.asarray(b)) for W, b in ctrl.weights]
 
 
-def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy) -> dict:
+def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy, max_principle=False) -> dict:
     """One lights-off horizon tau: the BRT of the lights-on BRT with the error growing from 0."""
     import rovercore as rc
     from ..verification import to_arrays
 
     return to_arrays(rc.verify(dynamics, controller, error, grid, l_off, float(tau), control_set=control_set,
-                               accuracy=accuracy, progress=False, saved_slices=11))
+                               accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11))
 
 
 def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float) -> dict:
@@ -492,6 +496,7 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
 
     T_on = max(cfg.horizons)
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
+                   max_principle=cfg.max_principle,
                    progress=False, saved_slices=2)
     # the lights-on BRT is the new failure set, inflated by the grid's numerical error (one
     # cell diagonal x |grad V|, the margin of the soundness reports): err towards "unsafe"
@@ -505,10 +510,10 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
 
     units = [parallel.Unit(f"lights-{name}-tau{tau:g}", {"tau": float(tau)}) for tau in cfg.lights_taus]
     key = cache.key("rover-lights", name, _fingerprint(ctrl), cfg.error_rate, cfg.grid, cfg.accuracy, cfg.time_slices,
-                    T_on)
+                    T_on, cfg.max_principle)
     res = parallel.run_units(lights_unit, units, out, key=key, shared={
         "dynamics": dyn, "controller": ctrl, "error": err, "grid": grid, "l_off": l_off, "control_set": cs,
-        "accuracy": cfg.accuracy}, scheduler=cfg.scheduler, resume=cfg.resume, progress=cfg.progress,
+        "accuracy": cfg.accuracy, "max_principle": cfg.max_principle}, scheduler=cfg.scheduler, resume=cfg.resume, progress=cfg.progress,
         desc=f"lights-off BRTs ({name})",
         # a solve on a small grid takes a second or two: less than starting workers and compiling there
         min_cluster_units=4 if int(np.prod(cfg.grid)) >= 200_000 else 1 << 30)

@@ -65,6 +65,15 @@ class SolverSettings:
             Hamiltonians; 1/50 of each output interval for time-varying ones, whose
             coefficients can switch on between steps (the CFL step is then also checked
             at the end of the step).
+        max_principle: keep each step's new value of a node within the min and max of
+            the old values over its 3^n neighbourhood. Under the CFL condition a
+            characteristic moves less than one cell per step, so the exact solution
+            obeys this bound; the high-order stencils (ENO2 and up) can break it where
+            the Hamiltonian jumps between neighbouring nodes (a table control set that
+            switches from "turn left" to "turn right"), and there the broken bound fed
+            on itself: V fell exponentially, to -1e7 within 3 s on the rover case. Off by
+            default: at smooth extrema it clips the true O(dx^2) overshoot of every step
+            (the Dubins-wall closed form's error at T = 2 s grows from < 0.01 to 0.026).
     """
 
     upwind: str = "weno5"
@@ -75,6 +84,7 @@ class SolverSettings:
     mode: str = "brt"
     dtype: str = "float32"
     max_step: float | None = None
+    max_principle: bool = False
 
     @classmethod
     def with_accuracy(cls, accuracy: str = "very_high", **kwargs) -> "SolverSettings":
@@ -126,7 +136,9 @@ class SolverSettings:
     def describe(self) -> dict:
         return {"upwind": self.upwind, "time_integrator": f"TVD-RK{self.rk_order}", "cfl": self.cfl,
                 "dissipation": f"{self.dissipation} Lax-Friedrichs", "mode": self.mode, "dtype": self.dtype,
-                "boundary": list(self.boundary) if self.boundary else "periodic / extrapolate_away_from_zero"}
+                "boundary": list(self.boundary) if self.boundary else "periodic / extrapolate_away_from_zero",
+                "max_principle": "each step within the old 3^n-neighbourhood min/max" if self.max_principle
+                else "off"}
 
 
 # --------------------------------------------------------------------------- core
@@ -161,6 +173,27 @@ def _max_step(grid: Grid, alpha, cfl):
     rate = jnp.max(rate)
     # A Hamiltonian with zero alpha everywhere does not move V: any step is stable.
     return jnp.where(rate > 0, cfl / jnp.maximum(rate, 1e-30), jnp.inf)
+
+
+def neighbourhood_extrema(grid: Grid, v):
+    """(min, max) of v over each node's 3^n neighbourhood (periodic axes wrap; at a bounded
+    axis's ends the neighbourhood is cut). Separable: one pass per axis."""
+    lo, hi = v, v
+    for axis in range(grid.ndim):
+        def shifted(a):
+            if grid.is_periodic(axis):
+                return jnp.roll(a, 1, axis), jnp.roll(a, -1, axis)
+            pad = [(0, 0)] * a.ndim
+            pad[axis] = (1, 1)
+            ap = jnp.pad(a, pad, mode="edge")
+            n = a.shape[axis]
+            return jax.lax.slice_in_dim(ap, 0, n, axis=axis), jax.lax.slice_in_dim(ap, 2, n + 2, axis=axis)
+
+        a, b = shifted(lo)
+        lo = jnp.minimum(lo, jnp.minimum(a, b))
+        a, b = shifted(hi)
+        hi = jnp.maximum(hi, jnp.maximum(a, b))
+    return lo, hi
 
 
 def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t0, t1,
@@ -217,6 +250,9 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
             v_half = 0.75 * v + 0.25 * v2
             v3 = stage(t + direction * 0.5 * h, v_half, h)
             v_new = (1.0 / 3.0) * v + (2.0 / 3.0) * v3
+        if settings.max_principle:
+            nlo, nhi = neighbourhood_extrema(grid, v)
+            v_new = jnp.clip(v_new, nlo, nhi)
         if obstacle is not None:
             v_new = jnp.maximum(v_new, obstacle)
         if progress:
@@ -318,7 +354,7 @@ def progress_bar(t0: float, t1: float, enabled: bool, desc: str = "HJ solve"):
 def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: str = "brt",
           accuracy: str = "very_high", *, obstacle=None, settings: SolverSettings | None = None,
           dtype: str = "float32", cfl: float = 0.75, dissipation: str = "local",
-          progress: bool = True):
+          max_principle: bool = False, progress: bool = True):
     """Solve the HJ PDE and return a ValueFunction.
 
     Args:
@@ -331,7 +367,10 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
         accuracy: "low" (1st order + RK1), "medium" (ENO2 + RK2), "high" (WENO3 + RK3),
             "very_high" (WENO5 + RK3).
         obstacle: optional (*grid.shape) array; states with obstacle > 0 are avoided.
-        settings: a full SolverSettings (overrides accuracy, mode, dtype, cfl, dissipation).
+        settings: a full SolverSettings (overrides accuracy, mode, dtype, cfl, dissipation,
+            max_principle).
+        max_principle: bound each step by the old neighbourhood min/max (see SolverSettings;
+            off by default: it clips smooth extrema to first order).
         progress: show a progress bar for solves longer than ~2 s.
 
     Returns:
@@ -343,7 +382,7 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
         raise TypeError(f"grid must be a rovercore.Grid, got {type(grid).__name__}")
     if settings is None:
         settings = SolverSettings.with_accuracy(accuracy, mode=mode, dtype=dtype, cfl=cfl,
-                                                dissipation=dissipation)
+                                                dissipation=dissipation, max_principle=max_principle)
     settings.validate(grid)
     t = check_times(times)
     ham = dynamics if isinstance(dynamics, Hamiltonian) else dynamics.hamiltonian(grid.ndim)
