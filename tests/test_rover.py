@@ -131,6 +131,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
         assert k in s["mc"] and k in s["adversarial"]
     assert s["mc"]["samples"] == 100 and s["adversarial"]["iterations"] > 0
     assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
+    assert s["unstable_solves"] == [] and s["max_principle"]  # no solve blew up (the seam limiter is on)
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
     assert set(s["counterexamples"]) == {"mpc", "nn"}
     # the lights policy: the MPC never collides; the quick NN collides even with the lights
