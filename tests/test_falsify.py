@@ -137,3 +137,15 @@ def test_trajectories_follow_the_dubins_arc_and_check_shapes():
         falsify.trajectories(dyn, turn, x0, 2.0, 0.1, errors=np.zeros((2, 5, 3)))
     with pytest.raises(ValueError, match="duration"):
         falsify.trajectories(dyn, turn, x0, 0.0, 0.1)
+
+
+def test_soundness_report_reads_nan_margins_as_none_and_counts_off_grid_states():
+    dyn, ctrl, fail, ver = scalar_problem()
+    states = np.array([[-2.9], [-0.5], [0.0], [0.7], [2.0], [5.0]])  # the last is off the grid [-3, 3]
+    f = falsify.Falsification(states, np.full(len(states), -1.0), np.empty((0,)), "test", {}, 0.01)
+    nan = falsify.soundness_report(ver, f, margin=np.full(len(states), np.nan))
+    zero = falsify.soundness_report(ver, f, margin=0.0)
+    # with no margin, "outside beyond the margin" is "outside", less the off-grid state (V is NaN there)
+    assert nan["falsified_outside_brt"] == zero["falsified_outside_brt"] == \
+        zero["falsified_outside_brt_without_margin"] - zero["falsified_off_grid"]
+    assert nan["falsified_off_grid"] == 1 and np.isfinite(nan["margin"])

@@ -406,6 +406,8 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
         g = np.asarray(vf.grid.interpolate(value_gradient(vf.grid, slice_), falsified.states, out_of_bounds="nan"))
         margin = math.hypot(*vf.grid.spacing) * np.linalg.norm(g, axis=-1)
     margin = np.broadcast_to(np.asarray(margin, float), v.shape)
+    # a NaN margin (no gradient there) is no margin: a NaN would compare as "not outside"
+    margin = np.where(np.isfinite(margin), margin, 0.0)
     fals = falsified.falsified
     in_brt = v <= 0
     return {
@@ -413,9 +415,11 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
         "falsified": int(fals.sum()),
         "in_brt": int(in_brt.sum()),
         "falsified_outside_brt": int((fals & (v > margin)).sum()),
+        # states off the value function's grid (V is NaN there): neither inside nor outside
+        "falsified_off_grid": int((fals & ~np.isfinite(v)).sum()),
         "falsified_outside_brt_without_margin": int((fals & ~in_brt).sum()),
         "brt_not_falsified": int((in_brt & ~fals).sum()),
-        "margin": float(np.nanmax(margin)) if margin.size else 0.0,
+        "margin": float(np.max(margin)) if margin.size else 0.0,
         "margin_rule": "one cell diagonal x |grad V| at the state" if margin.ndim and margin.size > 1
         and not np.all(margin == margin.flat[0]) else "given",
         "method": falsified.method,
