@@ -294,8 +294,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
         # solves whose values fell far below l's range (verification.check_stable)
-        "unstable_solves": [{"controller": n, "horizon": T, **v.description.get("stability", {})}
-                            for (n, T), v in vers.items() if not v.description.get("stability", {}).get("stable", True)]
+        "unstable_solves": [u for (n, T), v in vers.items() for u in _unstable(v, controller=n, horizon=T)]
         + [u for v in lights.values() for u in v.get("unstable_solves", [])],
         "config": asdict(cfg),
     }
@@ -383,6 +382,12 @@ def _fingerprint(ctrl):
     if isinstance(ctrl, TabulatedController):
         return np.asarray(ctrl.table)
     return [(np.asarray(W), np.asarray(b)) for W, b in ctrl.weights]
+
+
+def _unstable(ver, **tag) -> list[dict]:
+    """[tag + the solve's stability record] if verify() flagged the solve as blown up, else []."""
+    st = ver.description.get("stability", {})
+    return [] if st.get("stable", True) else [{**tag, **st}]
 
 
 def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy, max_principle=False) -> dict:
@@ -527,10 +532,8 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     on_time = sum(r["lights_on_fraction"] for r in runs)
     always_on = [bool(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
                               policy="zero", dt=cfg.dt).collided) for x0 in STARTS]
-    unstable = [{"controller": name, "lights_off_tau": tau, **v.description.get("stability", {})}
-                for tau, v in vers.items() if not v.description.get("stability", {}).get("stable", True)]
-    if not on.description.get("stability", {}).get("stable", True):
-        unstable.append({"controller": name, "lights_on": True, **on.description["stability"]})
+    unstable = [u for tau, v in vers.items() for u in _unstable(v, controller=name, lights_off_tau=tau)]
+    unstable += _unstable(on, controller=name, lights_on=True)
     return {"unstable_solves": unstable, "collisions": collisions, "lights_on_fraction": on_time / len(STARTS),
             "runs": runs,
             "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
