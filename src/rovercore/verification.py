@@ -241,14 +241,14 @@ def check_stable(values, l, accuracy: str) -> dict:
     if not np.all(np.isfinite(v)):
         raise FloatingPointError(
             f"the HJ solve diverged: {int((~np.isfinite(v)).sum())} non-finite values (accuracy {accuracy!r}). "
-            "Rerun with accuracy='low' (first order, monotone), which stays bounded for control sets that jump "
-            "between neighbouring nodes.")
+            "Rerun with max_principle=True (each step kept within its neighbourhood's old range), which stays "
+            "bounded for control sets that jump between neighbouring nodes.")
     lmin, lmax = float(lv.min()), float(lv.max())
     floor = lmin - max(lmax - lmin, 1e-6)
     if float(v.min()) < floor:
         msg = (f"the HJ solve looks unstable: V fell to {float(v.min()):.4g}, far below the range of l on the grid "
                f"[{lmin:.4g}, {lmax:.4g}] (accuracy {accuracy!r}); the BRT errs towards unsafe there but its "
-               "boundary is not trustworthy. Rerun with accuracy='low' (first order, monotone) or refine the grid.")
+               "boundary is not trustworthy. Rerun with max_principle=True or refine the grid.")
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
         return {"stable": False, "min_value": float(v.min()), "warning": msg}
     return {"stable": True, "min_value": float(v.min())}
