@@ -134,11 +134,10 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     assert s["unstable_solves"] == [] and s["max_principle"]  # no solve blew up (the seam limiter is on)
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
     assert set(s["counterexamples"]) == {"mpc", "nn"}
-    # the lights policy: the MPC never collides; the quick NN collides even with the lights
-    # always on from some starts (a coarse imitation), and the policy adds no collision
-    assert s["lights"]["mpc"]["collisions"] == 0
-    nn = s["lights"]["nn"]
-    assert all(a for c, a in zip(nn["collided"], nn["always_on_collided"]) if c)
+    # the NN reaches the goal under perfect estimation without touching an obstacle, and the
+    # lights policy (worst-case errors while the lights are off) never collides
+    assert s["nn_nominal"]["collisions"] == 0 and s["nn_nominal"]["reached_goal"] == 6
+    assert s["lights"]["mpc"]["collisions"] == 0 and s["lights"]["nn"]["collisions"] == 0
     for name in ("mpc", "nn"):
         assert 0.0 < s["lights"][name]["lights_on_fraction"] < 1.0
     assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0

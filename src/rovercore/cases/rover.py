@@ -64,6 +64,9 @@ class RoverConfig:
     nn_dagger_starts: int = 2000  # random starts per round (plus the six start states)
     nn_dagger_epochs: int = 10  # epochs per round, on all data so far
     nn_dagger_horizon: float = 10.0  # s of each closed-loop rollout, sampled every 0.05 s
+    # the states of a rollout up to its first collision enter this many extra times: the NN's
+    # failures are where it averaged the table's left/right decisions into "straight on"
+    nn_dagger_failure_weight: int = 5
     mc_states: int = 100  # per axis on the theta = 0 slice
     mc_samples: int = 10_000
     adversarial_iterations: int = 60
@@ -85,7 +88,7 @@ class RoverConfig:
 
 def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
     return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(128, 128), nn_epochs=30, mc_states=12,
-                   nn_dagger_rounds=2, nn_dagger_epochs=4,
+                   nn_dagger_epochs=4,
                    mc_samples=100, adversarial_iterations=25, dt=0.02, lights_taus=(1.0, 2.0, 3.0, 4.0, 5.0),
                    lights_duration=10.0, exact_counterexamples=False)
 
@@ -140,7 +143,7 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController):
     from ..falsify import trajectories
 
     key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(table.table), cfg.nn_dagger_rounds,
-               cfg.nn_dagger_starts, cfg.nn_dagger_epochs, cfg.nn_dagger_horizon, cfg.lo, cfg.hi)
+               cfg.nn_dagger_starts, cfg.nn_dagger_epochs, cfg.nn_dagger_horizon, cfg.nn_dagger_failure_weight, cfg.lo, cfg.hi)
     report = {}
     dyn = dubins_car(1.0, 1.0)
     tlo, thi = np.asarray(table.grid.lo), np.asarray(table.grid.hi)
@@ -150,7 +153,12 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController):
         x0 = rng.uniform(cfg.lo, cfg.hi, (cfg.nn_dagger_starts, 3)).astype(np.float32)
         x0 = x0[np.asarray(jax.vmap(failure)(jnp.asarray(x0))) > 0]
         x0 = np.concatenate([x0, np.asarray(STARTS, np.float32)])
-        xs = trajectories(dyn, net, x0, cfg.nn_dagger_horizon, 0.05)[:, 1:].reshape(-1, 3)
+        tr = trajectories(dyn, net, x0, cfg.nn_dagger_horizon, 0.05)[:, 1:]
+        ls = np.asarray(jax.vmap(jax.vmap(failure))(jnp.asarray(tr)))
+        first = np.where(np.any(ls <= 0, 1), np.argmax(ls <= 0, 1), -1)
+        k = np.arange(tr.shape[1])
+        near = (first[:, None] >= 0) & (k[None] <= first[:, None])
+        xs = np.concatenate([tr.reshape(-1, 3)] + [tr[near]] * cfg.nn_dagger_failure_weight)
         xs = np.asarray(table.grid.wrap(xs[np.all(np.isfinite(xs), 1)]))
         keep = np.all((xs[:, :2] >= tlo[:2]) & (xs[:, :2] <= thi[:2]), 1)  # the table's domain
         return xs[keep]
