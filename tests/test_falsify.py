@@ -75,6 +75,25 @@ def test_batches_of_states_equal_one_call(method):
         assert np.all(parts.snapshots[100] <= parts.snapshots[10])
 
 
+@pytest.mark.parametrize("method", ["monte_carlo", "adversarial"])
+def test_stopping_at_falsification_changes_no_verdict(method):
+    """A falsified state gets no more samples / starts: every snapshot's verdicts and the
+    minima of the states never falsified are those of the full search."""
+    dyn, ctrl, fail, _ = scalar_problem()
+    states = np.linspace(-0.995, 0.995, 41)[:, None]  # sampling falsifies only the outermost
+    opts = {"samples": 120, "batch": 64} if method == "monte_carlo" else {"iterations": 15, "batch": 16,
+                                                                             "starts": 3}
+    fn = getattr(falsify, method)
+    full = fn(dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, progress=False, stop_when_falsified=False, **opts)
+    cut = fn(dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, progress=False, **opts)
+    assert 0 < full.falsified.sum() < len(states)  # both kinds of state occur
+    np.testing.assert_array_equal(cut.falsified, full.falsified)
+    np.testing.assert_array_equal(cut.min_l[~full.falsified], full.min_l[~full.falsified])
+    assert np.all(cut.min_l[full.falsified] >= full.min_l[full.falsified])  # the search stopped early
+    for k in full.snapshots:
+        np.testing.assert_array_equal(cut.snapshots[k] <= 0, full.snapshots[k] <= 0)
+
+
 def test_dubins_exact_step_matches_fine_rk4():
     import jax
 

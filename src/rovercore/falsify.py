@@ -147,8 +147,12 @@ def _ebar_schedule(error, K, dt, n):
 
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
                 dt: float = 0.01, seed: int = 0, batch: int = 32768, index_offset: int = 0,
-                progress: bool = True) -> Falsification:
+                stop_when_falsified: bool = True, progress: bool = True) -> Falsification:
     """Uniform random errors at every step; snapshots of the running minimum at 10^k samples.
+
+    ``stop_when_falsified``: a state whose running minimum is <= 0 at a snapshot gets no more
+    samples (it is proven unsafe; the falsified counts at every snapshot are unchanged, only
+    its min_l is then the minimum up to that snapshot, still <= 0).
 
     The error e_k of (state i, sample j) is a hash of (seed, index_offset + i, j, k), so a
     batch of states starting at ``index_offset`` gets exactly what the whole set would
@@ -189,40 +193,45 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         marks.append(N)
         N *= 10
     marks.append(samples)
-    per_chunk = max(1, batch // B)  # samples per call when all states fit in one batch
-    state_chunks = [np.arange(c, min(c + batch, B)) for c in range(0, B, batch)]
     min_l = np.full(B, np.inf, np.float32)
     best = np.zeros(B, np.int64)
     snaps = {}
-    j, plan = 0, []
-    while j < samples:
-        j1 = min(j + per_chunk, next(m for m in marks if m > j))
-        plan.append((j, j1))
-        j = j1
-    bar = _bar(len(plan) * len(state_chunks), progress, "Monte Carlo")
-    for j0, j1 in plan:
-        for sidx in state_chunks:
-            S = j1 - j0
-            # state-major: the samples of one state are neighbours in the batch, so their
-            # table lookups hit nearby memory
-            st = np.repeat(sidx, S)
-            sm = np.tile(np.arange(j0, j1), len(sidx))
-            # pad to a power of two (a few compiled shapes, little wasted work)
-            pad = min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
-            if pad > 0:
-                st_p, sm_p = np.concatenate([st, np.repeat(st[-1:], pad)]), np.concatenate([sm, np.repeat(sm[-1:], pad)])
-            else:
-                st_p, sm_p = st, sm
-            out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
-            out = out.reshape(len(sidx), S)
-            arg = out.argmin(1)
-            m = out[np.arange(len(sidx)), arg]
-            better = m < min_l[sidx]  # strict: the first sample reaching the minimum wins
-            min_l[sidx[better]] = m[better]
-            best[sidx[better]] = j0 + arg[better]
-            bar.update(1)
-        if j1 in marks:
-            snaps[j1] = min_l.copy()
+    bar = _bar(samples, progress, "Monte Carlo (samples)")
+    j0 = 0
+    for mark in marks:
+        # between snapshots the set of states is fixed; a state falsified by a snapshot gets no
+        # more samples when stop_when_falsified (the decision depends on its own samples only,
+        # so batches of states still agree with one call)
+        active = np.flatnonzero(min_l > 0) if stop_when_falsified else np.arange(B)
+        per_chunk = max(1, batch // max(1, len(active)))  # samples per call when all states fit
+        state_chunks = [active[c:c + batch] for c in range(0, len(active), batch)]
+        j = j0
+        while j < mark:
+            j1 = min(j + per_chunk, mark)
+            for sidx in state_chunks:
+                S = j1 - j
+                # state-major: the samples of one state are neighbours in the batch, so their
+                # table lookups hit nearby memory
+                st = np.repeat(sidx, S)
+                sm = np.tile(np.arange(j, j1), len(sidx))
+                # pad to a power of two (a few compiled shapes, little wasted work)
+                pad = min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
+                if pad > 0:
+                    st_p = np.concatenate([st, np.repeat(st[-1:], pad)])
+                    sm_p = np.concatenate([sm, np.repeat(sm[-1:], pad)])
+                else:
+                    st_p, sm_p = st, sm
+                out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
+                out = out.reshape(len(sidx), S)
+                arg = out.argmin(1)
+                m = out[np.arange(len(sidx)), arg]
+                better = m < min_l[sidx]  # strict: the first sample reaching the minimum wins
+                min_l[sidx[better]] = m[better]
+                best[sidx[better]] = j + arg[better]
+            bar.update(j1 - j)
+            j = j1
+        snaps[mark] = min_l.copy()
+        j0 = mark
     bar.close()
     errs = np.asarray(jax.jit(jax.vmap(signal))(jnp.arange(B) + index_offset, jnp.asarray(best))) \
         if B * K * n <= 5e7 else np.empty((0,))
@@ -232,14 +241,15 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
 def adversarial(dynamics, controller, error, failure, states, horizon: float, *, starts: int = 4,
                 iterations: int = 100, dt: float = 0.01, seed: int = 0, temperature: float = 0.05,
                 step_size: float = 0.2, batch: int = 256, index_offset: int = 0,
-                progress: bool = True) -> Falsification:
+                stop_when_falsified: bool = True, progress: bool = True) -> Falsification:
     """Projected gradient on a soft minimum of l along the rollout, multi-start.
 
     The error signal is parametrised per step, e_k in [-ebar_k, ebar_k] (projection by
     clipping); the update is a normalised (sign) gradient step of ``step_size`` times
     the box half-width. The reported min l is the hard minimum of the final signal.
     Start s of state i is drawn from a key of (seed, s, index_offset + i), so batches of
-    states agree with one run over all of them.
+    states agree with one run over all of them. ``stop_when_falsified``: a state with
+    min l <= 0 after a start gets no further starts (its min_l is then that witness's).
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
@@ -273,20 +283,23 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
                                                                  maxval=1.0) * ebar, in_axes=(None, 0)))
     best_l = np.full(B, np.inf, np.float32)
     best_e = np.zeros((B, K, n), np.float32)
-    chunks = [(s, c) for s in range(starts) for c in range(0, B, batch)]
-    bar = _bar(len(chunks), progress, "adversarial search")
-    for s, c in chunks:
-        idx = np.arange(c, min(c + batch, B))
-        pad = batch - len(idx)
-        ids = np.concatenate([idx, np.repeat(idx[-1:], pad)]) if pad else idx
-        k = jax.random.fold_in(key, s)
-        e0 = starts_of(k, jnp.asarray(ids + index_offset)) if s else jnp.zeros((len(ids), K, n))
-        m, e = run(states[ids], e0)
-        m, e = np.asarray(m)[:len(idx)], np.asarray(e)[:len(idx)]
-        better = m < best_l[idx]
-        best_l[idx[better]] = m[better]
-        best_e[idx[better]] = e[better]
-        bar.update(1)
+    bar = _bar(starts * B, progress, "adversarial search (state-starts)")
+    for s in range(starts):
+        # a state falsified by an earlier start is proven unsafe: no more starts for it
+        active = np.flatnonzero(best_l > 0) if (stop_when_falsified and s) else np.arange(B)
+        bar.update(B - len(active))
+        for c in range(0, len(active), batch):
+            idx = active[c:c + batch]
+            pad = batch - len(idx)
+            ids = np.concatenate([idx, np.repeat(idx[-1:], pad)]) if pad else idx
+            k = jax.random.fold_in(key, s)
+            e0 = starts_of(k, jnp.asarray(ids + index_offset)) if s else jnp.zeros((len(ids), K, n))
+            m, e = run(states[ids], e0)
+            m, e = np.asarray(m)[:len(idx)], np.asarray(e)[:len(idx)]
+            better = m < best_l[idx]
+            best_l[idx[better]] = m[better]
+            best_e[idx[better]] = e[better]
+            bar.update(len(idx))
     bar.close()
     return Falsification(np.asarray(states), best_l, best_e, "adversarial (projected gradient)", {}, dt)
 
