@@ -94,6 +94,29 @@ def test_stopping_at_falsification_changes_no_verdict(method):
         np.testing.assert_array_equal(cut.snapshots[k] <= 0, full.snapshots[k] <= 0)
 
 
+def test_adversarial_seeded_by_the_value_guided_signal_keeps_what_the_seed_found():
+    dyn, ctrl, fail, ver = scalar_problem()
+    states = np.linspace(-0.95, 0.95, 39)[:, None]
+    err = rc.BoxError([1.5])
+    vg = falsify.value_guided(dyn, ctrl, err, fail, states, ver, keep_errors=True, progress=False)
+    assert vg.errors.shape == (39, 100, 1) and np.all(np.abs(vg.errors) <= 1.5 + 1e-6)
+    assert vg.falsified.sum() > 0
+    # the stored signal replays to the reported minimum
+    b = int(np.argmax(vg.falsified))
+    m, _ = falsify.simulate(dyn, ctrl, fail, jnp.asarray(states[b], jnp.float32), jnp.asarray(vg.errors[b]), 0.01)
+    assert float(m) == pytest.approx(vg.min_l[b], abs=1e-4)
+    adv = falsify.adversarial(dyn, ctrl, err, fail, states, 1.0, iterations=3, starts=1, init_errors=vg.errors,
+                              progress=False)
+    assert np.all(adv.min_l <= vg.min_l + 1e-4) and np.all(adv.falsified[vg.falsified])
+    parts = falsify.in_batches("adversarial", dyn, ctrl, err, fail, states, 1.0, states_per_unit=7,
+                               scheduler="inprocess", progress=False, iterations=3, starts=1,
+                               init_errors=vg.errors)
+    np.testing.assert_array_equal(parts.min_l, adv.min_l)
+    with pytest.raises(ValueError, match="init_errors must be"):
+        falsify.adversarial(dyn, ctrl, err, fail, states, 1.0, iterations=3, init_errors=vg.errors[:, :50],
+                            progress=False)
+
+
 def test_dubins_exact_step_matches_fine_rk4():
     import jax
 

@@ -241,8 +241,11 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
 def adversarial(dynamics, controller, error, failure, states, horizon: float, *, starts: int = 4,
                 iterations: int = 100, dt: float = 0.01, seed: int = 0, temperature: float = 0.05,
                 step_size: float = 0.2, batch: int = 256, index_offset: int = 0,
-                stop_when_falsified: bool = True, progress: bool = True) -> Falsification:
+                stop_when_falsified: bool = True, init_errors=None, progress: bool = True) -> Falsification:
     """Projected gradient on a soft minimum of l along the rollout, multi-start.
+
+    ``init_errors`` (B, K, n): one more start, searched first, from these signals (clipped
+    to the box), e.g. the value function's worst case from ``value_guided(keep_errors=True)``.
 
     The error signal is parametrised per step, e_k in [-ebar_k, ebar_k] (projection by
     clipping); the update is a normalised (sign) gradient step of ``step_size`` times
@@ -271,11 +274,13 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
             return e, None
 
         e, _ = jax.lax.scan(it, e0, None, length=iterations)
-        # also try the bang-bang signal of the final iterate (errors at the box faces)
+        # also try the bang-bang signal of the final iterate (errors at the box faces), and keep
+        # the start itself if the search made it worse (a seeded start is never lost)
         e_bang = jnp.sign(e / safe_ebar) * ebar
-        m1 = simulate(dynamics, controller, failure, x0, e, dt)[0]
-        m2 = simulate(dynamics, controller, failure, x0, e_bang, dt)[0]
-        return jnp.where(m2 < m1, m2, m1), jnp.where(m2 < m1, e_bang, e)
+        cands = jnp.stack([e, e_bang, e0])
+        ms = jax.vmap(lambda c: simulate(dynamics, controller, failure, x0, c, dt)[0])(cands)
+        b = jnp.argmin(jnp.where(jnp.isnan(ms), jnp.inf, ms))  # ties: the first (the searched signal)
+        return ms[b], cands[b]
 
     run = jax.jit(jax.vmap(optimise))
     key = jax.random.PRNGKey(seed)
@@ -283,17 +288,26 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
                                                                  maxval=1.0) * ebar, in_axes=(None, 0)))
     best_l = np.full(B, np.inf, np.float32)
     best_e = np.zeros((B, K, n), np.float32)
-    bar = _bar(starts * B, progress, "adversarial search (state-starts)")
-    for s in range(starts):
+    if init_errors is not None:
+        init_errors = np.asarray(init_errors, np.float32)
+        if init_errors.shape != (B, K, n):
+            raise ValueError(f"init_errors must be (B, K, n) = {(B, K, n)}, got {init_errors.shape}")
+        if not np.all(np.isfinite(init_errors)):
+            raise ValueError("init_errors contain non-finite values")
+        init_errors = np.clip(init_errors, -np.asarray(ebar), np.asarray(ebar))
+    first = -1 if init_errors is not None else 0
+    bar = _bar((starts - first) * B, progress, "adversarial search (state-starts)")
+    for s in range(first, starts):
         # a state falsified by an earlier start is proven unsafe: no more starts for it
-        active = np.flatnonzero(best_l > 0) if (stop_when_falsified and s) else np.arange(B)
+        active = np.flatnonzero(best_l > 0) if (stop_when_falsified and s > first) else np.arange(B)
         bar.update(B - len(active))
         for c in range(0, len(active), batch):
             idx = active[c:c + batch]
             pad = batch - len(idx)
             ids = np.concatenate([idx, np.repeat(idx[-1:], pad)]) if pad else idx
-            k = jax.random.fold_in(key, s)
-            e0 = starts_of(k, jnp.asarray(ids + index_offset)) if s else jnp.zeros((len(ids), K, n))
+            k = jax.random.fold_in(key, max(s, 0))
+            e0 = jnp.asarray(init_errors[ids]) if s < 0 else starts_of(k, jnp.asarray(ids + index_offset)) if s \
+                else jnp.zeros((len(ids), K, n))
             m, e = run(states[ids], e0)
             m, e = np.asarray(m)[:len(idx)], np.asarray(e)[:len(idx)]
             better = m < best_l[idx]
@@ -305,7 +319,7 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
 
 
 def value_guided(dynamics, controller, error, failure, states, verification, horizon: float | None = None, *,
-                 dt: float = 0.01, batch: int = 2048, search: bool | None = None,
+                 dt: float = 0.01, batch: int = 2048, search: bool | None = None, keep_errors: bool = False,
                  progress: bool = True) -> Falsification:
     """Roll out the value function's worst-case error policy from each state (batched).
 
@@ -313,8 +327,9 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     controllers, a short projected-gradient search) minimising grad V . f with V at
     time to go ``horizon - t``. ``horizon`` may be shorter than the verification's only
     for a time-invariant error bound (then V at a time to go does not depend on the
-    horizon it came from). The signals are not stored (B x K x n would not fit for whole
-    BRTs); ``rollout(..., policy="worst")`` from a state reproduces its trajectory.
+    horizon it came from). The signals (B, K, n) are kept only with ``keep_errors`` (they
+    would not fit for whole BRTs; e.g. to seed ``adversarial(init_errors=)``);
+    ``rollout(..., policy="worst")`` from a state reproduces its trajectory.
     """
     from .rollout import _make_scan
 
@@ -341,24 +356,35 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     if search is None:
         search = not getattr(controller, "monotone", False)
     scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search)
-    run = jax.jit(jax.vmap(lambda x0: jnp.minimum(failure(x0), scan(x0, ebar, idx, keys, grads)[4].min())))
+    def one(x0):
+        out = scan(x0, ebar, idx, keys, grads)
+        # fmin: a rollout that leaves the controller's domain (NaN) keeps an earlier collision
+        return jnp.fmin(failure(x0), jnp.nanmin(out[4])), (out[3] if keep_errors else jnp.zeros((0,)))
+
+    run = jax.jit(jax.vmap(one))
     min_l = np.empty(B, np.float32)
+    errs = np.zeros((B, K, n) if keep_errors else (0,), np.float32)
     chunks = range(0, B, batch)
     bar = _bar(len(chunks), progress, "value-guided falsifier")
     for c in chunks:
         ids = np.arange(c, min(c + batch, B))
         pad = batch - len(ids)
         full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
-        min_l[ids] = np.asarray(run(states[full]))[:len(ids)]
+        m, e = run(states[full])
+        min_l[ids] = np.asarray(m)[:len(ids)]
+        if keep_errors:
+            errs[ids] = np.asarray(e)[:len(ids)]
         bar.update(1)
     bar.close()
-    return Falsification(np.asarray(states), min_l, np.empty((0,), np.float32),
+    return Falsification(np.asarray(states), min_l, errs,
                          "value-guided worst case (corners" + (" + gradient search)" if search else ")"), {}, dt)
 
 
-def _batch_unit(method, offset, states, dynamics, controller, error, failure, horizon, options):
+def _batch_unit(method, offset, states, dynamics, controller, error, failure, horizon, options, init_errors=None):
     """One unit of ``in_batches``: a falsifier on a batch of states (global offset)."""
     fn = {"monte_carlo": monte_carlo, "adversarial": adversarial}[method]
+    if init_errors is not None:
+        options = {**options, "init_errors": init_errors}
     r = fn(dynamics, controller, error, failure, np.asarray(states, np.float32), horizon, index_offset=offset,
            progress=False, **options)
     return {"min_l": r.min_l, "errors": r.errors, **{f"snap_{k}": v for k, v in r.snapshots.items()}}
@@ -384,7 +410,10 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
     if states.ndim != 2:
         raise ValueError(f"states must be (B, n), got shape {states.shape}")
     starts = range(0, len(states), states_per_unit)
-    units = [parallel.Unit(f"{method}-{i:05d}", {"offset": int(c), "states": states[c:c + states_per_unit]})
+    init = options.pop("init_errors", None)  # per state: split with the states
+    units = [parallel.Unit(f"{method}-{i:05d}", {"offset": int(c), "states": states[c:c + states_per_unit],
+                                                 **({} if init is None else
+                                                    {"init_errors": np.asarray(init[c:c + states_per_unit])})})
              for i, c in enumerate(starts)]
     shared = {"method": method, "dynamics": dynamics, "controller": controller, "error": error,
               "failure": failure, "horizon": float(horizon), "options": options}

@@ -70,6 +70,7 @@ class RoverConfig:
     mc_states: int = 100  # per axis on the theta = 0 slice
     mc_samples: int = 10_000
     adversarial_iterations: int = 60
+    adversarial_starts: int = 4  # zero and random signals, besides the value-guided one
     dt: float = 0.01
     lights: bool = True
     lights_taus: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
@@ -245,10 +246,19 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                             dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
     rep_mc = falsify.soundness_report(ver, mc)
     timings["monte_carlo_s"] = time.perf_counter() - t0
+    # the value function's own worst-case policy, then the adversarial search from its signals
+    # (and from zero and random signals): the strongest falsifier we have, for the soundness count
     t0 = time.perf_counter()
-    akey = cache.key("rover-adversarial", mkey, cfg.adversarial_iterations)
+    vg = falsify.value_guided(dyn, table, err, failure, states, ver, dt=cfg.dt, keep_errors=True,
+                              progress=cfg.progress)
+    rep_vg = falsify.soundness_report(ver, vg)
+    timings["value_guided_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    akey = cache.key("rover-adversarial", mkey, cfg.adversarial_iterations, cfg.adversarial_starts, vg.errors)
     adv = falsify.in_batches("adversarial", dyn, table, err, failure, states, T_max, dt=cfg.dt, seed=cfg.seed,
-                             iterations=cfg.adversarial_iterations, key=akey, progress=cfg.progress, **par)
+                             iterations=cfg.adversarial_iterations, starts=cfg.adversarial_starts,
+                             init_errors=vg.errors, key=akey,
+                             progress=cfg.progress, **par)
     rep_adv = falsify.soundness_report(ver, adv)
     timings["adversarial_s"] = time.perf_counter() - t0
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
@@ -292,7 +302,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "max_principle": cfg.max_principle, "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
-        "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations},
+        "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations,
+                        "starts": f"the value-guided signal, zero and {cfg.adversarial_starts - 1} random "
+                                  "(projected gradient from each)"},
+        "value_guided": {k: rep_vg[k] for k in keys},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
