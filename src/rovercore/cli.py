@@ -186,7 +186,7 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
     for name in ("mpc", "nn"):
         vols = ", ".join(f"T={k}: {v:.1f}" for k, v in result["brt_volume"][name].items())
         typer.echo(f"{name.upper():>3} BRT volume (m^2 rad): {vols}   [{result['answer'][name]}]")
-    for name in ("mc", "adversarial"):
+    for name in ("mc", "value_guided", "adversarial"):
         r = result[name]
         typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
                    f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")

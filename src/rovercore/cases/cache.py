@@ -10,17 +10,27 @@ import time
 
 import numpy as np
 
-__all__ = ["key", "cached", "save_npz", "save_json", "save_figure", "stage"]
+__all__ = ["key", "cached", "save_npz", "save_json", "save_figure", "stage", "record"]
+
+
+def record(timings: dict, name: str, t0: float, echo: bool = False) -> None:
+    """``timings[name + "_s"]`` = seconds since ``t0``; with ``echo`` also a line on stderr
+    (the stage's time as it finishes, not only in the final summary)."""
+    timings[name + "_s"] = time.perf_counter() - t0
+    if echo:
+        import sys
+
+        print(f"  {name.replace('_', ' ')}: {timings[name + '_s']:.1f} s", file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
-def stage(timings: dict, name: str):
-    """Time a stage of a run into ``timings[name + "_s"]`` (seconds)."""
+def stage(timings: dict, name: str, echo: bool = False):
+    """Time a stage of a run into ``timings[name + "_s"]`` (seconds); see ``record``."""
     t0 = time.perf_counter()
     try:
         yield
     finally:
-        timings[name + "_s"] = time.perf_counter() - t0
+        record(timings, name, t0, echo)
 
 
 def key(*parts) -> str:

@@ -206,9 +206,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     T_max = max(cfg.horizons)
     cs_times = np.linspace(0.0, T_max, cfg.time_slices)
 
-    with cache.stage(timings, "mpc_table"):
+    with cache.stage(timings, "mpc_table", cfg.progress):
         table, hit = mpc_table(cfg)
-    with cache.stage(timings, "nn_training"):
+    with cache.stage(timings, "nn_training", cfg.progress):
         net, nn_report, nn_hit = nn_policy(cfg, table)
 
     controllers = {"mpc": table, "nn": net}
@@ -217,7 +217,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         t0 = time.perf_counter()
         sets[name] = rc.control_set(ctrl, err, grid, cs_times, dynamics=dyn, progress=cfg.progress,
                                     parallel=_parallel(cfg, out))
-        timings[f"control_set_{name}_s"] = time.perf_counter() - t0
+        cache.record(timings, f"control_set_{name}", t0, cfg.progress)
         t0 = time.perf_counter()
         vols[name] = {}
         for T in cfg.horizons:
@@ -227,7 +227,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                             progress=cfg.progress, saved_slices=21 if T == T_max else 2)
             vols[name][f"{T:.1f}"] = ver.volume(0.0)
             vers[(name, T)] = ver
-        timings[f"brts_{name}_s"] = time.perf_counter() - t0
+        cache.record(timings, f"brts_{name}", t0, cfg.progress)
 
     # Monte Carlo and adversarial falsification on the theta = 0 slice, MPC controller, T max
     t0 = time.perf_counter()
@@ -245,14 +245,14 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     mc = falsify.in_batches("monte_carlo", dyn, table, err, failure, states, T_max, samples=cfg.mc_samples,
                             dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
     rep_mc = falsify.soundness_report(ver, mc)
-    timings["monte_carlo_s"] = time.perf_counter() - t0
+    cache.record(timings, "monte_carlo", t0, cfg.progress)
     # the value function's own worst-case policy, then the adversarial search from its signals
     # (and from zero and random signals): the strongest falsifier we have, for the soundness count
     t0 = time.perf_counter()
     vg = falsify.value_guided(dyn, table, err, failure, states, ver, dt=cfg.dt, keep_errors=True,
                               progress=cfg.progress)
     rep_vg = falsify.soundness_report(ver, vg)
-    timings["value_guided_s"] = time.perf_counter() - t0
+    cache.record(timings, "value_guided", t0, cfg.progress)
     t0 = time.perf_counter()
     akey = cache.key("rover-adversarial", mkey, cfg.adversarial_iterations, cfg.adversarial_starts, vg.errors)
     adv = falsify.in_batches("adversarial", dyn, table, err, failure, states, T_max, dt=cfg.dt, seed=cfg.seed,
@@ -260,7 +260,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                              init_errors=vg.errors, key=akey,
                              progress=cfg.progress, **par)
     rep_adv = falsify.soundness_report(ver, adv)
-    timings["adversarial_s"] = time.perf_counter() - t0
+    cache.record(timings, "adversarial", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
     from ..rollout import rollout
 
@@ -274,7 +274,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             ces[name].append({"x0": list(x0), "collided": r.collided, "min_l": r.min_l, "policy": r.policy,
                               "value_x0": float(vers[(name, T_max)].at(np.asarray(x0))),
                               "x": r.x.tolist(), "x_hat": r.x_hat.tolist()})
-    timings["counterexamples_s"] = time.perf_counter() - t0
+    cache.record(timings, "counterexamples", t0, cfg.progress)
     # the NN under perfect estimation: it should reach the goal around the obstacles
     t0 = time.perf_counter()
     from ..errors import BoxError
@@ -288,13 +288,13 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         end = int(np.argmax(d_goal <= cfg.goal_radius)) + 1 if reached else len(r.x)  # the run ends at the goal
         nominal.append({"x0": list(x0), "collided": bool(np.nanmin(r.l[:end]) <= 0), "reached_goal": reached,
                         "x": r.x[:end].tolist()})
-    timings["nn_nominal_s"] = time.perf_counter() - t0
+    cache.record(timings, "nn_nominal", t0, cfg.progress)
     lights = {}
     if cfg.lights:
         t0 = time.perf_counter()
         for name, ctrl in controllers.items():
             lights[name] = lights_policy(cfg, dyn, ctrl, err, grid, sets[name], out, name)
-        timings["lights_s"] = time.perf_counter() - t0
+        cache.record(timings, "lights", t0, cfg.progress)
     keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
             "brt_not_falsified", "margin")
     summary = {
