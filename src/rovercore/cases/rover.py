@@ -70,7 +70,9 @@ class RoverConfig:
     mc_states: int = 100  # per axis on the theta = 0 slice
     mc_samples: int = 10_000
     adversarial_iterations: int = 60
-    adversarial_starts: int = 4  # zero and random signals, besides the value-guided one
+    # starts besides the value-guided one: zero, then random signals. (Quick run: 29 of 140
+    # states falsified with 1, 2 or 4: the random starts found nothing the seed did not.)
+    adversarial_starts: int = 1
     dt: float = 0.01
     lights: bool = True
     lights_taus: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
@@ -304,7 +306,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations,
                         "starts": f"the value-guided signal, zero and {cfg.adversarial_starts - 1} random "
-                                  "(projected gradient from each)"},
+                                  "signal(s), projected gradient from each"},
         "value_guided": {k: rep_vg[k] for k in keys},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
