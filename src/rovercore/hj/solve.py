@@ -62,9 +62,10 @@ class SolverSettings:
         mode: "brt" or "brs".
         dtype: "float32" (default) or "float64" (needs jax_enable_x64).
         max_step: largest time step (s). None: unlimited for time-invariant
-            Hamiltonians; 1/50 of each output interval for time-varying ones, whose
+            Hamiltonians; 1/50 of the whole solve's span for time-varying ones, whose
             coefficients can switch on between steps (the CFL step is then also checked
-            at the end of the step).
+            at the end of the step). (Of the span, not of each output interval: the step
+            count must not grow with the number of saved slices.)
         max_principle: keep each step's new value of a node within the min and max of
             the old values over its 3^n neighbourhood. Under the CFL condition a
             characteristic moves less than one cell per step, so the exact solution
@@ -197,11 +198,13 @@ def neighbourhood_extrema(grid: Grid, v):
 
 
 def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t0, t1,
-            obstacle=None, fixed=None, progress: bool = False):
+            obstacle=None, fixed=None, progress: bool = False, span=None):
     """Integrate V from t0 to t1 (t1 < t0 integrates backward). Traceable.
 
     ``fixed`` is (coeffs, alpha, max_step) precomputed for time-invariant
     Hamiltonians, or (None, None, None, pre) with the state-only precomputation; ``progress`` reports each step to the open progress bar.
+    ``span``: the whole solve's |T| when [t0, t1] is one of its output intervals (sets the
+    default step cap of time-varying Hamiltonians; default |t1 - t0|).
     """
     direction = jnp.sign(t1 - t0).astype(values.dtype)
     rk = settings.rk_order
@@ -224,7 +227,7 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
     if settings.max_step is not None:
         cap = jnp.asarray(settings.max_step, values.dtype)
     elif fixed is None:
-        cap = jnp.abs(t1 - t0) / 50.0
+        cap = (jnp.abs(t1 - t0) if span is None else jnp.asarray(span, values.dtype)) / 50.0
     else:
         cap = jnp.asarray(jnp.inf, values.dtype)
 
@@ -294,7 +297,8 @@ def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial
 
     def one_interval(carry, t_pair):
         v, steps = carry
-        v, k = advance(settings, grid, ham, x, v, t_pair[0], t_pair[1], obst, fixed, progress)
+        v, k = advance(settings, grid, ham, x, v, t_pair[0], t_pair[1], obst, fixed, progress,
+                       span=jnp.abs(times[-1] - times[0]))
         return (v, steps + k), v
 
     pairs = jnp.stack([times[:-1], times[1:]], axis=-1)
