@@ -187,3 +187,18 @@ def test_max_principle_limiter_stops_the_blow_up_where_the_control_set_jumps():
     v = np.asarray(limited.values)
     assert v.min() >= 0.5 - 1e-5 and v.max() <= l.max() + 1e-5
     assert "neighbourhood" in limited.metadata["scheme"]["max_principle"]
+
+
+def test_step_count_of_a_time_varying_solve_does_not_grow_with_saved_slices():
+    """The default step cap of a time-varying Hamiltonian is 1/50 of the whole span: saving
+    more slices only truncates one step per interval (it was 1/50 per interval: 10x the work)."""
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-1.0], [1.0])
+    ctrl = rc.AnalyticController(lambda xh: -xh, monotone=True)
+    g = rc.Grid([-3], [3], [121])
+    steps = {}
+    for s in (2, 11):
+        ver = rc.verify(dyn, ctrl, rc.GrowingBoxError([0.5]), g, lambda x: 1.0 - jnp.abs(x[0]), 1.0,
+                        saved_slices=s, progress=False)
+        steps[s] = ver.value.metadata["steps"]
+    assert steps[2] >= 50  # the cap binds: 1 s / 50
+    assert steps[11] <= steps[2] + 10, steps
