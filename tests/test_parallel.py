@@ -60,6 +60,28 @@ def test_design_sweep_on_a_cluster_equals_the_serial_run(cluster, serial_sweep, 
     np.testing.assert_array_equal(res2.results[units[0].name]["value_x0"], res.results[units[0].name]["value_x0"])
 
 
+def test_large_unit_arrays_are_scattered_and_give_the_in_process_result(cluster, monkeypatch):
+    """Per-state error signals seeding the adversarial search travel as scattered data."""
+    import jax.numpy as jnp
+
+    import rovercore as rc
+    from rovercore import falsify
+
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-100.0], [100.0])
+    ctrl = rc.AnalyticController(lambda xh: -xh, monotone=True)
+    fail = lambda x: 1.0 - jnp.abs(x[0])
+    states = np.linspace(-0.95, 0.95, 24)[:, None]
+    init = -np.sign(states)[:, None, :] * np.ones((24, 100, 1)) * 1.5  # u = -(x + e) pushes outwards
+    monkeypatch.setattr(parallel, "_SCATTER_BYTES", 1000)  # each unit's 8 x 100 signal is 3.2 kB
+    kw = dict(states_per_unit=8, progress=False, iterations=2, starts=1, init_errors=init)
+    here = falsify.in_batches("adversarial", dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0,
+                              scheduler="inprocess", **kw)
+    there = falsify.in_batches("adversarial", dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, scheduler=cluster,
+                               **kw)
+    np.testing.assert_array_equal(there.min_l, here.min_l)
+    assert here.falsified[np.abs(states[:, 0]) > 0.3].all()  # the seed was used
+
+
 def test_tiled_nn_bounds_on_a_local_cluster_equal_in_process():
     import jax.numpy as jnp
 

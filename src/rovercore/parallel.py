@@ -137,6 +137,9 @@ def _load_unit(path):
         return {k: z[k] for k in z.files if k != "__meta__"}, meta
 
 
+_SCATTER_BYTES = 1 << 20  # unit parameters larger than this are scattered, not put in the graph
+
+
 def _call(fn, params, shared=None):
     """What a worker runs: fn(**shared, **params), arrays back, with the compute time."""
     t0 = time.perf_counter()
@@ -259,7 +262,11 @@ def run_units(fn, units, run_dir: str | None = None, *, key: str = "", shared: d
         try:
             # a one-element list, so that a dict or list value is sent whole, not element-wise
             sh = {k: client.scatter([v], broadcast=True)[0] for k, v in (shared or {}).items()}
-            futs = {client.submit(_call, fn, u.params, sh, key=f"{desc}-{key}-{u.name}-{time.time_ns()}",
+            # a unit's large arrays (e.g. per-state error signals) go as scattered data, not
+            # inside the task graph (which Dask warns about and handles slowly)
+            big = lambda v: isinstance(v, np.ndarray) and v.nbytes > _SCATTER_BYTES
+            futs = {client.submit(_call, fn, {k: client.scatter(v) if big(v) else v for k, v in u.params.items()},
+                                  sh, key=f"{desc}-{key}-{u.name}-{time.time_ns()}",
                                   retries=retries, pure=False): u for u in todo}
             for fut in as_completed(futs):
                 u = futs[fut]
