@@ -223,8 +223,10 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         if verification is None:
             raise ValueError("policy='worst' needs the Verification whose value function defines it")
         vf = verification.value
-        grads = [value_gradient(vf.grid, np.asarray(v)) for v in vf.values]
+        grads = [jnp.asarray(value_gradient(vf.grid, np.asarray(v))) for v in vf.values]
         s_times = np.asarray(vf.times, float)
+        # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
+        grad_at = jax.jit(lambda g, y: vf.grid.interpolate(g, y, out_of_bounds="nan"))
     ts = np.arange(steps + 1) * dt
     xs, xhs, us, es, ls = [x.copy()], [], [], [], [float(lf(jnp.asarray(x)))]
     for k in range(steps):
@@ -235,7 +237,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
             # slice for the remaining horizon: solver time s = t - T, the saved one at or after it
             s = t - verification.horizon
             idx = int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf)))
-            p = np.asarray(vf.grid.interpolate(grads[idx], x, out_of_bounds="nan"), float)
+            p = np.asarray(grad_at(grads[idx], jnp.asarray(x, jnp.float32)), float)
             if not np.all(np.isfinite(p)):
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(jnp.asarray(x)))
