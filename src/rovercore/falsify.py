@@ -356,12 +356,12 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     if search is None:
         search = not getattr(controller, "monotone", False)
     scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search)
-    def one(x0):
+    def one(x0, grads):  # grads an argument: a closure constant would be embedded in the program
         out = scan(x0, ebar, idx, keys, grads)
         # fmin: a rollout that leaves the controller's domain (NaN) keeps an earlier collision
         return jnp.fmin(failure(x0), jnp.nanmin(out[4])), (out[3] if keep_errors else jnp.zeros((0,)))
 
-    run = jax.jit(jax.vmap(one))
+    run = jax.jit(jax.vmap(one, in_axes=(0, None)))
     min_l = np.empty(B, np.float32)
     errs = np.zeros((B, K, n) if keep_errors else (0,), np.float32)
     chunks = range(0, B, batch)
@@ -370,7 +370,7 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
         ids = np.arange(c, min(c + batch, B))
         pad = batch - len(ids)
         full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
-        m, e = run(states[full])
+        m, e = run(states[full], grads)
         min_l[ids] = np.asarray(m)[:len(ids)]
         if keep_errors:
             errs[ids] = np.asarray(e)[:len(ids)]
