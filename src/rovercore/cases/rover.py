@@ -305,8 +305,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations,
-                        "starts": f"the value-guided signal, zero and {cfg.adversarial_starts - 1} random "
-                                  "signal(s), projected gradient from each"},
+                        "starts": "projected gradient from the value-guided signal"
+                                  + (f", from zero and from {cfg.adversarial_starts - 1} random signals"
+                                     if cfg.adversarial_starts > 1 else " and from zero")},
         "value_guided": {k: rep_vg[k] for k in keys},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
@@ -456,7 +457,9 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     rate = jnp.asarray(rate, jnp.float32)
     n_tau = len(taus)
 
-    def one(x0):
+    # the value functions and gradients are arguments, not closure constants: captured, XLA
+    # embeds them (1.3 GB on 100^3 x 10 taus x 11 slices) in the compiled program
+    def one(x0, V0, grads, s_times):
         def step(carry, _):
             x, rem, ti, el = carry
             vals = jax.vmap(lambda V: grid.interpolate(V, x, out_of_bounds="nan"))(V0)
@@ -482,8 +485,8 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
         init = (x0, jnp.int32(0), jnp.int32(0), jnp.int32(0))
         return jax.lax.scan(step, init, None, length=K)[1]
 
-    xs, xh, off, switch, ls, ti = (np.asarray(a) for a in jax.jit(jax.vmap(one))(
-        jnp.asarray(starts, jnp.float32)))
+    xs, xh, off, switch, ls, ti = (np.asarray(a) for a in jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))(
+        jnp.asarray(starts, jnp.float32), V0, grads, s_times))
     runs = []
     for b, x0 in enumerate(starts):
         X = np.concatenate([np.asarray(x0, np.float32)[None], xs[b]], 0)

@@ -152,7 +152,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 {unstable}
 <h2>Baselines on the theta = 0 slice (MPC, {summary['mc']['samples']} samples per state)</h2>
 <ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>value-guided worst case: {esc(counts(summary['value_guided']))}</li>
-<li>adversarial (from the value-guided signal, zero and random starts): {esc(counts(summary['adversarial']))}</li>
+<li>adversarial ({esc(summary['adversarial'].get('starts', ''))}): {esc(counts(summary['adversarial']))}</li>
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
 <h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
 {esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
