@@ -111,7 +111,7 @@ def test_tiny_lights_policy(tiny):
         assert 0.0 < lp["lights_on_fraction"] < 1.0
 
 
-@pytest.mark.slow  # ~3 min on 2 cores: the whole `rover --quick`; run with -m slow
+# ~2 min on 2 cores: the whole `rover --quick` (the acceptance run), in the default suite
 def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     import json
     import os
