@@ -117,3 +117,15 @@ def test_box_leaving_the_table_is_a_clear_error():
         rc.TabulatedController(tg, np.ones(5))
     with pytest.raises(ValueError, match="non-finite"):
         rc.TabulatedController(tg, np.full(11, np.nan))
+
+
+def test_windows_near_the_tables_end_stay_inside_it():
+    # nodes whose boxes touch two cells give every window length 2; a node just below the
+    # table's last node touches one, and its window must not run past the end (it read NaN)
+    tg = rc.Grid([0.0], [1.0], [11])
+    ctrl = rc.TabulatedController(tg, np.linspace(0.0, 1.0, 11) ** 2)
+    grid = rc.Grid([0.05], [1.0 - 1e-7], [4])
+    cs = rc.control_set(ctrl, rc.BoxError([0.0]), grid)
+    u = np.asarray(ctrl(grid.states().reshape(-1, 1)))[:, 0]
+    assert np.all(np.isfinite(np.asarray(cs.lo))) and np.all(np.isfinite(np.asarray(cs.hi)))
+    assert np.all(np.asarray(cs.lo[0, :, 0]) <= u + 1e-6) and np.all(np.asarray(cs.hi[0, :, 0]) >= u - 1e-6)

@@ -99,6 +99,9 @@ def axis_windows(query_axis: np.ndarray, table_lo: float, table_dx: float, n_tab
     j_hi = np.maximum(j_hi, j_lo)
     length = int((j_hi - j_lo).max()) + 1
     if not periodic:
+        # a window given the common length from near the last node would run past it: start
+        # it earlier (it still holds the touched nodes, which end at or before n_table - 1)
+        j_lo = np.minimum(j_lo, max(n_table - length, 0))
         if j_lo.min() < 0 or j_hi.max() > n_table - 1:
             bad = x[(j_lo < 0) | (j_hi > n_table - 1)][0]
             raise ValueError(
