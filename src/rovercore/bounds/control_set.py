@@ -142,7 +142,7 @@ def _check_between_samples(error, times, n) -> None:
 
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_method: str = "cells",
                 nn_bound: str = "crown", progress: bool = True, parallel: dict | None = None,
-                cell_subdivision=1) -> ControlSet:
+                cell_subdivision=1, table_bound: str = "touched") -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     Args:
@@ -158,6 +158,13 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
             costs one extra bound call per node and time slice).
         nn_bound: "crown" (default), "crown_ibp", "ibp", or "auto_lirpa" (optional backend, if
             installed).
+        table_bound: for tables, "touched" (default: min/max over the nodes of every cell the
+            box touches, which reaches up to one cell past the box) or "exact" (the range of
+            the interpolant over the box itself, ``bounds.table``). Both are sound for the
+            interpolant; "exact" is tighter, but then nothing absorbs the grid's resolution
+            where the control switches inside a cell (the rover's 100^3 grid: the exact set's
+            BRT is 17 % smaller at T = 5 s and misses a few falsified states, the touched
+            set's misses none), so the touched set stays the default.
         cell_subdivision: networks, "cells": split each grid cell this many times per axis
             (an int, one int per axis, or "auto") so the touched cells reach less past
             the error box; costs that factor more cell bounds (the window is unchanged).
@@ -226,6 +233,25 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
             stats, how = {}, f"one {nn_bound.upper()} call per node on the whole error box"
         return ControlSet(lo, hi, jnp.asarray(times, jnp.float32), exact=False,
                           method=how + " (conservative)", provenance={"stats": stats})
+    if table_bound not in ("touched", "exact"):
+        raise ValueError(f"table_bound must be 'touched' or 'exact', got {table_bound!r}")
+    if isinstance(controller, TabulatedController) and table_bound == "exact":
+        from . import table as tb
+
+        widths = tb.plan_widths(controller.grid, grid, ebars)  # one compiled program for all slices
+        cache = {}
+        los, his = [], []
+        from tqdm.auto import tqdm
+
+        for e in tqdm(ebars, desc="exact table range (time slices)", delay=2.0, leave=False, disable=not progress):
+            k = np.asarray(e, np.float64).tobytes()
+            if k not in cache:
+                cache[k] = tb.interpolant_range(controller, grid, e, u_lo, u_hi, widths)
+            los.append(cache[k][0])
+            his.append(cache[k][1])
+        return ControlSet(jnp.stack(los), jnp.stack(his), jnp.asarray(times, jnp.float32), exact=controller.m == 1,
+                          method="table: exact range of the interpolant over the box",
+                          provenance=TableProvenance(controller, grid, np.asarray(ebars, float), exact=True))
     if isinstance(controller, TabulatedController):
         cache = {}  # slices with the same windows share one computation
         los, his = [], []
@@ -311,10 +337,16 @@ class TableProvenance:
     controller: Any
     grid: Grid
     ebars: np.ndarray  # (n_times, n)
+    exact: bool = False  # the extremes of the interpolant over the box, not the touched nodes
 
     def estimate(self, node, slice_index: int, component: int = 0, which: str = "lo") -> np.ndarray:
-        """The table node x_hat (n,) holding the min ("lo") or max ("hi") for a grid node index."""
+        """The estimate x_hat (n,) holding the min ("lo") or max ("hi") for a grid node index:
+        a table node of a touched cell, or with ``exact`` the extreme point in the box."""
         x = np.array([self.grid.axes[k][i] for k, i in enumerate(node)])
+        if self.exact:
+            from .table import interpolant_extreme_estimate
+
+            return interpolant_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
         return table_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
 
 

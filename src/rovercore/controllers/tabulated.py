@@ -2,9 +2,10 @@
 
 Between nodes the controller is the multilinear interpolant of the table (wrapping on
 periodic axes). Its range over an error box is bounded by the min/max over the nodes
-of every cell the box touches: sound for the interpolant, and exact at the nodes
-where the extremes sit. The node that produced each extreme is kept (provenance): it
-is the estimate x_hat of a counterexample.
+of every cell the box touches (``control_set``'s default: sound for the interpolant,
+and up to one cell wider than the box), or computed exactly over the box itself
+(``control_set(..., table_bound="exact")``, ``bounds.table``). The estimate that
+produced each extreme is kept (provenance): it is the x_hat of a counterexample.
 """
 
 from __future__ import annotations

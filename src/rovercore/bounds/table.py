@@ -1,0 +1,322 @@
+"""Exact range of a table's multilinear interpolant over error boxes, on a grid.
+
+Inside one table cell the interpolant is multilinear, so over the part of a box that
+lies in that cell its extremes sit at that part's corners. On each axis those corners
+take few coordinates: the box's two edges and the table nodes strictly inside the box.
+The exact range over the whole box is therefore the min/max of the interpolant over
+the product of those per-axis candidates (at most (2 + nodes inside) per axis).
+
+The product is evaluated separably: on each axis the candidates are "interior nodes"
+(the table itself) or "edge" (a blend of the two nodes around the edge), so one pass
+per axis expands an array into three (table, lower edge, upper edge), the last axis
+contracts at once, and each axis then contracts min(lower edge, interior nodes, upper
+edge) on the way back: 3^n small passes, no per-node Python. The blends must all
+happen before the minimum over any axis (a minimum does not commute with a blend along
+another axis), which the recursion guarantees.
+
+This is the range over the box itself, tighter than the min/max over the nodes of the
+touched cells (``control_set``'s default for tables), which reaches up to one cell past
+the box on every axis. Hand-written because no installed package computes exact ranges
+of multilinear interpolants over boxes (scipy's filters work on nodes, not on the
+interpolant, and are NumPy-only).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..grid import Grid
+
+__all__ = ["AxisPlan", "axis_plan", "interpolant_range", "interpolant_extreme_estimate",
+           "plan_widths", "box_widths", "padded_table", "box_argmin"]
+
+# a box edge within this fraction of a cell of a node is taken to lie on it (float32 error
+# bounds carry that much round-off); the node is then a candidate too, which is harmless
+_SNAP = 1e-6
+
+
+class AxisPlan:
+    """Per query node on one axis: the two edge blends and the interior-node window.
+
+    Attributes (numpy, length n_query unless noted): ``lo_j``, ``lo_w``, ``hi_j``,
+    ``hi_w`` (edge = (1 - w) * T[j] + w * T[j + 1], on the table padded by ``_pad``);
+    ``inner`` (n_query, width) table indices of the nodes inside the box and
+    ``inner_ok`` (n_query, width) which of them count. ``run``: every index array steps by
+    one node per query (aligned grids), so the program slices instead of gathering.
+    """
+
+    def __init__(self, lo_j, lo_w, hi_j, hi_w, inner, inner_ok):
+        self.lo_j, self.lo_w, self.hi_j, self.hi_w = lo_j, lo_w, hi_j, hi_w
+        self.inner, self.inner_ok = inner, inner_ok
+        step = np.arange(len(lo_j))
+        self.run = bool(all(np.array_equal(a - a[0], step) for a in (lo_j, hi_j))
+                        and np.array_equal(inner - inner[:1], np.broadcast_to(step[:, None], inner.shape)))
+
+    @property
+    def width(self) -> int:
+        return self.inner.shape[1]
+
+    def arrays(self):
+        if self.run:
+            return (jnp.int32(self.lo_j[0]), jnp.asarray(self.lo_w, jnp.float32), jnp.int32(self.hi_j[0]),
+                    jnp.asarray(self.hi_w, jnp.float32), jnp.int32(self.inner[0, 0]), jnp.asarray(self.inner_ok))
+        return (jnp.asarray(self.lo_j, jnp.int32), jnp.asarray(self.lo_w, jnp.float32),
+                jnp.asarray(self.hi_j, jnp.int32), jnp.asarray(self.hi_w, jnp.float32),
+                jnp.asarray(self.inner, jnp.int32), jnp.asarray(self.inner_ok))
+
+
+def _edge(s):
+    """(j, w) with position s (in cells) = j + w, 0 <= w < 1 (snapped onto near nodes)."""
+    j = np.floor(s + _SNAP).astype(np.int64)
+    return j, np.clip(s - j, 0.0, 1.0)
+
+
+def axis_plan(query_axis, table_lo: float, table_dx: float, n_table: int, ebar: float, periodic: bool,
+              axis: int, width: int | None = None) -> AxisPlan:
+    """The candidates of the boxes [x - ebar, x + ebar] around ``query_axis`` (n_query,) on a
+    table axis (first node ``table_lo``, spacing ``table_dx``, ``n_table`` nodes).
+
+    Indices refer to the table padded by ``_pad`` (periodic axes: two more periods, so they
+    are in [0, 3 n_table); others: copies of the last node). ``width``: the interior window
+    width to pad to (default: the largest needed), so slices with different ebar can share
+    one compiled program. Raises where a box leaves a non-periodic table axis.
+    """
+    x = np.asarray(query_axis, float)
+    nq = len(x)
+    period = n_table * table_dx
+    if periodic and 2 * ebar >= period:
+        # the box covers the whole period: every node is a candidate (edges: any node)
+        first = np.zeros(nq, np.int64)
+        count = np.full(nq, n_table)
+        s_lo = s_hi = np.arange(nq, dtype=float)
+    else:
+        s_lo = (x - ebar - table_lo) / table_dx
+        s_hi = (x + ebar - table_lo) / table_dx
+        if not periodic and (s_lo.min() < -_SNAP or s_hi.max() > n_table - 1 + _SNAP):
+            bad = x[(s_lo < -_SNAP) | (s_hi > n_table - 1 + _SNAP)][0]
+            raise ValueError(
+                f"axis {axis}: the error box around x = {bad:.6g} (half-width {ebar:.6g}) leaves the "
+                f"table's domain [{table_lo:.6g}, {table_lo + (n_table - 1) * table_dx:.6g}]; "
+                "tabulate the controller on a larger grid (a margin of at least the largest error) "
+                "or verify on a smaller one")
+        first = np.ceil(s_lo - _SNAP).astype(np.int64)
+        count = np.maximum(np.floor(s_hi + _SNAP).astype(np.int64) - first + 1, 0)
+    need = max(int(count.max()), 1)
+    width = need if width is None else width
+    if width < need:
+        raise ValueError(f"axis {axis}: width {width} < {need} interior nodes needed")
+    lo_j, lo_w = _edge(s_lo)
+    hi_j, hi_w = _edge(s_hi)
+    inner = first[:, None] + np.arange(width)[None, :]
+    ok = np.arange(width)[None, :] < count[:, None]
+    if periodic:
+        # shift by whole periods into [0, n): the runs then stay inside the padded table
+        shift = n_table * np.floor_divide(min(lo_j.min(), first.min()), n_table)
+        lo_j, hi_j, inner = lo_j - shift, hi_j - shift, inner - shift
+        # queries span less than a period and boxes less than a period, so three periods hold them
+        assert max(lo_j.max(), hi_j.max()) + 1 < 3 * n_table and inner.max() < 3 * n_table
+    else:
+        lo_j, hi_j = np.clip(lo_j, 0, n_table - 1), np.clip(hi_j, 0, n_table - 1)
+    return AxisPlan(lo_j, lo_w, hi_j, hi_w, inner, ok)
+
+
+def _pad(v, axis: int, width: int, periodic: bool):
+    """The table along ``axis`` with what the plans may read past its end: two more periods on
+    a periodic axis, else ``width + 1`` copies of the last node (read with weight 0 or masked)."""
+    if periodic:
+        return jnp.concatenate([v, v, v], axis=axis)
+    last = jax.lax.slice_in_dim(v, v.shape[axis] - 1, v.shape[axis], axis=axis)
+    return jnp.concatenate([v] + [last] * (width + 1), axis=axis)
+
+
+def plan_widths(tg: Grid, grid: Grid, ebars) -> tuple[int, ...]:
+    """The largest interior width per axis over the slices ``ebars`` (n_times, n)."""
+    return tuple(max(p.width for p in ps) for ps in zip(*(_plans(tg, grid, e) for e in ebars)))
+
+
+def _read(v, j, nq, axis, run):
+    """v[j] along axis: a slice of nq entries from j when ``run``, else a gather."""
+    if run:
+        return jax.lax.dynamic_slice_in_dim(v, j, nq, axis=axis)
+    return jnp.take(v, j, axis=axis)
+
+
+def _blend(v, j, w, axis, nq, run):
+    wshape = (1,) * axis + (-1,) + (1,) * (v.ndim - axis - 1)
+    a = _read(v, j, nq, axis, run)
+    b = _read(v, j + 1, nq, axis, run)
+    return a + w.reshape(wshape) * (b - a)
+
+
+def _contract(parts, inner, ok, axis, kind, run):
+    """min (or max) of the lower edge, the interior nodes and the upper edge along ``axis``."""
+    t, lo, hi = parts
+    op = jnp.minimum if kind == "min" else jnp.maximum
+    fill = jnp.inf if kind == "min" else -jnp.inf
+    out = op(lo, hi)
+    nq, width = ok.shape
+    okshape = (1,) * axis + (nq,) + (1,) * (t.ndim - axis - 1)
+    for i in range(width):
+        g = _read(t, inner + i, nq, axis, True) if run else jnp.take(t, inner[:, i], axis=axis)
+        out = op(out, jnp.where(ok[:, i].reshape(okshape), g, fill))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("periodic", "runs", "widths"))
+def _range(table, plans, periodic, runs, widths):
+    """(lo, hi) of the interpolant of ``table`` (*T, m) over each query's box."""
+    d = len(plans)
+
+    def rec(v, k):
+        if k == d:
+            return v, v
+        lo_j, lo_w, hi_j, hi_w, inner, ok = plans[k]
+        nq = ok.shape[0]
+        v = _pad(v, k, widths[k], periodic[k])
+        parts = (v, _blend(v, lo_j, lo_w, k, nq, runs[k]), _blend(v, hi_j, hi_w, k, nq, runs[k]))
+        res = [rec(p, k + 1) for p in parts]
+        return (_contract([r[0] for r in res], inner, ok, k, "min", runs[k]),
+                _contract([r[1] for r in res], inner, ok, k, "max", runs[k]))
+
+    return rec(table, 0)
+
+
+def _plans(tg: Grid, grid: Grid, ebar, widths=None):
+    if tg.ndim != grid.ndim:
+        raise ValueError(f"the table has {tg.ndim} axes, the verification grid {grid.ndim}")
+    plans = []
+    for k in range(grid.ndim):
+        if grid.is_periodic(k) != tg.is_periodic(k):
+            raise ValueError(f"axis {k} is periodic on one grid and not on the other")
+        if tg.is_periodic(k) and not np.isclose(tg.hi[k] - tg.lo[k], grid.hi[k] - grid.lo[k]):
+            raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
+        plans.append(axis_plan(grid.axes[k], tg.lo[k], tg.spacing[k], tg.shape[k], float(ebar[k]),
+                               tg.is_periodic(k), k, None if widths is None else widths[k]))
+    return plans
+
+
+def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
+    """Exact range (lo, hi), each (*grid.shape, m), of a TabulatedController's interpolant
+    over x + [-ebar, ebar] at every node x of ``grid``, clamped to [u_lo, u_hi].
+
+    ``widths``: per-axis interior widths to pad to (see ``axis_plan``; one compiled program
+    for all slices when they are the largest over the slices)."""
+    tg = controller.grid
+    plans = _plans(tg, grid, np.asarray(ebar, float), widths)
+    periodic = tuple(tg.is_periodic(k) for k in range(tg.ndim))
+    lo, hi = _range(controller.table, tuple(p.arrays() for p in plans), periodic, tuple(p.run for p in plans),
+                    tuple(p.width for p in plans))
+    return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
+
+
+_ESTIMATORS: dict = {}
+
+
+def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo") -> np.ndarray:
+    """The estimate x_hat (n,) in x +- ebar where component ``component`` of the interpolant is
+    smallest ("lo") or largest ("hi"): the exact provenance of ``interpolant_range``."""
+    if which not in ("lo", "hi"):
+        raise ValueError(f"which must be 'lo' or 'hi', got {which!r}")
+    x = np.asarray(x, float)
+    ebar = np.asarray(ebar, float)
+    widths = box_widths(controller.grid, ebar)
+    key = (id(controller), widths)
+    if key not in _ESTIMATORS:  # compiled once per controller and box size (kept alive with it)
+        t2 = padded_table(controller)
+        _ESTIMATORS[key] = (jax.jit(lambda x, e, c: box_argmin(controller, t2, x, e, c, widths)), controller)
+    c = np.zeros(controller.m, np.float32)
+    c[component] = 1.0 if which == "lo" else -1.0
+    e = np.asarray(_ESTIMATORS[key][0](jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32),
+                                       jnp.asarray(c)), float)
+    return x + e
+
+
+def box_widths(tg: Grid, ebar_max) -> tuple[int, ...]:
+    """Per axis, the most table nodes a box of half-widths ``ebar_max`` (n,) holds inside."""
+    return tuple(int(np.floor(2 * float(ebar_max[k]) / tg.spacing[k] + 2 * _SNAP)) + 1 for k in range(tg.ndim))
+
+
+def padded_table(controller):
+    """The table with two more periods on periodic axes (what ``box_argmin`` reads)."""
+    t = controller.table
+    for k in range(controller.grid.ndim):
+        if controller.grid.is_periodic(k):
+            t = jnp.concatenate([t, t, t], axis=k)
+    return t
+
+
+def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
+    """The error e (n,) in |e| <= ebar minimising c . clip(pi(x + e)) for a table's
+    interpolant pi, by enumerating the box's candidates (traceable, fixed shapes).
+
+    Exact for a scalar control (clipping is monotone); for several controls the best
+    candidate, a good but not necessarily optimal error. ``table2``: ``padded_table``;
+    ``widths``: ``box_widths`` of the largest ebar it will see; ``c``: (m,).
+    Candidates off a non-periodic table axis are skipped (e = 0 if none is left).
+    """
+    tg = controller.grid
+    n = tg.ndim
+    # a periodic axis never needs more than its N nodes inside (a box wider than the period
+    # holds them all, and its edges then add nothing); on other axes the block of nodes read
+    # is at most the whole table
+    widths = tuple(min(w, tg.shape[k]) if tg.is_periodic(k) else w for k, w in enumerate(widths))
+    sizes = tuple(widths[k] + 2 if tg.is_periodic(k) else min(widths[k] + 2, tg.shape[k]) for k in range(n))
+    block_start, weights, pos, valid = [], [], [], []
+    for k in range(n):
+        h, lo0, N = tg.spacing[k], tg.lo[k], tg.shape[k]
+        L = sizes[k]
+        s_x = (x[k] - lo0) / h
+        s_lo, s_hi = s_x - ebar[k] / h, s_x + ebar[k] / h
+        first = jnp.ceil(s_lo - _SNAP)
+        count = jnp.floor(s_hi + _SNAP) - first + 1
+        inner = first + jnp.arange(widths[k], dtype=x.dtype)
+        p = jnp.concatenate([s_lo[None], inner, s_hi[None]])  # candidate positions (cells)
+        ok = jnp.concatenate([jnp.ones(1, bool), jnp.arange(widths[k]) < count, jnp.ones(1, bool)])
+        base = jnp.floor(s_lo + _SNAP)
+        if tg.is_periodic(k):
+            wrapped = jnp.mod(base, N)
+            p = p - (base - wrapped)  # the same points, whole periods over
+            base = wrapped
+            ok = ok & (p - base >= -_SNAP) & (p - base <= L - 1 + _SNAP)  # edges past a whole period
+        else:
+            ok = ok & (p >= -_SNAP) & (p <= N - 1 + _SNAP)
+            base = jnp.clip(base, 0, N - L)
+        local = p - base
+        j = jnp.clip(jnp.floor(local + _SNAP), 0, L - 2)
+        w = jnp.clip(local - j, 0.0, 1.0)
+        cols = jnp.arange(L, dtype=x.dtype)
+        W = jnp.where(cols[None] == j[:, None], 1.0 - w[:, None], 0.0) + jnp.where(cols[None] == j[:, None] + 1,
+                                                                                   w[:, None], 0.0)
+        block_start.append(base.astype(jnp.int32))
+        weights.append(W)
+        pos.append(p)
+        valid.append(ok)
+    block = jax.lax.dynamic_slice(table2, tuple(block_start) + (jnp.int32(0),), sizes + (table2.shape[-1],))
+    vals = block
+    for k in range(n):  # apply W_k along axis k: (c_k, L_k) x block
+        vals = jnp.moveaxis(jnp.tensordot(weights[k], vals, axes=([1], [k])), 0, k)
+    if u_lo is not None:
+        vals = jnp.clip(vals, u_lo, u_hi)
+    score = vals @ c
+    mask = valid[0]
+    for k in range(1, n):
+        mask = mask[..., None] & valid[k].reshape((1,) * k + (-1,))
+    score = jnp.where(mask, score, jnp.inf)
+    flat = jnp.argmin(score.reshape(-1))
+    idx = jnp.unravel_index(flat, score.shape)
+    e = []
+    for k in range(n):
+        h, lo0 = tg.spacing[k], tg.lo[k]
+        # the chosen position back to an error; periodic positions were shifted by whole periods
+        s_x = (x[k] - lo0) / h
+        d = pos[k][idx[k]] - s_x
+        if tg.is_periodic(k):
+            N = tg.shape[k]
+            d = d - N * jnp.round(d / N)
+        e.append(jnp.clip(d * h, -ebar[k], ebar[k]))
+    e = jnp.stack(e)
+    return jnp.where(jnp.isfinite(score.reshape(-1)[flat]), e, jnp.zeros_like(e))
