@@ -33,7 +33,7 @@ import numpy as np
 from .errors import as_error
 
 __all__ = ["Falsification", "monte_carlo", "adversarial", "value_guided", "in_batches", "soundness_report",
-           "simulate"]
+           "simulate", "best_of"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,24 @@ class Falsification:
     @property
     def falsified(self) -> np.ndarray:
         return self.min_l <= 0
+
+
+def best_of(*runs: Falsification) -> Falsification:
+    """Per state, the lowest min_l of several falsifiers on the same states, with the signal
+    that achieved it (every run must have kept its errors, or none)."""
+    if not runs:
+        raise ValueError("best_of needs at least one Falsification")
+    for r in runs[1:]:
+        if r.states.shape != runs[0].states.shape or not np.array_equal(r.states, runs[0].states):
+            raise ValueError("best_of: the falsifications were run on different states")
+    m = np.stack([r.min_l for r in runs])
+    pick = np.argmin(np.where(np.isnan(m), np.inf, m), axis=0)  # the first run wins ties
+    B = len(pick)
+    errs = np.empty((0,))
+    if all(r.errors.shape[:1] == (B,) for r in runs):
+        errs = np.stack([r.errors for r in runs])[pick, np.arange(B)]
+    return Falsification(runs[0].states, m[pick, np.arange(B)], errs,
+                         " + ".join(dict.fromkeys(r.method for r in runs)), {}, runs[0].dt)
 
 
 def _closed_loop_step(dynamics, controller):
@@ -355,7 +373,11 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     keys = jax.random.split(jax.random.PRNGKey(0), K)
     if search is None:
         search = not getattr(controller, "monotone", False)
-    scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search)
+    from .controllers.tabulated import TabulatedController
+
+    exact_table = isinstance(controller, TabulatedController)
+    scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search,
+                      ebar_max=np.asarray(ebar).max(0) if exact_table else None)
     def one(x0, grads):  # grads an argument: a closure constant would be embedded in the program
         out = scan(x0, ebar, idx, keys, grads)
         # fmin: a rollout that leaves the controller's domain (NaN) keeps an earlier collision
@@ -376,8 +398,9 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
             errs[ids] = np.asarray(e)[:len(ids)]
         bar.update(1)
     bar.close()
-    return Falsification(np.asarray(states), min_l, errs,
-                         "value-guided worst case (corners" + (" + gradient search)" if search else ")"), {}, dt)
+    how = "exact table extremes over the box" if exact_table else \
+        "corners" + (" + gradient search" if search else "")
+    return Falsification(np.asarray(states), min_l, errs, f"value-guided worst case ({how})", {}, dt)
 
 
 def _batch_unit(method, offset, states, dynamics, controller, error, failure, horizon, options, init_errors=None):

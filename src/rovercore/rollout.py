@@ -145,7 +145,13 @@ def corner_signs(n: int):
     return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
 
 
-def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
+def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_max=None):
+    """The compiled rollout. ``ebar_max`` (n,): for a table controller, the worst case is the
+    exact minimiser over the box's candidates (``bounds.table.box_argmin``, boxes up to
+    ebar_max) instead of corners + search."""
+    from .bounds import table as table_bounds
+    from .controllers.tabulated import TabulatedController
+
     args = dynamics._args()
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
@@ -156,6 +162,10 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
     # the state lives on the grid's state space: periodic components stay in [lo, hi), so a
     # controller that is not periodic in them sees x + e exactly as the control set bounded it
     wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
+    exact_table = ebar_max is not None and isinstance(controller, TabulatedController)
+    if exact_table:
+        widths = table_bounds.box_widths(controller.grid, ebar_max)
+        table2 = table_bounds.padded_table(controller)
 
     @jax.jit
     def run(x0, ebar, idx, keys, grads):
@@ -165,7 +175,11 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search):
             if policy == "worst":
                 p = grid.interpolate(grads[k], x, out_of_bounds="nan")
                 p = jnp.where(jnp.isfinite(p), p, 0.0)
-                e = worst_error(dynamics, pi, p, x, eb, signs, search)
+                if exact_table:
+                    c = p @ dynamics.G(x, 0.0, *args)
+                    e = table_bounds.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
+                else:
+                    e = worst_error(dynamics, pi, p, x, eb, signs, search)
                 if has_d:
                     c = p @ dynamics.Gd(x, 0.0, *args)
                     lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
@@ -284,18 +298,18 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
 
 
 def _candidate_errors(controller, x, ebar):
-    """Errors to try for the worst case: the box corners, and for tables the estimates
-    at the extreme nodes of the touched cells (clipped into the box)."""
+    """Errors to try for the worst case: the box corners, and for tables the points of the
+    box where each control component of the interpolant is smallest and largest (exact)."""
     from .controllers.tabulated import TabulatedController
 
     n = len(x)
     cands = [np.asarray(sg) * ebar for sg in itertools.product((-1.0, 1.0), repeat=n)]
     if isinstance(controller, TabulatedController):
-        from .bounds.control_set import table_extreme_estimate
+        from .bounds.table import interpolant_extreme_estimate
 
         for j in range(controller.m):
             for which in ("lo", "hi"):
-                xh = table_extreme_estimate(controller, x, ebar, j, which)
+                xh = interpolant_extreme_estimate(controller, x, ebar, j, which)
                 d = xh - x
                 for k in controller.grid.periodic_dims:  # shortest way round a periodic axis
                     P = controller.grid.hi[k] - controller.grid.lo[k]
