@@ -133,6 +133,13 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
     assert s["unstable_solves"] == [] and s["max_principle"]  # no solve blew up (the seam limiter is on)
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
+    # the value-guided run keeps the better of its two guides per state; the adversarial search
+    # starts from it; the exact-range control set gives a smaller BRT than the touched cells
+    vg = s["value_guided"]
+    assert set(vg["guides"]) == {"reported_brt", "exact_range_brt"} and vg["falsified"] >= max(vg["guides"].values())
+    assert s["adversarial"]["falsified"] >= vg["falsified"]
+    ex = s["exact_range_brt"]
+    assert ex["volume"] < s["brt_volume"]["mpc"]["5.0"] and 0 <= ex["unfalsified_outside_it"] <= ex["unfalsified"]
     assert set(s["counterexamples"]) == {"mpc", "nn"}
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the
     # lights policy (worst-case errors while the lights are off) never collides

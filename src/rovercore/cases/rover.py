@@ -73,6 +73,9 @@ class RoverConfig:
     # starts besides the value-guided one: zero, then random signals. (Quick run: 29 of 140
     # states falsified with 1, 2 or 4: the random starts found nothing the seed did not.)
     adversarial_starts: int = 1
+    # the value-guided falsifier also follows V of the table's exact-range control set (sharper
+    # than the reported BRT's; its BRT is a diagnostic of the grid's conservatism, not the answer)
+    exact_range_guide: bool = True
     dt: float = 0.01
     lights: bool = True
     lights_taus: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0, 4.5, 5.0)
@@ -253,8 +256,26 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     t0 = time.perf_counter()
     vg = falsify.value_guided(dyn, table, err, failure, states, ver, dt=cfg.dt, keep_errors=True,
                               progress=cfg.progress)
-    rep_vg = falsify.soundness_report(ver, vg)
+    vgs = {"reported_brt": vg}
     cache.record(timings, "value_guided", t0, cfg.progress)
+    exact_brt = None
+    if cfg.exact_range_guide:
+        # V of the exact range of the table's interpolant over the box (the touched cells reach up
+        # to a cell further): a sharper guide for the falsifier, and its BRT shows how much of the
+        # reported one is grid-scale padding
+        t0 = time.perf_counter()
+        cs_exact = rc.control_set(table, err, grid, cs_times, dynamics=dyn, progress=cfg.progress,
+                                  table_bound="exact")
+        exact_brt = rc.verify(dyn, table, err, grid, failure, T_max, control_set=cs_exact, accuracy=cfg.accuracy,
+                              max_principle=cfg.max_principle, progress=cfg.progress, saved_slices=21)
+        del cs_exact
+        cache.record(timings, "exact_range_brt", t0, cfg.progress)
+        t0 = time.perf_counter()
+        vgs["exact_range_brt"] = falsify.value_guided(dyn, table, err, failure, states, exact_brt, dt=cfg.dt,
+                                                      keep_errors=True, progress=cfg.progress)
+        vg = falsify.best_of(*vgs.values())
+        cache.record(timings, "value_guided_exact_guide", t0, cfg.progress)
+    rep_vg = falsify.soundness_report(ver, vg)
     t0 = time.perf_counter()
     akey = cache.key("rover-adversarial", mkey, cfg.adversarial_iterations, cfg.adversarial_starts, vg.errors)
     adv = falsify.in_batches("adversarial", dyn, table, err, failure, states, T_max, dt=cfg.dt, seed=cfg.seed,
@@ -308,7 +329,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                         "starts": "projected gradient from the value-guided signal"
                                   + (f", from zero and from {cfg.adversarial_starts - 1} random signals"
                                      if cfg.adversarial_starts > 1 else " and from zero")},
-        "value_guided": {k: rep_vg[k] for k in keys},
+        "value_guided": {**{k: rep_vg[k] for k in keys},
+                         "guides": {g: int(r.falsified.sum()) for g, r in vgs.items()}},
+        "exact_range_brt": None if exact_brt is None else _exact_range_summary(exact_brt, ver, states, mc, vg, adv),
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
@@ -331,7 +354,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         t0 = time.perf_counter()
         figs = [_figure_brts(out, grid, vers, cfg), _figure_rollouts(out, ces),
                 rep.figure_nn(out, grid, net, sets["nn"], cfg.nn_figure_time, nominal, OBSTACLES, GOAL),
-                rep.figure_mc(out, grid, ver, states, mc, adv, cfg.mc_states, OBSTACLES, GOAL)]
+                rep.figure_mc(out, grid, ver, states, mc, adv, cfg.mc_states, OBSTACLES, GOAL, exact_brt)]
         if lights:
             figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL))
             cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
@@ -340,6 +363,28 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         cache.save_json(summary, os.path.join(out, "summary.json"))
         summary["run_dir"] = out
     return summary
+
+
+def _exact_range_summary(exact_brt, ver, states, *runs) -> dict:
+    """What the exact-range BRT (a diagnostic) says next to the reported one on the slice."""
+    from .. import falsify
+
+    best = falsify.best_of(*runs)
+    rep = falsify.soundness_report(exact_brt, best)
+    v_rep = np.asarray(ver.at(states, 0.0, out_of_bounds="nan"))
+    v_ex = np.asarray(exact_brt.at(states, 0.0, out_of_bounds="nan"))
+    unknown = (v_rep <= 0) & ~best.falsified
+    return {
+        "volume": exact_brt.volume(0.0), "horizon": exact_brt.horizon,
+        "control_set": "exact range of the table's interpolant over the box (not the answer: a diagnostic)",
+        "slice_states_in_brt": int((v_ex <= 0).sum()),
+        # reported-BRT states that no falsifier reached and the exact-range BRT leaves out
+        "unfalsified_outside_it": int((unknown & (v_ex > 0)).sum()),
+        "unfalsified": int(unknown.sum()),
+        # falsified states the exact-range BRT misses (the reported one must miss none)
+        "falsified_outside_it": rep["falsified_outside_brt"],
+        "falsified_outside_it_without_margin": rep["falsified_outside_brt_without_margin"],
+    }
 
 
 def _figure_brts(out, grid, vers, cfg):

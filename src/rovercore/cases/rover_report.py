@@ -66,9 +66,10 @@ def figure_nn(out, grid, net, cs, t: float, nominal_runs, obstacles, goal) -> st
     return cache.save_figure(fig, os.path.join(out, "nn_bounds.png"))
 
 
-def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal) -> str:
+def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal, exact_brt=None) -> str:
     """The T-max value function at theta = 0 with our BRT boundary and the Monte Carlo and
-    adversarial unsafe boundaries on the sampled states."""
+    adversarial unsafe boundaries on the sampled states (and the exact-range BRT's boundary,
+    dotted, when given)."""
     plt = _plt()
     k0 = int(np.argmin(np.abs(grid.axes[2])))
     V = np.asarray(ver.value.values[-1])[:, :, k0]
@@ -89,6 +90,10 @@ def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal) -> 
             ax.contour(xs, ys, M.T, levels=[0.5], colors=[col], linewidths=1.2, linestyles="--")
         ax.plot([], [], "--", color=col, label=f"{name}: unsafe states found")
     ax.plot([], [], "k-", label="rovercore BRT boundary (V = 0)")
+    if exact_brt is not None:
+        Ve = np.asarray(exact_brt.value.values[-1])[:, :, k0]
+        ax.contour(grid.axes[0], grid.axes[1], Ve.T, levels=[0.0], colors="k", linewidths=1.0, linestyles=":")
+        ax.plot([], [], "k:", label="BRT of the exact-range control set (diagnostic)")
     _scene(ax, obstacles, goal, plt)
     ax.set_ylabel("p_y (m)")
     ax.set_title("MPC, lights off: value function, BRT and sampling baselines at theta = 0")
@@ -123,6 +128,17 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
     Ts = list(vol["mpc"])
     rows = "".join(f"<tr><td>{T}</td><td>{vol['mpc'][T]:.2f}</td><td>{vol['nn'][T]:.2f}</td></tr>" for T in Ts)
 
+    ex = summary.get("exact_range_brt")
+    exact_range = "" if not ex else (
+        "<p>Where the gap comes from: with the exact range of the table's interpolant over the box as the "
+        f"control set (a diagnostic; the touched cells reach up to one cell further), the T = {ex['horizon']:g} s "
+        f"BRT has volume {ex['volume']:.1f} m<sup>2</sup> rad and holds {ex['slice_states_in_brt']} of the slice's "
+        f"states. Of the {ex['unfalsified']} states of the reported BRT that no falsifier reached, "
+        f"{ex['unfalsified_outside_it']} lie outside it: grid-scale padding rather than missed trajectories. "
+        f"It misses {ex['falsified_outside_it']} falsified states beyond the grid margin "
+        f"({ex['falsified_outside_it_without_margin']} without it), which is why the padded set is the "
+        "answer.</p>")
+
     def counts(d):
         return (f"{d['falsified']} of {d['states']} states falsified; {d['falsified_outside_brt']} outside the BRT "
                 f"(beyond the grid margin {d['margin']:.3f}; must be 0); {d['brt_not_falsified']} BRT states not "
@@ -154,6 +170,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 <ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>value-guided worst case: {esc(counts(summary['value_guided']))}</li>
 <li>adversarial ({esc(summary['adversarial'].get('starts', ''))}): {esc(counts(summary['adversarial']))}</li>
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
+{exact_range}
 <h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
 {esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
 <h2>NN imitation</h2><p>Validation MSE {summary['nn_mse']:.4f}; under perfect estimation
