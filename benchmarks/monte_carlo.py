@@ -1,13 +1,14 @@
 """Monte Carlo falsifier throughput on the rover (MPC table controller, growing error).
 
 rovercore's ``falsify.monte_carlo`` (uniforms from a counter hash inside the rollout
-loop, the Dubins car's exact arc step) against a straightforward JAX peer written here:
-one threefry key per rollout, the (K, n) error signal drawn up front, RK4 steps. Both
+loop, the Dubins car's exact arc step, the table read as one 2^n block per lookup)
+against a straightforward JAX peer written here: one threefry key per rollout, the
+(K, n) error signal drawn up front, RK4 steps, ``Grid.interpolate`` (2^n point gathers). Both
 run the same states, samples, dt = 0.01 s and 5 s horizon in this process; printed:
 rollout steps per second, the ratio, and what the paper's default (100 x 100 states x
 10^4 samples x 500 steps) would take at the measured rate.
 
-    python benchmarks/monte_carlo.py [--states 1000] [--samples 32]
+    python benchmarks/monte_carlo.py [--states 1000] [--samples 128]
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ def peer(dyn, ctrl, ebar, failure, states, samples, dt, K):
 
         def body(c, ek):
             x, m = c
-            u = jnp.clip(ctrl.one(x + ek), -1.0, 1.0)
+            u = jnp.clip(ctrl.grid.interpolate(ctrl.table, x + ek, out_of_bounds="nan"), -1.0, 1.0)
             k1 = f(x, u)
             k2 = f(x + 0.5 * dt * k1, u)
             k3 = f(x + 0.5 * dt * k2, u)
@@ -52,7 +53,7 @@ def peer(dyn, ctrl, ebar, failure, states, samples, dt, K):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--states", type=int, default=1000)
-    ap.add_argument("--samples", type=int, default=32)
+    ap.add_argument("--samples", type=int, default=128)
     args = ap.parse_args()
     import rovercore as rc
     from rovercore import falsify
@@ -70,7 +71,7 @@ def main():
     states = np.stack([rng.uniform(0, 20, S), rng.uniform(-5, 5, S), np.zeros(S)], -1).astype(np.float32)
     states = states[np.asarray(jax.vmap(rover.failure)(jnp.asarray(states))) > 0]
     S = len(states)
-    falsify.monte_carlo(dyn, table, err, rover.failure, states[:4], T, samples=2, progress=False)  # compile
+    falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False)  # compile
     t0 = time.perf_counter()
     ours = falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False)
     t_ours = time.perf_counter() - t0

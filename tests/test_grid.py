@@ -78,3 +78,24 @@ def test_nearest_index_is_a_lookup():
     g = Grid([0, -np.pi], [1, np.pi], [11, 8], periodic_dims=1)
     idx = np.asarray(g.nearest_index(np.array([[0.26, np.pi - 0.01]])))
     assert idx.tolist() == [[3, 0]]  # theta near pi wraps to the node at -pi
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(1, 3), st.integers(0, 10_000), st.booleans(), st.integers(0, 2))
+def test_interpolate_one_equals_interpolate(ndim, seed, periodic, trailing):
+    import jax
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(2, 7, ndim))
+    g = Grid([-1.0] * ndim, [2.0] * ndim, shape, periodic_dims=(ndim - 1,) if periodic else ())
+    vals = rng.standard_normal(shape + (3,) * trailing).astype(np.float32)
+    # inside, outside, on the upper edge, and NaN
+    x = rng.uniform(-2.0, 3.0, (200, ndim)).astype(np.float32)
+    x[0] = 2.0
+    x[1, 0] = np.nan
+    ref = np.asarray(g.interpolate(vals, x, out_of_bounds="nan"))
+    one = np.asarray(jax.vmap(lambda s: g.interpolate_one(g.pad_periodic(vals), s))(jnp.asarray(x)))
+    np.testing.assert_allclose(one, ref, atol=1e-5, equal_nan=True)
+    assert np.isnan(one[1]).all() and np.isfinite(one[0]).all()
+    with pytest.raises(ValueError, match="one state"):
+        g.interpolate_one(g.pad_periodic(vals), jnp.zeros((2, ndim)))

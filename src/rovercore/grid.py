@@ -188,6 +188,47 @@ class Grid:
         per = np.array([self.is_periodic(i) for i in range(self.ndim)])
         return jnp.where(per, jnp.mod(idx, shape), jnp.clip(idx, 0, shape - 1))
 
+    def pad_periodic(self, values) -> jax.Array:
+        """Node values (*shape, ...) with the first node repeated after the last on every
+        periodic axis: the layout ``interpolate_one`` reads."""
+        values = jnp.asarray(values)
+        if values.shape[: self.ndim] != self.shape:
+            raise ValueError(f"values must have leading shape {self.shape} (the grid's), got {values.shape}")
+        for i in self.periodic_dims:
+            values = jnp.concatenate([values, jax.lax.slice_in_dim(values, 0, 1, axis=i)], axis=i)
+        return values
+
+    def interpolate_one(self, padded, x) -> jax.Array:
+        """Multilinear interpolation at one state x (ndim,) of ``pad_periodic(values)``;
+        NaN outside the domain on a non-periodic axis (never clamped). Traceable.
+
+        The same interpolant as ``interpolate(..., out_of_bounds="nan")``, read as one
+        2^ndim block (a dynamic slice; under vmap one block gather instead of 2^ndim point
+        gathers): about 3x faster inside the falsifiers' closed-loop rollouts on a CPU.
+        """
+        x = jnp.asarray(x)
+        if x.shape != (self.ndim,):
+            raise ValueError(f"x must be one state of shape ({self.ndim},), got {x.shape}")
+        dtype = jnp.result_type(padded.dtype, jnp.float32)
+        x = x.astype(dtype)
+        pos = (x - jnp.asarray(self.lo, dtype)) / jnp.asarray(self.spacing, dtype)
+        inside = jnp.bool_(True)
+        for i, n in enumerate(self.shape):
+            if self.is_periodic(i):
+                # one component at a time: a where over the whole vector ran at a third of the
+                # speed inside vmapped rollouts
+                pos = pos.at[i].set(pos[i] - n * jnp.floor(pos[i] / n))
+            else:
+                inside = inside & (x[i] >= self.lo[i]) & (x[i] <= self.hi[i])
+        ints = jnp.floor(pos).astype(jnp.int32)
+        base = [jnp.clip(ints[i], 0, n - 1 if self.is_periodic(i) else n - 2) for i, n in enumerate(self.shape)]
+        frac = pos - jnp.stack(base)
+        start = tuple(base) + (jnp.int32(0),) * (padded.ndim - self.ndim)
+        v = jax.lax.dynamic_slice(padded, start, (2,) * self.ndim + padded.shape[self.ndim:])
+        for i in range(self.ndim):  # blend away the leading axis each time
+            v = v[0] + frac[i] * (v[1] - v[0])
+        return jnp.where(inside, v, jnp.nan)
+
     def interpolate(self, values, x, out_of_bounds: str = "raise") -> jax.Array:
         """Multilinear interpolation of node values at states x.
 

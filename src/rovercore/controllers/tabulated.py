@@ -10,7 +10,7 @@ produced each extreme is kept (provenance): it is the x_hat of a counterexample.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import jax
 import jax.numpy as jnp
@@ -34,6 +34,8 @@ class TabulatedController:
     grid: Grid
     table: jax.Array
     name: str = "table"
+    # the table with periodic axes wrapped by one node (Grid.interpolate_one's layout)
+    _padded: jax.Array = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         t = np.asarray(self.table, dtype=np.float32)
@@ -46,6 +48,7 @@ class TabulatedController:
             raise ValueError(f"table has {int((~np.isfinite(t)).sum())} non-finite entries; "
                              "fill every node with a finite control")
         object.__setattr__(self, "table", jnp.asarray(t))
+        object.__setattr__(self, "_padded", self.grid.pad_periodic(self.table))
 
     @property
     def m(self) -> int:
@@ -53,7 +56,7 @@ class TabulatedController:
 
     def one(self, xhat):
         """u at one estimate (n,) -> (m,); NaN outside the table's domain (never clamped)."""
-        return self.grid.interpolate(self.table, xhat, out_of_bounds="nan")
+        return self.grid.interpolate_one(self._padded, xhat)
 
     def __call__(self, xhat, out_of_bounds: str = "raise"):
         """u for a batch of estimates (..., n) -> (..., m)."""
