@@ -275,6 +275,7 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
         count = jnp.floor(s_hi + _SNAP) - first + 1
         inner = first + jnp.arange(widths[k], dtype=x.dtype)
         p = jnp.concatenate([s_lo[None], inner, s_hi[None]])  # candidate positions (cells)
+        pos.append(p - s_x)  # the errors they stand for (in cells), before any shift by periods
         ok = jnp.concatenate([jnp.ones(1, bool), jnp.arange(widths[k]) < count, jnp.ones(1, bool)])
         base = jnp.floor(s_lo + _SNAP)
         if tg.is_periodic(k):
@@ -293,7 +294,6 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
                                                                                    w[:, None], 0.0)
         block_start.append(base.astype(jnp.int32))
         weights.append(W)
-        pos.append(p)
         valid.append(ok)
     block = jax.lax.dynamic_slice(table2, tuple(block_start) + (jnp.int32(0),), sizes + (table2.shape[-1],))
     vals = block
@@ -308,15 +308,5 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
     score = jnp.where(mask, score, jnp.inf)
     flat = jnp.argmin(score.reshape(-1))
     idx = jnp.unravel_index(flat, score.shape)
-    e = []
-    for k in range(n):
-        h, lo0 = tg.spacing[k], tg.lo[k]
-        # the chosen position back to an error; periodic positions were shifted by whole periods
-        s_x = (x[k] - lo0) / h
-        d = pos[k][idx[k]] - s_x
-        if tg.is_periodic(k):
-            N = tg.shape[k]
-            d = d - N * jnp.round(d / N)
-        e.append(jnp.clip(d * h, -ebar[k], ebar[k]))
-    e = jnp.stack(e)
+    e = jnp.stack([jnp.clip(pos[k][idx[k]] * tg.spacing[k], -ebar[k], ebar[k]) for k in range(n)])
     return jnp.where(jnp.isfinite(score.reshape(-1)[flat]), e, jnp.zeros_like(e))
