@@ -383,9 +383,9 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
         search = not getattr(controller, "monotone", False)
     from .controllers.tabulated import TabulatedController
 
-    exact_table = isinstance(controller, TabulatedController)
+    # for a table the scan searches the box exactly (boxes up to the largest of the horizon)
     scan = _make_scan(dynamics, controller, failure, "worst", dt, vf.grid, n, search,
-                      ebar_max=np.asarray(ebar).max(0) if exact_table else None)
+                      ebar_max=np.asarray(ebar).max(0))
     def one(x0, grads):  # grads an argument: a closure constant would be embedded in the program
         out = scan(x0, ebar, idx, keys, grads)
         # fmin: a rollout that leaves the controller's domain (NaN) keeps an earlier collision
@@ -406,7 +406,7 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
             errs[ids] = np.asarray(e)[:len(ids)]
         bar.update(1)
     bar.close()
-    how = "exact table extremes over the box" if exact_table else \
+    how = "exact table extremes over the box" if isinstance(controller, TabulatedController) else \
         "corners" + (" + gradient search" if search else "")
     return Falsification(np.asarray(states), min_l, errs, f"value-guided worst case ({how})", {}, dt)
 

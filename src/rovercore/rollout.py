@@ -242,10 +242,16 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
         grad_at = jax.jit(lambda g, y: vf.grid.interpolate(g, y, out_of_bounds="nan"))
     ts = np.arange(steps + 1) * dt
+    ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
+    widths = None
+    if policy == "worst" and isinstance(controller, TabulatedController):
+        from .bounds.table import box_widths
+
+        widths = box_widths(controller.grid, ebars.max(0))  # one compiled search for the whole rollout
     xs, xhs, us, es, ls = [x.copy()], [], [], [], [float(lf(jnp.asarray(x)))]
     for k in range(steps):
         t = ts[k]
-        ebar = np.asarray(err(t), float)
+        ebar = ebars[k]
         d = None
         if policy == "worst":
             # slice for the remaining horizon: solver time s = t - T, the saved one at or after it
@@ -256,7 +262,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(jnp.asarray(x)))
             best, e = np.inf, np.zeros(n)
-            for cand in _candidate_errors(controller, x, ebar):
+            for cand in _candidate_errors(controller, x, ebar, widths):
                 val = float(p @ Gx @ np.asarray(pi(jnp.asarray(x + cand))))
                 if val < best - 1e-12:
                     best, e = val, cand
@@ -297,24 +303,19 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                    policy if isinstance(policy, str) else "user")
 
 
-def _candidate_errors(controller, x, ebar):
+def _candidate_errors(controller, x, ebar, widths=None):
     """Errors to try for the worst case: the box corners, and for tables the points of the
-    box where each control component of the interpolant is smallest and largest (exact)."""
+    box where each control component of the interpolant is smallest and largest (exact;
+    ``widths``: the largest box's, see ``bounds.table.interpolant_extreme_error``)."""
     from .controllers.tabulated import TabulatedController
 
     n = len(x)
     cands = [np.asarray(sg) * ebar for sg in itertools.product((-1.0, 1.0), repeat=n)]
     if isinstance(controller, TabulatedController):
-        from .bounds.table import interpolant_extreme_estimate
+        from .bounds.table import interpolant_extreme_error
 
-        for j in range(controller.m):
-            for which in ("lo", "hi"):
-                xh = interpolant_extreme_estimate(controller, x, ebar, j, which)
-                d = xh - x
-                for k in controller.grid.periodic_dims:  # shortest way round a periodic axis
-                    P = controller.grid.hi[k] - controller.grid.lo[k]
-                    d[k] = (d[k] + P / 2) % P - P / 2
-                cands.append(np.clip(d, -ebar, ebar))
+        cands += [interpolant_extreme_error(controller, x, ebar, j, which, widths)
+                  for j in range(controller.m) for which in ("lo", "hi")]
     return cands
 
 

@@ -238,11 +238,11 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
     if isinstance(controller, TabulatedController) and table_bound == "exact":
         from . import table as tb
 
+        from tqdm.auto import tqdm
+
         widths = tb.plan_widths(controller.grid, grid, ebars)  # one compiled program for all slices
         cache = {}
         los, his = [], []
-        from tqdm.auto import tqdm
-
         for e in tqdm(ebars, desc="exact table range (time slices)", delay=2.0, leave=False, disable=not progress):
             k = np.asarray(e, np.float64).tobytes()
             if k not in cache:
@@ -344,9 +344,12 @@ class TableProvenance:
         a table node of a touched cell, or with ``exact`` the extreme point in the box."""
         x = np.array([self.grid.axes[k][i] for k, i in enumerate(node)])
         if self.exact:
-            from .table import interpolant_extreme_estimate
+            from .table import box_widths, interpolant_extreme_estimate
 
-            return interpolant_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
+            # the largest slice's box sizes the search: one compiled program for every call
+            widths = box_widths(self.controller.grid, np.asarray(self.ebars).max(0))
+            return interpolant_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which,
+                                                widths)
         return table_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
 
 

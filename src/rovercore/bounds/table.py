@@ -32,6 +32,7 @@ import numpy as np
 from ..grid import Grid
 
 __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "interpolant_extreme_estimate",
+           "interpolant_extreme_error",
            "plan_widths", "box_widths", "padded_table", "box_argmin"]
 
 # a box edge within this fraction of a cell of a node is taken to lie on it (float32 error
@@ -216,23 +217,33 @@ def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
 _ESTIMATORS: dict = {}
 
 
-def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo") -> np.ndarray:
-    """The estimate x_hat (n,) in x +- ebar where component ``component`` of the interpolant is
-    smallest ("lo") or largest ("hi"): the exact provenance of ``interpolant_range``."""
+def interpolant_extreme_error(controller, x, ebar, component: int = 0, which: str = "lo",
+                              widths=None) -> np.ndarray:
+    """The error e (n,), |e| <= ebar, where component ``component`` of the interpolant at x + e
+    is smallest ("lo") or largest ("hi"). ``widths``: ``box_widths`` of the largest box the
+    caller will ask about (one compiled program for all of them; default: this box's)."""
     if which not in ("lo", "hi"):
         raise ValueError(f"which must be 'lo' or 'hi', got {which!r}")
-    x = np.asarray(x, float)
     ebar = np.asarray(ebar, float)
-    widths = box_widths(controller.grid, ebar)
+    need = box_widths(controller.grid, ebar)
+    widths = need if widths is None else tuple(widths)
+    if any(w < k for w, k in zip(widths, need)):
+        raise ValueError(f"widths {widths} are smaller than this box needs ({need})")
     key = (id(controller), widths)
     if key not in _ESTIMATORS:  # compiled once per controller and box size (kept alive with it)
         t2 = padded_table(controller)
         _ESTIMATORS[key] = (jax.jit(lambda x, e, c: box_argmin(controller, t2, x, e, c, widths)), controller)
     c = np.zeros(controller.m, np.float32)
     c[component] = 1.0 if which == "lo" else -1.0
-    e = np.asarray(_ESTIMATORS[key][0](jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32),
-                                       jnp.asarray(c)), float)
-    return x + e
+    return np.asarray(_ESTIMATORS[key][0](jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32),
+                                          jnp.asarray(c)), float)
+
+
+def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo",
+                                 widths=None) -> np.ndarray:
+    """The estimate x_hat = x + e (n,) of ``interpolant_extreme_error``: the exact provenance
+    of ``interpolant_range``."""
+    return np.asarray(x, float) + interpolant_extreme_error(controller, x, ebar, component, which, widths)
 
 
 def box_widths(tg: Grid, ebar_max) -> tuple[int, ...]:
