@@ -79,8 +79,8 @@ def test_tiny_run_keys_soundness_and_cache(tiny):
     assert first["mc"]["falsified_outside_brt"] == 0 and first["adversarial"]["falsified_outside_brt"] == 0
     v = first["brt_volume"]["mpc"]
     assert v["2.0"] >= v["1.0"] > 0
-    assert first["cache"] == {"mpc_table": "computed", "nn": "computed"}
-    assert second["cache"] == {"mpc_table": "hit", "nn": "hit"}
+    assert first["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}
+    assert second["cache"] == {"mpc_table": "hit", "nn": "hit", "control_set_nn": "hit"}
     assert second["brt_volume"] == first["brt_volume"]
     # the run directory: report, figures (NN bounds + nominal rollouts, MC, lights), results
     import os

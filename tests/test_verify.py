@@ -210,6 +210,29 @@ def test_control_set_helpers_and_monotone_check():
     assert ctrl.check_monotone([0.0, 0.0], [0.5, 0.5])
 
 
+def test_control_set_arrays_round_trip_and_refusals():
+    from rovercore.bounds.control_set import from_arrays, to_arrays
+
+    g = rc.Grid([-1.0], [1.0], [9])
+    lo = jnp.asarray(np.linspace(-1, 0, 18, dtype=np.float32).reshape(2, 9, 1))
+    cs = rc.ControlSet(lo, lo + 0.5, jnp.asarray([0.0, 1.0]), exact=False, method="cells",
+                       provenance={"stats": {"cells": np.int64(9), "tight": np.float32(0.25)}})
+    back = from_arrays(to_arrays(cs))
+    np.testing.assert_array_equal(np.asarray(back.lo), np.asarray(cs.lo))
+    np.testing.assert_array_equal(np.asarray(back.hi), np.asarray(cs.hi))
+    np.testing.assert_array_equal(np.asarray(back.times), np.asarray(cs.times))
+    assert (back.exact, back.method, back.provenance) == (False, "cells", {"stats": {"cells": 9, "tight": 0.25}})
+    # a table's provenance holds the table itself: recompute instead of storing
+    table = rc.TabulatedController(g, -g.axes[0])
+    with pytest.raises(TypeError, match="recompute table control sets"):
+        to_arrays(rc.control_set(table, rc.BoxError([0.1]), rc.Grid([-0.5], [0.5], [5])))
+    bad = dict(to_arrays(cs), hi=np.asarray(cs.lo) - 1.0)
+    with pytest.raises(ValueError, match="lo > hi"):
+        from_arrays(bad)
+    with pytest.raises(ValueError, match="inconsistent shapes"):
+        from_arrays(dict(to_arrays(cs), times=np.zeros(3)))
+
+
 def test_max_safe_scale_with_a_table_matches_the_analytic_law():
     tg = rc.Grid([-6.0], [6.0], [1201])
     table = rc.TabulatedController(tg, -tg.axes[0])

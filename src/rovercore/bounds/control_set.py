@@ -27,7 +27,7 @@ from ..errors import as_error, error_bound
 from ..grid import Grid
 from .window import axis_windows, window_extreme_1d
 
-__all__ = ["ControlSet", "control_set", "corner_range", "box_min"]
+__all__ = ["ControlSet", "control_set", "corner_range", "box_min", "to_arrays", "from_arrays"]
 
 
 @jax.tree_util.register_dataclass
@@ -81,6 +81,36 @@ class ControlSet:
         return {"method": self.method, "exact": self.exact, "n_times": int(self.lo.shape[0]),
                 "times": np.asarray(self.times).tolist() if self.lo.shape[0] <= 200 else "many",
                 "m": self.m}
+
+
+def to_arrays(cs: ControlSet) -> dict:
+    """A network's ControlSet as plain arrays (lo, hi, times, and meta as JSON text) for npz
+    caches; ``from_arrays`` rebuilds it. Only JSON provenance travels (a network's bound
+    statistics); a table's is rebuilt from its controller, so tables are refused here."""
+    import json
+
+    prov = cs.provenance
+    if prov is not None and not isinstance(prov, dict):
+        raise TypeError(f"only JSON provenance can be stored, not {type(prov).__name__}; "
+                        "recompute table control sets (they are cheap) instead of storing them")
+    meta = {"exact": bool(cs.exact), "method": cs.method, "provenance": prov}
+    return {"lo": np.asarray(cs.lo), "hi": np.asarray(cs.hi), "times": np.asarray(cs.times),
+            "meta": np.asarray(json.dumps(meta, default=lambda o: o.item() if hasattr(o, "item") else str(o)))}
+
+
+def from_arrays(arrays) -> ControlSet:
+    """The ControlSet of ``to_arrays`` (checked: shapes and finite, lo <= hi)."""
+    import json
+
+    lo, hi, times = (np.asarray(arrays[k]) for k in ("lo", "hi", "times"))
+    meta = json.loads(str(np.asarray(arrays["meta"])))
+    if lo.shape != hi.shape or lo.ndim < 2 or lo.shape[0] != times.shape[0]:
+        raise ValueError(f"stored control set has inconsistent shapes lo {lo.shape}, hi {hi.shape}, "
+                         f"times {times.shape}")
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        raise ValueError("stored control set has non-finite bounds or lo > hi; delete the file and recompute")
+    return ControlSet(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(times), exact=bool(meta["exact"]),
+                      method=meta["method"], provenance=meta["provenance"])
 
 
 def box_min(c, lo, hi):
