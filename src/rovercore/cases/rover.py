@@ -143,17 +143,19 @@ def mpc_table(cfg: RoverConfig):
 def _control_set(cfg: RoverConfig, name, ctrl, err, grid, times, dyn, out):
     """(ControlSet, cache hit). The NN's (CROWN per cell + window) is cached by a hash of the
     network, the error, the grid and the times; a table's is recomputed: a few seconds,
-    against 800 MB of npz on 100^3 x 100 slices, and its provenance is rebuilt from the table."""
+    against 800 MB of npz on 100^3 x 100 slices (and its provenance refers to the table)."""
     from ..bounds.control_set import control_set, from_arrays, to_arrays
 
+    nn_method, nn_bound = "cells", "crown"
+
     def compute():
-        return control_set(ctrl, err, grid, times, dynamics=dyn, progress=cfg.progress,
-                               parallel=_parallel(cfg, out))
+        return control_set(ctrl, err, grid, times, dynamics=dyn, nn_method=nn_method, nn_bound=nn_bound,
+                           progress=cfg.progress, parallel=_parallel(cfg, out))
 
     if isinstance(ctrl, TabulatedController):
         return compute(), False
     key = _key("rover-control-set", name, _fingerprint(ctrl), cfg.error_rate, grid.describe(),
-               np.asarray(times), [dyn.u_lo, dyn.u_hi], "cells", "crown")
+               np.asarray(times), [dyn.u_lo, dyn.u_hi], nn_method, nn_bound)
     return _cached(cfg, f"control-set-{name}", key, compute, lambda c, p: _save_npz(to_arrays(c), p),
                    lambda p: from_arrays(np.load(p, allow_pickle=False)))
 
@@ -235,10 +237,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         net, nn_report, nn_hit = nn_policy(cfg, table)
 
     controllers = {"mpc": table, "nn": net}
-    sets, vols, vers = {}, {}, {}
+    sets, vols, vers, cs_hits = {}, {}, {}, {}
     for name, ctrl in controllers.items():
         t0 = time.perf_counter()
-        sets[name], cs_hit = _control_set(cfg, name, ctrl, err, grid, cs_times, dyn, out)
+        sets[name], cs_hits[name] = _control_set(cfg, name, ctrl, err, grid, cs_times, dyn, out)
         cache.record(timings, f"control_set_{name}", t0, cfg.progress)
         t0 = time.perf_counter()
         vols[name] = {}
@@ -356,7 +358,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "rollouts": ces,
         "lights": {k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in lights.items()},
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed",
-                  "control_set_nn": "hit" if cs_hit else "computed"},
+                  "control_set_nn": "hit" if cs_hits["nn"] else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
         # solves whose values fell far below l's range (verification.check_stable)
         "unstable_solves": [u for (n, T), v in vers.items() for u in _unstable(v, controller=n, horizon=T)]
