@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import as_error
+from .programs import program
 
 __all__ = ["Falsification", "monte_carlo", "adversarial", "value_guided", "in_batches", "soundness_report",
            "simulate", "best_of"]
@@ -163,9 +164,6 @@ def _ebar_schedule(error, K, dt, n):
         else jnp.broadcast_to(jnp.asarray(err(0.0), jnp.float32), (K, n))
 
 
-_MC_COMPILED: dict = {}
-
-
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
                 dt: float = 0.01, seed: int = 0, batch: int = 32768, index_offset: int = 0,
                 stop_when_falsified: bool = True, progress: bool = True) -> Falsification:
@@ -206,12 +204,9 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         (_, m), _ = jax.lax.scan(body, (x0, failure(x0)), jnp.arange(K))
         return m
 
-    # one compiled program per problem (units of in_batches and repeated calls reuse it); the
-    # objects stay alive with the entry so that their ids stay unique
-    ckey = (id(dynamics), id(controller), id(failure), K, float(dt), int(seed), np.asarray(ebar).tobytes())
-    if ckey not in _MC_COMPILED:
-        _MC_COMPILED[ckey] = (jax.jit(jax.vmap(one)), (dynamics, controller, failure))
-    run = _MC_COMPILED[ckey][0]
+    # one compiled program per problem (units of in_batches and repeated calls reuse it)
+    run = program("monte_carlo", (dynamics, controller, failure), (K, float(dt), int(seed), np.asarray(ebar).tobytes()),
+                  lambda: jax.jit(jax.vmap(one)))
 
     marks = []
     N = 10

@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import as_error
 from .grid import Grid
+from .programs import program
 
 __all__ = ["Rollout", "rollout", "counterexample", "value_gradient"]
 
@@ -89,9 +90,6 @@ def _rk4(f, x, dt):
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-_COMPILED: dict = {}
-
-
 def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):
     """The same simulation as a compiled lax.scan (worst-case corners [+ search], random or zero)."""
     x0 = jnp.asarray(x0, jnp.float32)
@@ -110,13 +108,9 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
     search = not getattr(controller, "monotone", False)
-    # one compiled program per (system, controller, failure, policy, dt, grid); the
-    # objects are kept alive with the entry so that their ids stay unique
-    key = (id(dynamics), id(controller), id(failure), policy, float(dt), grid, n)
-    if key not in _COMPILED:
-        _COMPILED[key] = (_make_scan(dynamics, controller, failure, policy, dt, grid, n, search),
-                          (dynamics, controller, failure))
-    run = _COMPILED[key][0]
+    # one compiled program per (system, controller, failure, policy, dt, grid)
+    run = program("rollout", (dynamics, controller, failure), (policy, float(dt), grid, n),
+                  lambda: _make_scan(dynamics, controller, failure, policy, dt, grid, n, search))
     xs, xh, us, es, ls = run(x0, ebar, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)

@@ -30,6 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..grid import Grid
+from ..programs import program
 
 __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "interpolant_extreme_estimate",
            "interpolant_extreme_error",
@@ -214,9 +215,6 @@ def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
     return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
 
 
-_ESTIMATORS: dict = {}
-
-
 def interpolant_extreme_error(controller, x, ebar, component: int = 0, which: str = "lo",
                               widths=None) -> np.ndarray:
     """The error e (n,), |e| <= ebar, where component ``component`` of the interpolant at x + e
@@ -229,14 +227,14 @@ def interpolant_extreme_error(controller, x, ebar, component: int = 0, which: st
     widths = need if widths is None else tuple(widths)
     if any(w < k for w, k in zip(widths, need)):
         raise ValueError(f"widths {widths} are smaller than this box needs ({need})")
-    key = (id(controller), widths)
-    if key not in _ESTIMATORS:  # compiled once per controller and box size (kept alive with it)
+    def build():  # compiled once per controller and box size
         t2 = padded_table(controller)
-        _ESTIMATORS[key] = (jax.jit(lambda x, e, c: box_argmin(controller, t2, x, e, c, widths)), controller)
+        return jax.jit(lambda x, e, c: box_argmin(controller, t2, x, e, c, widths))
+
+    search = program("box_argmin", (controller,), widths, build)
     c = np.zeros(controller.m, np.float32)
     c[component] = 1.0 if which == "lo" else -1.0
-    return np.asarray(_ESTIMATORS[key][0](jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32),
-                                          jnp.asarray(c)), float)
+    return np.asarray(search(jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32), jnp.asarray(c)), float)
 
 
 def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo",
@@ -254,9 +252,8 @@ def box_widths(tg: Grid, ebar_max) -> tuple[int, ...]:
 def padded_table(controller):
     """The table with two more periods on periodic axes (what ``box_argmin`` reads)."""
     t = controller.table
-    for k in range(controller.grid.ndim):
-        if controller.grid.is_periodic(k):
-            t = jnp.concatenate([t, t, t], axis=k)
+    for k in controller.grid.periodic_dims:
+        t = _pad(t, k, 0, True)
     return t
 
 

@@ -130,11 +130,12 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
 
     ex = summary.get("exact_range_brt")
     exact_range = "" if not ex else (
-        "<p>Where the gap comes from: with the exact range of the table's interpolant over the box as the "
+        "<p>What the exact-range control set shows: with the exact range of the table's interpolant over the box as the "
         f"control set (a diagnostic; the touched cells reach up to one cell further), the T = {ex['horizon']:g} s "
         f"BRT has volume {ex['volume']:.1f} m<sup>2</sup> rad and holds {ex['slice_states_in_brt']} of the slice's "
         f"states. Of the {ex['unfalsified']} states of the reported BRT that no falsifier reached, "
-        f"{ex['unfalsified_outside_it']} lie outside it: grid-scale padding rather than missed trajectories. "
+        f"{ex['unfalsified_outside_it']} lie outside it (the touched cells' padding). The exact-range BRT grows on "
+        "finer grids and the falsifiers do not reach it either (README: why the falsifiers stop short). "
         f"It misses {ex['falsified_outside_it']} falsified states beyond the grid margin "
         f"({ex['falsified_outside_it_without_margin']} without it), which is why the padded set is the "
         "answer.</p>")
