@@ -135,6 +135,16 @@ def worst_error(dynamics, pi, p, x, eb, signs, search: bool):
     return e
 
 
+def worst_disturbance(dynamics, p, x):
+    """The disturbance end of its box that moves V the way ``dynamics.disturbance`` says,
+    given grad V = p at x (traceable); None for a system without disturbance."""
+    if dynamics.Gd is None:
+        return None
+    c = p @ dynamics.Gd(x, 0.0, *dynamics._args())
+    lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
+    return jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
+
+
 def corner_signs(n: int):
     return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
 
@@ -175,10 +185,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_
                 else:
                     e = worst_error(dynamics, pi, p, x, eb, signs, search)
                 if has_d:
-                    c = p @ dynamics.Gd(x, 0.0, *args)
-                    lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
-                    d = jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else \
-                        jnp.where(c >= 0, hi_d, lo_d)
+                    d = worst_disturbance(dynamics, p, x)
             elif policy == "random":
                 e = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0) * eb
             else:

@@ -221,7 +221,7 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController):
 
 def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     import rovercore as rc
-    from .. import falsify
+    from .. import consistency, falsify
 
     t_all = time.perf_counter()
     timings = {}
@@ -303,6 +303,16 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                              progress=cfg.progress, **par)
     rep_adv = falsify.soundness_report(ver, adv)
     cache.record(timings, "adversarial", t0, cfg.progress)
+    # the BRT states no falsifier reached: does the solver's own model (its control boxes,
+    # steered by V) reach failure from them? Where not, V is lower than its model supports
+    t0 = time.perf_counter()
+    best = falsify.best_of(mc, vg, adv)
+    gap = consistency.gap_attribution(ver, best, consistency.inclusion_reach(ver, states, dt=cfg.dt,
+                                                                              progress=cfg.progress))
+    if exact_brt is not None:
+        exact_gap = consistency.gap_attribution(exact_brt, best, consistency.inclusion_reach(
+            exact_brt, states, dt=cfg.dt, progress=cfg.progress))
+    cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
     from ..rollout import rollout
 
@@ -350,7 +360,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                                      if cfg.adversarial_starts > 1 else " and from zero")},
         "value_guided": {**{k: rep_vg[k] for k in keys},
                          "guides": {g: int(r.falsified.sum()) for g, r in vgs.items()}},
-        "exact_range_brt": None if exact_brt is None else _exact_range_summary(exact_brt, ver, states, mc, vg, adv),
+        "gap": gap,
+        "exact_range_brt": None if exact_brt is None else {
+            **_exact_range_summary(exact_brt, ver, states, mc, vg, adv), "gap": exact_gap},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,

@@ -140,6 +140,18 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
         f"({ex['falsified_outside_it_without_margin']} without it), which is why the padded set is the "
         "answer.</p>")
 
+    def gap_text(g, which):
+        return (f"Of the {g['brt_not_falsified']} states of the {which} that no falsifier reached, the solver's own "
+                "model (the differential inclusion of its control boxes, steered by V; no error signal need realise "
+                f"it) reaches failure from {g['reached_by_solver_model']}; from the other "
+                f"{g['not_reached_by_solver_model']} not even that model does, so V there is lower than the model "
+                "it was computed from supports along its own worst case: the grid solution's conservatism, "
+                "not a missed counterexample. Evidence, not proof: the same steering misses "
+                f"{g['falsified_not_reached_by_solver_model']} of the falsified states.")
+
+    gaps = "".join(f"<p>{esc(gap_text(g, w))}</p>" for g, w in (
+        (summary.get("gap"), "reported BRT"), ((ex or {}).get("gap"), "exact-range BRT")) if g)
+
     def counts(d):
         return (f"{d['falsified']} of {d['states']} states falsified; {d['falsified_outside_brt']} outside the BRT "
                 f"(beyond the grid margin {d['margin']:.3f}; must be 0); {d['brt_not_falsified']} BRT states not "
@@ -172,6 +184,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 <li>adversarial ({esc(summary['adversarial'].get('starts', ''))}): {esc(counts(summary['adversarial']))}</li>
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
 {exact_range}
+{gaps}
 <h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
 {esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
 <h2>NN imitation</h2><p>Validation MSE {summary['nn_mse']:.4f}; under perfect estimation

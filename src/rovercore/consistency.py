@@ -1,0 +1,158 @@
+"""Does the value function's own model reach failure? A diagnostic of the grid solution.
+
+The solve treats the closed loop as the differential inclusion
+
+    x' in f0(x) + G(x) U(x, t) + Gd(x) D,   U(x, t) the control set's box,
+
+and V(x0) <= 0 claims that some trajectory of it enters {l <= 0} before the horizon.
+``inclusion_reach`` follows V's own worst-case feedback in that inclusion (per control
+component the end of the box minimising grad V . G u, as the Hamiltonian does; the box
+read by multilinear interpolation of the node boxes and, in time, as the union of the
+two slices around t, as the solve reads it) and returns the lowest l on each trajectory.
+
+What it tells about a BRT state that no falsifier reached:
+
+* the inclusion reaches failure from it: the control set (the solver's model) allows it;
+  either the set is wider than the controller's real range over the error box (an
+  over-approximation, e.g. touched table cells) or the falsifiers are too weak;
+* it does not, although V(x0) <= 0: V is lower than even its own model supports along its
+  own worst-case feedback -- the grid solution's conservatism (numerical dissipation where
+  U changes within a cell), not a counterexample the falsifiers missed. Evidence, not a
+  proof: a better steering of the inclusion could still reach failure.
+
+Not a falsifier: an inclusion trajectory need not be realised by any error signal, so a
+failing one proves nothing about the closed loop. No installable package simulates a
+solver's differential inclusion from its control-set arrays, hence this module.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import jax
+import jax.numpy as jnp
+
+from .programs import program
+
+__all__ = ["inclusion_reach", "gap_attribution"]
+
+
+def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, batch: int = 2048,
+                    progress: bool = True) -> np.ndarray:
+    """Lowest l (B,) along V-steered trajectories of the solver's differential inclusion.
+
+    Args:
+        verification: a Verification that holds its ControlSet (``verify(control_set=...)``
+            or one computed by verify) for a time-invariant control-affine system.
+        states: (B, n) start states at forward time 0.
+        failure: l(x) as a JAX function of one state (default: the verification's own).
+        dt: step (s); the box and the steering are held over each RK4 step.
+
+    A trajectory that leaves the grid on a non-periodic axis stops counting there (the
+    control set is not defined outside); its minimum is over the part inside.
+    """
+    from .falsify import _bar
+    from .rollout import _rk4, saved_slice_indices, value_gradient, worst_disturbance
+
+    cs = verification.control_set
+    if cs is None:
+        raise ValueError("inclusion_reach needs the verification's control set; verify a controller with a "
+                         "ControlSet (monotone laws evaluated in the solve keep none)")
+    failure = verification.problem.get("failure") if failure is None else failure
+    if not callable(failure):
+        raise ValueError("inclusion_reach needs the failure function l(x) as a callable")
+    dyn = verification.problem["dynamics"]
+    vf = verification.value
+    grid = vf.grid
+    n = grid.ndim
+    if not dyn.time_invariant(n):
+        raise ValueError("inclusion_reach supports time-invariant dynamics only")
+    states = jnp.asarray(states, jnp.float32)
+    if states.ndim != 2 or states.shape[1] != n:
+        raise ValueError(f"states must have shape (B, {n}), got {tuple(states.shape)}")
+    T = float(verification.horizon)
+    K = int(round(T / dt))
+    if K <= 0:
+        raise ValueError(f"the horizon ({T} s) must be at least one step dt = {dt} s")
+    ts = np.arange(K) * dt
+    grads = jnp.asarray(np.stack([value_gradient(grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+    idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
+    times = np.asarray(cs.times, float)
+    if len(times) == 1:
+        k_cs = np.zeros(K, np.int64)
+        lo, hi = jnp.concatenate([cs.lo, cs.lo]), jnp.concatenate([cs.hi, cs.hi])
+    else:
+        # the slice pair around t, as ControlSet.at reads it
+        k_cs = np.clip(np.searchsorted(times, ts, side="right") - 1, 0, len(times) - 2)
+        lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
+    k_cs = jnp.asarray(k_cs, jnp.int32)
+
+    def build():
+        args = dyn._args()
+        per = np.array([grid.is_periodic(i) for i in range(n)])
+        glo, ghi = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)
+        wrap = grid.wrap if grid.periodic_dims else (lambda y: y)
+
+        def at(values, x):  # inside the grid here; clamped only so that the gather stays finite
+            xc = jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
+            return grid.interpolate(values, xc, out_of_bounds="nan")
+
+        def one(x0, grads, lo, hi, idx, k_cs):
+            def step(carry, inp):
+                x, alive = carry
+                i, k = inp
+                p = at(grads[i], x)
+                u_lo = jnp.minimum(at(lo[k], x), at(lo[k + 1], x))
+                u_hi = jnp.maximum(at(hi[k], x), at(hi[k + 1], x))
+                c = p @ dyn.G(x, 0.0, *args)
+                u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
+                d = worst_disturbance(dyn, p, x)
+                x_new = wrap(_rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
+                inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
+                alive = alive & inside
+                return (x_new, alive), jnp.where(alive, failure(x_new), jnp.inf)
+
+            _, ls = jax.lax.scan(step, (x0, jnp.bool_(True)), (idx, k_cs))
+            return jnp.minimum(failure(x0), jnp.min(ls))
+
+        return jax.jit(jax.vmap(one, in_axes=(0, None, None, None, None, None)))
+
+    run = program("inclusion", (dyn, failure), (float(dt), grid, K), build)
+    out = np.empty(states.shape[0], np.float32)
+    chunks = range(0, states.shape[0], batch)
+    bar = _bar(len(chunks), progress, "solver-model rollouts")
+    for c in chunks:
+        ids = np.arange(c, min(c + batch, states.shape[0]))
+        pad = batch - len(ids)
+        full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+        out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs))[:len(ids)]
+        bar.update(1)
+    bar.close()
+    return out
+
+
+def gap_attribution(verification, falsified, inclusion_min_l, *, t: float = 0.0) -> dict:
+    """Split the BRT states no falsifier reached by whether the solver's model reaches failure.
+
+    Args:
+        verification: the Verification whose BRT is examined.
+        falsified: a falsify.Falsification on some states.
+        inclusion_min_l: ``inclusion_reach`` on the same states (B,).
+    """
+    v = np.asarray(verification.at(falsified.states, t, out_of_bounds="nan"))
+    m = np.asarray(inclusion_min_l)
+    if m.shape != v.shape:
+        raise ValueError(f"inclusion_min_l must have shape {v.shape} (one per state), got {m.shape}")
+    unknown = (v <= 0) & ~falsified.falsified
+    reach = m <= 0
+    return {
+        "brt_not_falsified": int(unknown.sum()),
+        # the solver's model fails from these; the real closed loop was not shown to
+        "reached_by_solver_model": int((unknown & reach).sum()),
+        # not even the solver's model fails from these, steered by V: the grid solution's conservatism
+        "not_reached_by_solver_model": int((unknown & ~reach).sum()),
+        "solver_model_reaches": int(reach.sum()),
+        "solver_model_reaches_outside_brt": int((reach & (v > 0)).sum()),
+        "falsified_not_reached_by_solver_model": int((falsified.falsified & ~reach).sum()),
+        "method": "V-steered rollouts of the solve's differential inclusion x' in f(x, U(x, t))",
+    }
