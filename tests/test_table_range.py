@@ -182,3 +182,29 @@ def test_best_of_takes_each_states_lowest_minimum_and_its_signal():
     assert best.method == "a + b"
     with pytest.raises(ValueError, match="different states"):
         falsify.best_of(a, falsify.Falsification(np.ones((3, 1)), b.min_l, b.errors, "c"))
+
+
+@pytest.mark.parametrize("ratio", [2, 3])
+def test_refined_grid_slices_per_residue_class_and_matches_the_gather(ratio):
+    rng = np.random.default_rng(ratio)
+    tg = rc.Grid([0.0, 0.0, -np.pi], [3.0, 2.0, np.pi], (16, 11, 12), periodic_dims=2)
+    ctrl = rc.TabulatedController(tg, rng.uniform(-1, 1, tg.shape).astype(np.float32))
+    ebar = np.array([0.25, 0.1, 0.3])
+    # a grid `ratio` times finer than the table, inside it by more than the error
+    h = np.asarray(tg.spacing)
+    lo, hi = [2 * h[0], 2 * h[1], -np.pi], [3.0 - 2 * h[0], 2.0 - 2 * h[1], np.pi]
+    shape = [int(round((hi[k] - lo[k]) / h[k] * ratio)) + 1 for k in range(2)] + [tg.shape[2] * ratio]
+    grid = rc.Grid(lo, hi, shape, periodic_dims=2)
+    plans = tb._plans(tg, grid, ebar)
+    assert not any(p.run for p in plans)  # the whole grid would gather
+    assert [len(tb.residue_classes(p)) for p in plans] == [ratio] * 3
+    lo_s, hi_s = tb.interpolant_range(ctrl, grid, ebar, -np.inf, np.inf)
+    widths = tuple(p.width for p in plans)
+    lo_g, hi_g = tb._range(ctrl.table, tuple(p.arrays() for p in plans), (False, False, True),
+                           (False, False, False), widths)
+    np.testing.assert_array_equal(np.asarray(lo_s), np.asarray(lo_g))
+    np.testing.assert_array_equal(np.asarray(hi_s), np.asarray(hi_g))
+    X = grid.states()
+    for node in [(0, 0, 0), tuple(s // 2 for s in grid.shape), tuple(s - 1 for s in grid.shape)]:
+        mn, mx = enumerated_range(ctrl, X[node], ebar)
+        assert float(lo_s[node][0]) == pytest.approx(mn, abs=1e-5) and float(hi_s[node][0]) == pytest.approx(mx, abs=1e-5)

@@ -24,6 +24,7 @@ interpolant, and are NumPy-only).
 from __future__ import annotations
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +33,7 @@ import numpy as np
 from ..grid import Grid
 from ..programs import program
 
-__all__ = ["AxisPlan", "axis_plan", "interpolant_range", "interpolant_extreme_estimate",
+__all__ = ["AxisPlan", "axis_plan", "interpolant_range", "residue_classes", "interpolant_extreme_estimate",
            "interpolant_extreme_error",
            "plan_widths", "box_widths", "padded_table", "box_argmin"]
 
@@ -61,6 +62,11 @@ class AxisPlan:
     @property
     def width(self) -> int:
         return self.inner.shape[1]
+
+    def subset(self, idx) -> "AxisPlan":
+        """The plan of the queries ``idx`` only."""
+        return AxisPlan(self.lo_j[idx], self.lo_w[idx], self.hi_j[idx], self.hi_w[idx], self.inner[idx],
+                        self.inner_ok[idx])
 
     def arrays(self):
         if self.run:
@@ -210,9 +216,35 @@ def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
     tg = controller.grid
     plans = _plans(tg, grid, np.asarray(ebar, float), widths)
     periodic = tuple(tg.is_periodic(k) for k in range(tg.ndim))
-    lo, hi = _range(controller.table, tuple(p.arrays() for p in plans), periodic, tuple(p.run for p in plans),
-                    tuple(p.width for p in plans))
+    widths = tuple(p.width for p in plans)
+
+    def one(ps):
+        return _range(controller.table, tuple(p.arrays() for p in ps), periodic, tuple(p.run for p in ps), widths)
+
+    classes = [residue_classes(p) for p in plans]
+    if all(c is not None for c in classes) and any(len(c) > 1 for c in classes):
+        # a grid r times finer than the table: every r-th node steps by one table node, so each
+        # residue class slices (a gather over the whole grid was ~50x slower on a 2x-3x refinement)
+        m = controller.m
+        lo, hi = np.empty(grid.shape + (m,), np.float32), np.empty(grid.shape + (m,), np.float32)
+        for combo in itertools.product(*classes):
+            part_lo, part_hi = one([p.subset(idx) for p, idx in zip(plans, combo)])
+            lo[np.ix_(*combo)], hi[np.ix_(*combo)] = np.asarray(part_lo), np.asarray(part_hi)
+        lo, hi = jnp.asarray(lo), jnp.asarray(hi)
+    else:
+        lo, hi = one(plans)
     return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
+
+
+def residue_classes(plan: AxisPlan, max_ratio: int = 8):
+    """Query indices split into classes i = c (mod r) on each of which ``plan`` runs (slices):
+    one class for an aligned grid, r for a grid r <= ``max_ratio`` times finer; None if no r does."""
+    nq = len(plan.lo_j)
+    for r in range(1, min(max_ratio, nq) + 1):
+        classes = [np.arange(c, nq, r) for c in range(r)]
+        if all(plan.subset(idx).run for idx in classes):
+            return classes
+    return None
 
 
 def interpolant_extreme_error(controller, x, ebar, component: int = 0, which: str = "lo",
