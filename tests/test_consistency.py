@@ -78,6 +78,8 @@ def test_refusals():
     grid, ver = _verify(lambda x: np.full_like(x, -1.0), lambda x: np.full_like(x, 0.5))
     with pytest.raises(ValueError, match="control set"):
         consistency.inclusion_reach(replace(ver, control_set=None), np.ones((2, 1)), progress=False)
+    with pytest.raises(ValueError, match="dynamics"):
+        consistency.inclusion_reach(replace(ver, problem={}), np.ones((2, 1)), failure=_failure, progress=False)
     with pytest.raises(ValueError, match=r"shape \(B, 1\)"):
         consistency.inclusion_reach(ver, np.ones((2, 3)), progress=False)
     none = Falsification(np.ones((2, 1)), np.ones(2), np.zeros((0,)), "none")

@@ -58,6 +58,9 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
     if cs is None:
         raise ValueError("inclusion_reach needs the verification's control set; verify a controller with a "
                          "ControlSet (monotone laws evaluated in the solve keep none)")
+    if "dynamics" not in verification.problem:
+        raise ValueError("inclusion_reach needs the verification's dynamics: use the Verification that verify() "
+                         "returned in this process (a reloaded one keeps only the value function)")
     failure = verification.problem.get("failure") if failure is None else failure
     if not callable(failure):
         raise ValueError("inclusion_reach needs the failure function l(x) as a callable")
