@@ -29,17 +29,12 @@ def main():
 
     import rovercore as rc
 
+    from _rover_table import smooth_rover_table
+
     n = args.n
-    grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [n, n, n], periodic_dims=2)
+    grid, tg, ctrl = smooth_rover_table(n)
     dx = grid.spacing
-    emax = np.array([0.5, 0.5, 0.1])
-    m = np.ceil(emax[:2] / np.array(dx[:2])).astype(int) + 1
-    tg = rc.Grid([grid.lo[0] - m[0] * dx[0], grid.lo[1] - m[1] * dx[1], -np.pi],
-                 [grid.hi[0] + m[0] * dx[0], grid.hi[1] + m[1] * dx[1], np.pi],
-                 [n + 2 * m[0], n + 2 * m[1], n], periodic_dims=2)
-    S = tg.states()
-    table = np.clip(np.sin(S[..., 0]) * np.cos(S[..., 1]) + 0.5 * np.sin(3 * S[..., 2]), -1, 1).astype(np.float32)
-    ctrl = rc.TabulatedController(tg, table)
+    table = np.asarray(ctrl.table).reshape(tg.shape)
     err = rc.GrowingBoxError([0.1, 0.1, 0.02])
     times = np.linspace(0, 5, args.slices)
 

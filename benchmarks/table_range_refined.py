@@ -28,16 +28,10 @@ def main():
     import rovercore as rc
     from rovercore.bounds import table as tb
 
+    from _rover_table import smooth_rover_table
+
     n, r = args.n, args.ratio
-    grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [n, n, n], periodic_dims=2)
-    dx = grid.spacing
-    m = np.ceil(np.array([0.5, 0.5]) / np.array(dx[:2])).astype(int) + 1
-    tg = rc.Grid([grid.lo[0] - m[0] * dx[0], grid.lo[1] - m[1] * dx[1], -np.pi],
-                 [grid.hi[0] + m[0] * dx[0], grid.hi[1] + m[1] * dx[1], np.pi],
-                 [n + 2 * m[0], n + 2 * m[1], n], periodic_dims=2)
-    S = tg.states()
-    table = np.clip(np.sin(S[..., 0]) * np.cos(S[..., 1]) + 0.5 * np.sin(3 * S[..., 2]), -1, 1).astype(np.float32)
-    ctrl = rc.TabulatedController(tg, table)
+    grid, tg, ctrl = smooth_rover_table(n)
     fine = rc.Grid(grid.lo, grid.hi, [(n - 1) * r + 1, (n - 1) * r + 1, n * r], periodic_dims=2)
     err = rc.GrowingBoxError([0.1, 0.1, 0.02])
     ebars = [err(t) for t in np.linspace(5.0 / args.slices, 5.0, args.slices)]
