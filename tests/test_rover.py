@@ -141,8 +141,8 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     ex = s["exact_range_brt"]
     assert ex["volume"] < s["brt_volume"]["mpc"]["5.0"] and 0 <= ex["unfalsified_outside_it"] <= ex["unfalsified"]
     # the unfalsified BRT states split by whether the solver's own model reaches failure from them;
-    # every falsified state is one its model reaches too, but for a grid cell's worth of them
-    for g, brt in ((s["gap"], s["adversarial"]), (ex["gap"], None)):
+    # the model reaches all but a few of the falsified states too
+    for g in (s["gap"], ex["gap"]):
         assert g["reached_by_solver_model"] + g["not_reached_by_solver_model"] == g["brt_not_falsified"]
         assert g["falsified_not_reached_by_solver_model"] <= 0.1 * s["adversarial"]["falsified"]
     assert s["gap"]["brt_not_falsified"] <= s["adversarial"]["brt_not_falsified"]

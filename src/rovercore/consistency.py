@@ -80,15 +80,13 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
     ts = np.arange(K) * dt
     grads = jnp.asarray(np.stack([value_gradient(grid, np.asarray(v)) for v in vf.values]), jnp.float32)
     idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
-    times = np.asarray(cs.times, float)
-    if len(times) == 1:
-        k_cs = np.zeros(K, np.int64)
+    if cs.lo.shape[0] == 1:
+        k_cs = jnp.zeros(K, jnp.int32)
         lo, hi = jnp.concatenate([cs.lo, cs.lo]), jnp.concatenate([cs.hi, cs.hi])
     else:
         # the slice pair around t, as ControlSet.at reads it
-        k_cs = np.clip(np.searchsorted(times, ts, side="right") - 1, 0, len(times) - 2)
+        k_cs = jnp.asarray(cs.pair_index(jnp.asarray(ts, jnp.float32)), jnp.int32)
         lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
-    k_cs = jnp.asarray(k_cs, jnp.int32)
 
     def build():
         args = dyn._args()

@@ -59,11 +59,15 @@ class ControlSet:
         the two slices around t (a single slice when there is one)."""
         if self.lo.shape[0] == 1:
             return self.lo[0], self.hi[0]
-        times = self.times
-        k = jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, times.shape[0] - 2)
+        k = self.pair_index(t)
         lo = jnp.minimum(self.lo[k], self.lo[k + 1])
         hi = jnp.maximum(self.hi[k], self.hi[k + 1])
         return lo, hi
+
+    def pair_index(self, t):
+        """k with slices k and k + 1 the pair around forward time(s) t (traceable; needs two
+        or more slices)."""
+        return jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, self.times.shape[0] - 2)
 
     def support(self, c, t=0.0):
         """min over u in U(x, t) of c . u at every node; c (*grid.shape, m)."""

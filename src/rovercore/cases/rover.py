@@ -362,7 +362,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                          "guides": {g: int(r.falsified.sum()) for g, r in vgs.items()}},
         "gap": gap,
         "exact_range_brt": None if exact_brt is None else {
-            **_exact_range_summary(exact_brt, ver, states, mc, vg, adv), "gap": exact_gap},
+            **_exact_range_summary(exact_brt, ver, states, best), "gap": exact_gap},
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
@@ -397,11 +397,11 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     return summary
 
 
-def _exact_range_summary(exact_brt, ver, states, *runs) -> dict:
-    """What the exact-range BRT (a diagnostic) says next to the reported one on the slice."""
+def _exact_range_summary(exact_brt, ver, states, best) -> dict:
+    """What the exact-range BRT (a diagnostic) says next to the reported one on the slice,
+    given the best of the falsifiers per state."""
     from .. import falsify
 
-    best = falsify.best_of(*runs)
     rep = falsify.soundness_report(exact_brt, best)
     v_rep = np.asarray(ver.at(states, 0.0, out_of_bounds="nan"))
     v_ex = np.asarray(exact_brt.at(states, 0.0, out_of_bounds="nan"))
