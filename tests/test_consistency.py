@@ -2,7 +2,9 @@
 
 x' = u on a line, failure {x <= 0}: with U = [-1, 0.5] the inclusion's best trajectory
 runs down at speed 1, so its lowest l from x0 > 0 is x0 - T, which is also V(x0)
-(closed form); a V lowered by hand is caught as "not reached by the solver's model".
+(closed form); a V lowered by hand is caught as "not reached by the solver's model";
+where the box's lower end flips from -1 to +1 across one cell, the interpolated model stops
+halfway through the cell and the cell hull runs through it (cell_hull).
 """
 
 from dataclasses import replace
@@ -74,12 +76,39 @@ def test_a_value_lower_than_its_model_is_attributed_to_the_solution():
     assert rep["solver_model_reaches_outside_brt"] == 0
 
 
+def test_the_cell_hull_runs_through_a_cell_the_interpolated_boxes_stop_in():
+    # U = [-1, 1] at the nodes x >= 0.5 and [1, 1] below (h = 0.025): interpolated, the lower
+    # end is 0 at the cell's midpoint 0.4875, where descending stops; the hull of the cell
+    # [0.475, 0.5] is [-1, 1] all through it, so the hull model reaches its lower node (and
+    # chatters there, within one step dt = 0.01 of it)
+    grid, ver = _verify(lambda x: np.where(x >= 0.5 - 1e-9, -1.0, 1.0), lambda x: np.ones_like(x))
+    h = float(grid.spacing[0])
+    assert abs(h - 0.025) < 1e-9
+    x0 = np.array([[0.75], [1.0]])
+    fail = lambda x: x[0] - 0.48
+    interp = consistency.inclusion_reach(ver, x0, failure=fail, progress=False)
+    hull = consistency.inclusion_reach(ver, x0, failure=fail, box="cell_hull", progress=False)
+    np.testing.assert_allclose(interp, 0.4875 - 0.48, atol=1e-3)
+    assert np.all(hull <= 0.475 - 0.48 + 1e-4) and np.all(hull >= 0.475 - 0.01 - 0.48 - 1e-4)
+    # attribution: both states lie in the BRT of V lowered by hand, neither is falsified
+    vf = ver.value
+    low = replace(ver, value=ValueFunction(np.asarray(vf.values) - 5.0, vf.times, vf.grid, vf.metadata))
+    none = Falsification(x0, np.full(2, np.inf, np.float32), np.zeros((0,)), "none")
+    rep = consistency.gap_attribution(low, none, interp, cell_hull_min_l=hull)
+    assert rep["not_reached_by_solver_model"] == 2
+    assert rep["cell_hull"]["reached_only_by_cell_hull"] == 2 and rep["cell_hull"]["not_reached_by_cell_hull"] == 0
+    with pytest.raises(ValueError, match="cell_hull_min_l"):
+        consistency.gap_attribution(low, none, interp, cell_hull_min_l=np.ones(3))
+
+
 def test_refusals():
     grid, ver = _verify(lambda x: np.full_like(x, -1.0), lambda x: np.full_like(x, 0.5))
     with pytest.raises(ValueError, match="control set"):
         consistency.inclusion_reach(replace(ver, control_set=None), np.ones((2, 1)), progress=False)
     with pytest.raises(ValueError, match="dynamics"):
         consistency.inclusion_reach(replace(ver, problem={}), np.ones((2, 1)), failure=_failure, progress=False)
+    with pytest.raises(ValueError, match="box must be"):
+        consistency.inclusion_reach(ver, np.ones((2, 1)), box="nearest", progress=False)
     with pytest.raises(ValueError, match=r"shape \(B, 1\)"):
         consistency.inclusion_reach(ver, np.ones((2, 3)), progress=False)
     none = Falsification(np.ones((2, 1)), np.ones(2), np.zeros((0,)), "none")

@@ -145,6 +145,10 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for g in (s["gap"], ex["gap"]):
         assert g["reached_by_solver_model"] + g["not_reached_by_solver_model"] == g["brt_not_falsified"]
         assert g["falsified_not_reached_by_solver_model"] <= 0.1 * s["adversarial"]["falsified"]
+        # the cell hull allows more than the interpolated boxes: it splits what they do not reach
+        h = g["cell_hull"]
+        assert h["reached_only_by_cell_hull"] + h["not_reached_by_cell_hull"] == g["not_reached_by_solver_model"]
+        assert h["reaches"] >= g["solver_model_reaches"] - 0.01 * s["mc"]["states"]
     assert s["gap"]["brt_not_falsified"] <= s["adversarial"]["brt_not_falsified"]
     assert set(s["counterexamples"]) == {"mpc", "nn"}
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the

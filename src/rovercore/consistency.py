@@ -6,9 +6,17 @@ The solve treats the closed loop as the differential inclusion
 
 and V(x0) <= 0 claims that some trajectory of it enters {l <= 0} before the horizon.
 ``inclusion_reach`` follows V's own worst-case feedback in that inclusion (per control
-component the end of the box minimising grad V . G u, as the Hamiltonian does; the box
-read by multilinear interpolation of the node boxes and, in time, as the union of the
-two slices around t, as the solve reads it) and returns the lowest l on each trajectory.
+component the end of the box minimising grad V . G u, as the Hamiltonian does; in time
+the union of the two slices around t, as the solve reads it) and returns the lowest l on
+each trajectory. Between the nodes, where the solve itself has no box, the box is read
+two ways:
+
+* ``box="interpolated"``: multilinear interpolation of the node boxes (the model at its
+  finest: where a box end changes sign across a cell, so does the interpolated one);
+* ``box="cell_hull"``: the hull of the boxes at the corners of the cell (any box the
+  node-based Hamiltonian draws on within one cell; where the controller's choice flips
+  across a cell, both choices are open anywhere in it). A state this reaches but the
+  interpolated model does not is pessimism at the grid's resolution of the control set.
 
 What it tells about a BRT state that no falsifier reached:
 
@@ -37,8 +45,8 @@ from .programs import program
 __all__ = ["inclusion_reach", "gap_attribution"]
 
 
-def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, batch: int = 2048,
-                    progress: bool = True) -> np.ndarray:
+def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box: str = "interpolated",
+                    batch: int = 2048, progress: bool = True) -> np.ndarray:
     """Lowest l (B,) along V-steered trajectories of the solver's differential inclusion.
 
     Args:
@@ -47,6 +55,7 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
         states: (B, n) start states at forward time 0.
         failure: l(x) as a JAX function of one state (default: the verification's own).
         dt: step (s); the box and the steering are held over each RK4 step.
+        box: "interpolated" or "cell_hull", how the box is read between nodes (module docstring).
 
     A trajectory that leaves the grid on a non-periodic axis stops counting there (the
     control set is not defined outside); its minimum is over the part inside.
@@ -54,6 +63,8 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
     from .falsify import _bar
     from .rollout import _rk4, saved_slice_indices, value_gradient, worst_disturbance
 
+    if box not in ("interpolated", "cell_hull"):
+        raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
     cs = verification.control_set
     if cs is None:
         raise ValueError("inclusion_reach needs the verification's control set; verify a controller with a "
@@ -87,6 +98,8 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
         # the slice pair around t, as ControlSet.at reads it
         k_cs = jnp.asarray(cs.pair_index(jnp.asarray(ts, jnp.float32)), jnp.int32)
         lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
+    if box == "cell_hull":  # the layout Grid.cell_corners reads
+        lo, hi = jax.vmap(grid.pad_periodic)(lo), jax.vmap(grid.pad_periodic)(hi)
 
     def build():
         args = dyn._args()
@@ -94,17 +107,26 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
         glo, ghi = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)
         wrap = grid.wrap if grid.periodic_dims else (lambda y: y)
 
-        def at(values, x):  # inside the grid here; clamped only so that the gather stays finite
-            xc = jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
-            return grid.interpolate(values, xc, out_of_bounds="nan")
+        def clamp(x):  # inside the grid here; clamped only so that the gather stays finite
+            return jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
+
+        def at(values, x):
+            return grid.interpolate(values, clamp(x), out_of_bounds="nan")
+
+        def bounds(lo_k, hi_k, x):
+            if box == "interpolated":
+                return at(lo_k, x), at(hi_k, x)
+            m = lo_k.shape[-1]
+            return (grid.cell_corners(lo_k, clamp(x)).reshape(-1, m).min(0),
+                    grid.cell_corners(hi_k, clamp(x)).reshape(-1, m).max(0))
 
         def one(x0, grads, lo, hi, idx, k_cs):
             def step(carry, inp):
                 x, alive = carry
                 i, k = inp
                 p = at(grads[i], x)
-                u_lo = jnp.minimum(at(lo[k], x), at(lo[k + 1], x))
-                u_hi = jnp.maximum(at(hi[k], x), at(hi[k + 1], x))
+                (lo0, hi0), (lo1, hi1) = bounds(lo[k], hi[k], x), bounds(lo[k + 1], hi[k + 1], x)
+                u_lo, u_hi = jnp.minimum(lo0, lo1), jnp.maximum(hi0, hi1)
                 c = p @ dyn.G(x, 0.0, *args)
                 u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
                 d = worst_disturbance(dyn, p, x)
@@ -118,7 +140,7 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
 
         return jax.jit(jax.vmap(one, in_axes=(0, None, None, None, None, None)))
 
-    run = program("inclusion", (dyn, failure), (float(dt), grid, K), build)
+    run = program("inclusion", (dyn, failure), (float(dt), grid, K, box), build)
     out = np.empty(states.shape[0], np.float32)
     chunks = range(0, states.shape[0], batch)
     bar = _bar(len(chunks), progress, "solver-model rollouts")
@@ -132,21 +154,25 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, bat
     return out
 
 
-def gap_attribution(verification, falsified, inclusion_min_l, *, t: float = 0.0) -> dict:
+def gap_attribution(verification, falsified, inclusion_min_l, *, cell_hull_min_l=None, t: float = 0.0) -> dict:
     """Split the BRT states no falsifier reached by whether the solver's model reaches failure.
 
     Args:
         verification: the Verification whose BRT is examined.
         falsified: a falsify.Falsification on some states.
-        inclusion_min_l: ``inclusion_reach`` on the same states (B,).
+        inclusion_min_l: ``inclusion_reach`` on the same states (B,), interpolated boxes.
+        cell_hull_min_l: optionally ``inclusion_reach(box="cell_hull")`` on them (B,): then
+            the states the interpolated model does not reach are split further, by whether
+            the cell hull of the boxes does (pessimism at the grid's resolution) or not.
     """
     v = np.asarray(verification.at(falsified.states, t, out_of_bounds="nan"))
     m = np.asarray(inclusion_min_l)
-    if m.shape != v.shape:
-        raise ValueError(f"inclusion_min_l must have shape {v.shape} (one per state), got {m.shape}")
+    for name, a in (("inclusion_min_l", m), ("cell_hull_min_l", cell_hull_min_l)):
+        if a is not None and np.shape(a) != v.shape:
+            raise ValueError(f"{name} must have shape {v.shape} (one per state), got {np.shape(a)}")
     unknown = (v <= 0) & ~falsified.falsified
     reach = m <= 0
-    return {
+    out = {
         "brt_not_falsified": int(unknown.sum()),
         # the solver's model fails from these; the real closed loop was not shown to
         "reached_by_solver_model": int((unknown & reach).sum()),
@@ -157,3 +183,15 @@ def gap_attribution(verification, falsified, inclusion_min_l, *, t: float = 0.0)
         "falsified_not_reached_by_solver_model": int((falsified.falsified & ~reach).sum()),
         "method": "V-steered rollouts of the solve's differential inclusion x' in f(x, U(x, t))",
     }
+    if cell_hull_min_l is not None:
+        hull = np.asarray(cell_hull_min_l) <= 0
+        out["cell_hull"] = {
+            # both choices of a controller that flips within a cell are open in all of it
+            "reached_only_by_cell_hull": int((unknown & ~reach & hull).sum()),
+            "not_reached_by_cell_hull": int((unknown & ~reach & ~hull).sum()),
+            "reaches": int(hull.sum()),
+            "reaches_outside_brt": int((hull & (v > 0)).sum()),
+            "falsified_not_reached": int((falsified.falsified & ~hull).sum()),
+            "method": "the same rollouts with the hull of the boxes at the corners of each cell",
+        }
+    return out

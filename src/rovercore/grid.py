@@ -198,14 +198,9 @@ class Grid:
             values = jnp.concatenate([values, jax.lax.slice_in_dim(values, 0, 1, axis=i)], axis=i)
         return values
 
-    def interpolate_one(self, padded, x) -> jax.Array:
-        """Multilinear interpolation at one state x (ndim,) of ``pad_periodic(values)``;
-        NaN outside the domain on a non-periodic axis (never clamped). Traceable.
-
-        The same interpolant as ``interpolate(..., out_of_bounds="nan")``, read as one
-        2^ndim block (a dynamic slice; under vmap one block gather instead of 2^ndim point
-        gathers): about 3x faster inside the falsifiers' closed-loop rollouts on a CPU.
-        """
+    def _cell(self, padded, x):
+        """The 2^ndim block of ``pad_periodic(values)`` at the corners of x's cell, the
+        fractions of x in it and whether x is inside the domain; x (ndim,). Traceable."""
         x = jnp.asarray(x)
         if x.shape != (self.ndim,):
             raise ValueError(f"x must be one state of shape ({self.ndim},), got {x.shape}")
@@ -224,9 +219,27 @@ class Grid:
         base = [jnp.clip(ints[i], 0, n - 1 if self.is_periodic(i) else n - 2) for i, n in enumerate(self.shape)]
         frac = pos - jnp.stack(base)
         start = tuple(base) + (jnp.int32(0),) * (padded.ndim - self.ndim)
-        v = jax.lax.dynamic_slice(padded, start, (2,) * self.ndim + padded.shape[self.ndim:])
+        block = jax.lax.dynamic_slice(padded, start, (2,) * self.ndim + padded.shape[self.ndim:])
+        return block, frac, inside
+
+    def interpolate_one(self, padded, x) -> jax.Array:
+        """Multilinear interpolation at one state x (ndim,) of ``pad_periodic(values)``;
+        NaN outside the domain on a non-periodic axis (never clamped). Traceable.
+
+        The same interpolant as ``interpolate(..., out_of_bounds="nan")``, read as one
+        2^ndim block (a dynamic slice; under vmap one block gather instead of 2^ndim point
+        gathers): about 3x faster inside the falsifiers' closed-loop rollouts on a CPU.
+        """
+        v, frac, inside = self._cell(padded, x)
         for i in range(self.ndim):  # blend away the leading axis each time
             v = v[0] + frac[i] * (v[1] - v[0])
+        return jnp.where(inside, v, jnp.nan)
+
+    def cell_corners(self, padded, x) -> jax.Array:
+        """The node values (2,) * ndim + trailing at the corners of the cell that holds x
+        (ndim,), read from ``pad_periodic(values)``; NaN outside the domain on a
+        non-periodic axis. Traceable."""
+        v, _, inside = self._cell(padded, x)
         return jnp.where(inside, v, jnp.nan)
 
     def interpolate(self, values, x, out_of_bounds: str = "raise") -> jax.Array:

@@ -306,12 +306,18 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     # the BRT states no falsifier reached: does the solver's own model (its control boxes,
     # steered by V) reach failure from them? Where not, V is lower than its model supports
     t0 = time.perf_counter()
+    # (boxes interpolated between nodes, and the hull of each cell's boxes: what the solve can
+    # draw on within one cell)
     best = falsify.best_of(mc, vg, adv)
-    gap = consistency.gap_attribution(ver, best, consistency.inclusion_reach(ver, states, dt=cfg.dt,
-                                                                              progress=cfg.progress))
+
+    def attribute(v):
+        reach = {b: consistency.inclusion_reach(v, states, dt=cfg.dt, box=b, progress=cfg.progress)
+                 for b in ("interpolated", "cell_hull")}
+        return consistency.gap_attribution(v, best, reach["interpolated"], cell_hull_min_l=reach["cell_hull"])
+
+    gap = attribute(ver)
     if exact_brt is not None:
-        exact_gap = consistency.gap_attribution(exact_brt, best, consistency.inclusion_reach(
-            exact_brt, states, dt=cfg.dt, progress=cfg.progress))
+        exact_gap = attribute(exact_brt)
     cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
     from ..rollout import rollout

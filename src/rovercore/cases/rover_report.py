@@ -147,7 +147,14 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
                 f"{g['not_reached_by_solver_model']} not even that model does, so V there is lower than the model "
                 "it was computed from supports along its own worst case: the grid solution's conservatism, "
                 "not a missed counterexample. Evidence, not proof: the same steering misses "
-                f"{g['falsified_not_reached_by_solver_model']} of the falsified states.")
+                f"{g['falsified_not_reached_by_solver_model']} of the falsified states."
+                + ("" if "cell_hull" not in g else
+                   f" Reading each cell's box as the hull of its corners' boxes (both of the controller's choices "
+                   f"open wherever it flips within the cell), the model reaches failure from "
+                   f"{g['cell_hull']['reached_only_by_cell_hull']} more of them: pessimism at the grid's resolution "
+                   f"of the control set; {g['cell_hull']['not_reached_by_cell_hull']} stay out of reach. That model "
+                   f"misses {g['cell_hull']['falsified_not_reached']} falsified states and reaches "
+                   f"{g['cell_hull']['reaches_outside_brt']} states outside the BRT (it allows more than the solve)."))
 
     gaps = "".join(f"<p>{esc(gap_text(g, w))}</p>" for g, w in (
         (summary.get("gap"), "reported BRT"), ((ex or {}).get("gap"), "exact-range BRT")) if g)
