@@ -99,3 +99,27 @@ def test_interpolate_one_equals_interpolate(ndim, seed, periodic, trailing):
     assert np.isnan(one[1]).all() and np.isfinite(one[0]).all()
     with pytest.raises(ValueError, match="one state"):
         g.interpolate_one(g.pad_periodic(vals), jnp.zeros((2, ndim)))
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(1, 3), st.integers(0, 10_000), st.booleans())
+def test_cell_corners_are_the_nodes_of_the_cell(ndim, seed, periodic):
+    # enumeration: the corners of x's cell are the nodes floor(pos) + {0, 1} per axis (wrapped on
+    # the periodic axis, the last cell on the upper edge of a bounded one); NaN outside
+    import itertools
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(s) for s in rng.integers(2, 7, ndim))
+    g = Grid([-1.0] * ndim, [2.0] * ndim, shape, periodic_dims=(ndim - 1,) if periodic else ())
+    vals = rng.standard_normal(shape).astype(np.float32)
+    pad = g.pad_periodic(vals)
+    for x in rng.uniform(-1.0, 2.0, (20, ndim)).astype(np.float32).tolist() + [[2.0] * ndim]:
+        got = np.asarray(g.cell_corners(pad, jnp.asarray(x, jnp.float32)))
+        pos = (np.asarray(x) - np.asarray(g.lo)) / np.asarray(g.spacing)
+        base = [int(np.floor(p)) % n if g.is_periodic(i) else min(int(np.floor(p)), n - 2)
+                for i, (p, n) in enumerate(zip(pos, shape))]
+        for off in itertools.product((0, 1), repeat=ndim):
+            node = tuple((b + o) % n for b, o, n in zip(base, off, shape))
+            assert got[off] == vals[node]
+    if not periodic or ndim > 1:
+        assert np.isnan(np.asarray(g.cell_corners(pad, jnp.full(ndim, 5.0, jnp.float32)))).all()
