@@ -304,10 +304,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     rep_adv = falsify.soundness_report(ver, adv)
     cache.record(timings, "adversarial", t0, cfg.progress)
     # the BRT states no falsifier reached: does the solver's own model (its control boxes,
-    # steered by V) reach failure from them? Where not, V is lower than its model supports
+    # steered by V) reach failure from them? Where not, V is lower than its model supports.
+    # Both readings of the boxes between nodes: interpolated, and the hull of each cell's
+    # boxes (what the solve can draw on within one cell)
     t0 = time.perf_counter()
-    # (boxes interpolated between nodes, and the hull of each cell's boxes: what the solve can
-    # draw on within one cell)
     best = falsify.best_of(mc, vg, adv)
 
     def attribute(v):
