@@ -137,6 +137,25 @@ def test_dubins_exact_step_matches_fine_rk4():
         np.testing.assert_allclose(np.asarray(exact), y, atol=2e-5 * max(1.0, dt))
 
 
+def test_rollouts_follow_the_same_exact_arc_as_the_falsifiers():
+    """A rollout's signal replayed through falsify.trajectories gives its trajectory: the
+    compiled scan (value-guided, "random"/"zero"/"worst") and the Python loop (user policies)
+    step the Dubins car by its exact arc, not RK4 (at dt = 0.5 s they differ by ~1e-4)."""
+    from rovercore.rollout import rollout
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car(1.0, 1.0)
+    law = rc.AnalyticController(lambda xh: jnp.clip(-2.0 * jnp.sin(xh[2:3]) - 0.5 * xh[1:2], -1.0, 1.0))
+    fail = lambda x: 10.0 - jnp.abs(x[0])
+    x0 = np.array([0.5, 1.5, 0.8])
+    err = rc.BoxError([0.2, 0.2, 0.1])
+    for policy in ("random", lambda t, x: np.array([0.1, -0.2, 0.05]) * np.cos(t)):
+        r = rollout(dyn, law, err, fail, x0, 5.0, policy=policy, dt=0.5)
+        xs = falsify.trajectories(dyn, law, x0[None], 5.0, 0.5, errors=r.e[None])[0]
+        assert np.abs(np.diff(r.u[:, 0])).max() > 0.1  # the turn rate varies: RK4 would not be exact
+        np.testing.assert_allclose(r.x, xs, atol=2e-6)
+
+
 def test_monte_carlo_signal_reproduces_its_minimum_and_keeps_collisions_before_nan():
     from rovercore.systems import dubins_car
 

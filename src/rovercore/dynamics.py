@@ -72,8 +72,8 @@ class ControlAffineDynamics:
         disturbance: "min" or "max".
         params: optional pytree of arrays passed as a third argument to f0, G, Gd.
         exact_step: optional closed-form flow under a control held over a step,
-            (x (n,), u (m,), dt, *params) -> x(t + dt); the falsifiers use it instead of
-            RK4 (exact and about 3x cheaper for the Dubins car).
+            (x (n,), u (m,), dt, *params) -> x(t + dt); ``step`` (the falsifiers and
+            rollouts) uses it instead of RK4 (exact and about 3x cheaper for the Dubins car).
     """
 
     f0: Callable = field(metadata=dict(static=True))
@@ -120,6 +120,18 @@ class ControlAffineDynamics:
         if self.Gd is not None and d is not None:
             out = out + self.Gd(x, t, *self._args()) @ d
         return out
+
+    def step(self, x, u, dt, d=None):
+        """x(t + dt) from x (n,) with u (m,) and d held over the step (time-invariant
+        dynamics): the exact flow when there is one and no disturbance acts, else RK4."""
+        if self.exact_step is not None and d is None:
+            return self.exact_step(x, u, dt, *self._args())
+        f = lambda y: self(y, u, 0.0, d)
+        k1 = f(x)
+        k2 = f(x + 0.5 * dt * k1)
+        k3 = f(x + 0.5 * dt * k2)
+        k4 = f(x + dt * k3)
+        return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     def with_params(self, params) -> "ControlAffineDynamics":
         return replace(self, params=params)

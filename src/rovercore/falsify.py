@@ -72,24 +72,12 @@ def best_of(*runs: Falsification) -> Falsification:
 
 
 def _closed_loop_step(dynamics, controller):
-    """x_{k+1} from x_k and the error e_k held over the step: the dynamics' exact flow
-    when it has one (``exact_step``), else RK4."""
+    """x_{k+1} from x_k and the error e_k held over the step (``ControlAffineDynamics.step``:
+    the exact flow when the dynamics has one, else RK4)."""
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
-    args = dynamics._args()
-    exact = getattr(dynamics, "exact_step", None)
-
-    def f(x, u):
-        return dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u
 
     def step(x, e, dt):
-        u = jnp.clip(controller.one(x + e), u_lo, u_hi)
-        if exact is not None:
-            return exact(x, u, dt, *args)
-        k1 = f(x, u)
-        k2 = f(x + 0.5 * dt * k1, u)
-        k3 = f(x + 0.5 * dt * k2, u)
-        k4 = f(x + dt * k3, u)
-        return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return dynamics.step(x, jnp.clip(controller.one(x + e), u_lo, u_hi), dt)
 
     return step
 

@@ -2,8 +2,10 @@
 
     x' = f0(x) + G(x) u + Gd(x) d,   u = clip(pi(x + e)),   |e| <= ebar(t)
 
-RK4 with a fixed step dt (default 0.01 s); e and d are held over each step (zero-order
-hold, as a perception system updates its estimate). Error policies:
+A fixed step dt (default 0.01 s); e and d are held over each step (zero-order hold, as
+a perception system updates its estimate). The step is the dynamics' exact flow when it
+has one and no disturbance acts (the Dubins car: the same arc as ``falsify.simulate``,
+so a rollout's collision is the one the falsifiers report), else RK4. Error policies:
 
 * ``"worst"``: from the value function: e* minimising grad V . G u over the error box
   (the active corner for monotone laws), and d* minimising grad V . Gd d;
@@ -159,8 +161,6 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_
     args = dynamics._args()
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
-    f = lambda x, u, d: dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u + (
-        0.0 if d is None else dynamics.Gd(x, 0.0, *args) @ d)
     signs = corner_signs(n)
     has_d = dynamics.Gd is not None and policy == "worst"
     # the state lives on the grid's state space: periodic components stay in [lo, hi), so a
@@ -191,7 +191,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_
             else:
                 e = jnp.zeros(n, jnp.float32)
             u = pi(x + e)
-            x_new = wrap(_rk4(lambda y: f(y, u, d), x, dt))
+            x_new = wrap(dynamics.step(x, u, dt, d))
             return x_new, (x_new, x + e, u, e, failure(x_new))
 
         return jax.lax.scan(step, x0, (ebar, idx, keys))[1]
@@ -229,6 +229,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     f0 = jax.jit(lambda s: dynamics.f0(s, 0.0, *dynamics._args()))
     G = jax.jit(lambda s: dynamics.G(s, 0.0, *dynamics._args()))
     Gd = None if dynamics.Gd is None else jax.jit(lambda s: dynamics.Gd(s, 0.0, *dynamics._args()))
+    exact = None if dynamics.exact_step is None else jax.jit(lambda s, u: dynamics.step(s, u, dt))
     lf = failure if callable(failure) else None
     if lf is None:
         raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
@@ -294,7 +295,10 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                 out = out + np.asarray(Gd(jnp.asarray(s))) @ d
             return out
 
-        x = _rk4(f, x, dt)
+        # the exact flow in float32, as in the compiled scan and falsify.simulate: the same
+        # signal gives the same trajectory on every path
+        x = np.asarray(exact(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)), float) \
+            if exact is not None and d is None else _rk4(f, x, dt)
         xhs.append(x_hat)
         us.append(u)
         es.append(e)
