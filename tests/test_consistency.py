@@ -101,6 +101,43 @@ def test_the_cell_hull_runs_through_a_cell_the_interpolated_boxes_stop_in():
         consistency.gap_attribution(low, none, interp, cell_hull_min_l=np.ones(3))
 
 
+def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
+    # a table that flips from +1 (nodes <= 0.475) to -1 (nodes >= 0.5), perfect estimation: the
+    # closed loop x' = pi(x) stops where the interpolant is 0 (x = 0.4875). Its control set at
+    # the nodes is the node value, so the cell-hull model descends through the cell with u = -1
+    # where the real control is pi(x) = 1 - 80 (x - 0.475) in (-1, 1]: from 1.0 in steps of 0.01 it
+    # uses u = -1 at x = 0.49 and 0.48 (outside by 0.8 and 1.6), then x = 0.47 is its lowest point.
+    # The interpolated boxes are pi itself (same grid, zero error): that path is realisable.
+    from rovercore.controllers.tabulated import TabulatedController
+
+    grid = rc.Grid([-2.5], [4.0], [261])
+    table = TabulatedController(grid, np.where(np.asarray(grid.axes[0]) >= 0.5 - 1e-9, -1.0, 1.0))
+    dyn = rc.ControlAffineDynamics(_f0, _G, [-1.0], [1.0])
+    fail = lambda x: x[0] - 0.48
+    ver = rc.verify(dyn, table, rc.BoxError([0.0]), grid, fail, T, progress=False)
+    x0 = np.array([1.0])
+    hull = consistency.inclusion_path(ver, x0, controller=table, error=rc.BoxError([0.0]), box="cell_hull")
+    interp = consistency.inclusion_path(ver, x0, controller=table, error=rc.BoxError([0.0]), box="interpolated")
+    assert hull["min_l"] < 0 < interp["min_l"] < 0.0075 + 1e-3
+    # descending at speed 1 from 1.0, the hull path enters the cell (0.475, 0.5) after 0.5 s
+    first = int(np.argmax(hull["outside"]))
+    assert hull["outside_steps"] == 2 and first == 51
+    x = hull["states"][:-1, 0]
+    in_cell = (x > 0.475) & (x < 0.5)
+    np.testing.assert_allclose(hull["range_lo"][in_cell, 0], 1 - 80 * (x[in_cell] - 0.475), atol=1e-3)
+    assert hull["max_excess"] == pytest.approx(1.6, abs=1e-3)
+    assert hull["step_of_min"] == 53 and hull["min_l"] == pytest.approx(0.47 - 0.48, abs=1e-4)
+    np.testing.assert_allclose(hull["range_lo"], hull["range_hi"])  # zero error: a single control
+    assert interp["outside_steps"] == 0 and interp["max_excess"] < 1e-3
+    assert hull["states"].shape == (201, 1) and hull["u"].shape == (200, 1) and hull["l"].shape == (201,)
+    with pytest.raises(ValueError, match="TabulatedController"):
+        consistency.inclusion_path(ver, x0, controller=rc.AnalyticController(lambda xh: -xh), error=rc.BoxError([0.0]))
+    with pytest.raises(ValueError, match="both the controller"):
+        consistency.inclusion_path(ver, x0, controller=table)
+    with pytest.raises(ValueError, match=r"shape \(1,\)"):
+        consistency.inclusion_path(ver, np.ones(2))
+
+
 def test_refusals():
     grid, ver = _verify(lambda x: np.full_like(x, -1.0), lambda x: np.full_like(x, 0.5))
     with pytest.raises(ValueError, match="control set"):

@@ -150,6 +150,13 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
         assert h["reached_only_by_cell_hull"] + h["not_reached_by_cell_hull"] == g["not_reached_by_solver_model"]
         assert h["reaches"] >= g["solver_model_reaches"] - 0.01 * s["mc"]["states"]
     assert s["gap"]["brt_not_falsified"] <= s["adversarial"]["brt_not_falsified"]
+    # the solver-model path from the deepest unfalsified state: a BRT state with no falsified
+    # trajectory, whose counts are consistent (the steps outside the range precede the minimum)
+    sp = s["solver_path"]
+    assert sp["brt"] == "exact_range" and sp["V"] <= 0 and sp["falsifiers_min_l"] > 0
+    for b in ("cell_hull", "interpolated"):
+        assert 0 <= sp[b]["outside_steps"] <= sp[b]["step_of_min"] + 1 and sp[b]["max_excess"] >= 0
+        assert (sp[b]["outside_steps"] > 0) == (sp[b]["max_excess"] > 1e-3)
     assert set(s["counterexamples"]) == {"mpc", "nn"}
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the
     # lights policy (worst-case errors while the lights are off) never collides
@@ -158,7 +165,8 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for name in ("mpc", "nn"):
         assert 0.0 < s["lights"][name]["lights_on_fraction"] < 1.0
     assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0
-    for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png"):
+    for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png",
+              "solver_path.png"):
         assert os.path.isfile(os.path.join("run", f)), f
 
 

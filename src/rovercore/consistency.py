@@ -28,6 +28,11 @@ What it tells about a BRT state that no falsifier reached:
   U changes within a cell), not a counterexample the falsifiers missed. Evidence, not a
   proof: a better steering of the inclusion could still reach failure.
 
+``inclusion_path`` returns one such trajectory and, for a table controller, the controller's
+exact range over the error box at each of its states: the steps where the model's control
+lies outside it are where the solve draws on controls the closed loop cannot produce there
+(a node's box used away from the node).
+
 Not a falsifier: an inclusion trajectory need not be realised by any error signal, so a
 failing one proves nothing about the closed loop. No installable package simulates a
 solver's differential inclusion from its control-set arrays, hence this module.
@@ -42,7 +47,84 @@ import jax.numpy as jnp
 
 from .programs import program
 
-__all__ = ["inclusion_reach", "gap_attribution"]
+__all__ = ["inclusion_reach", "inclusion_path", "gap_attribution"]
+
+
+def _model(verification, failure, dt: float, box: str, caller: str):
+    """What the V-steered inclusion needs: (dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step).
+
+    ``step`` is the scan body over (slice index, control-set pair index): carry (x, alive),
+    output (l(x_new) while inside, else inf; x_new; u)."""
+    from .rollout import _rk4, saved_slice_indices, value_gradient, worst_disturbance
+
+    if box not in ("interpolated", "cell_hull"):
+        raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
+    cs = verification.control_set
+    if cs is None:
+        raise ValueError(f"{caller} needs the verification's control set; verify a controller with a "
+                         "ControlSet (monotone laws evaluated in the solve keep none)")
+    if "dynamics" not in verification.problem:
+        raise ValueError(f"{caller} needs the verification's dynamics: use the Verification that verify() "
+                         "returned in this process (a reloaded one keeps only the value function)")
+    failure = verification.problem.get("failure") if failure is None else failure
+    if not callable(failure):
+        raise ValueError(f"{caller} needs the failure function l(x) as a callable")
+    dyn = verification.problem["dynamics"]
+    vf = verification.value
+    grid = vf.grid
+    n = grid.ndim
+    if not dyn.time_invariant(n):
+        raise ValueError(f"{caller} supports time-invariant dynamics only")
+    T = float(verification.horizon)
+    K = int(round(T / dt))
+    if K <= 0:
+        raise ValueError(f"the horizon ({T} s) must be at least one step dt = {dt} s")
+    ts = np.arange(K) * dt
+    grads = jnp.asarray(np.stack([value_gradient(grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+    idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
+    if cs.lo.shape[0] == 1:
+        k_cs = jnp.zeros(K, jnp.int32)
+        lo, hi = jnp.concatenate([cs.lo, cs.lo]), jnp.concatenate([cs.hi, cs.hi])
+    else:
+        # the slice pair around t, as ControlSet.at reads it
+        k_cs = jnp.asarray(cs.pair_index(jnp.asarray(ts, jnp.float32)), jnp.int32)
+        lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
+    if box == "cell_hull":  # the layout Grid.cell_corners reads
+        lo, hi = jax.vmap(grid.pad_periodic)(lo), jax.vmap(grid.pad_periodic)(hi)
+
+    args = dyn._args()
+    per = np.array([grid.is_periodic(i) for i in range(n)])
+    glo, ghi = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)
+    wrap = grid.wrap if grid.periodic_dims else (lambda y: y)
+
+    def clamp(x):  # inside the grid here; clamped only so that the gather stays finite
+        return jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
+
+    def at(values, x):
+        return grid.interpolate(values, clamp(x), out_of_bounds="nan")
+
+    def bounds(lo_k, hi_k, x):
+        if box == "interpolated":
+            return at(lo_k, x), at(hi_k, x)
+        m = lo_k.shape[-1]
+        return (grid.cell_corners(lo_k, clamp(x)).reshape(-1, m).min(0),
+                grid.cell_corners(hi_k, clamp(x)).reshape(-1, m).max(0))
+
+    def step(grads, lo, hi, carry, inp):
+        x, alive = carry
+        i, k = inp
+        p = at(grads[i], x)
+        (lo0, hi0), (lo1, hi1) = bounds(lo[k], hi[k], x), bounds(lo[k + 1], hi[k + 1], x)
+        u_lo, u_hi = jnp.minimum(lo0, lo1), jnp.maximum(hi0, hi1)
+        c = p @ dyn.G(x, 0.0, *args)
+        u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
+        d = worst_disturbance(dyn, p, x)
+        x_new = wrap(_rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
+        inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
+        alive = alive & inside
+        return (x_new, alive), (jnp.where(alive, failure(x_new), jnp.inf), x_new, u)
+
+    return dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step
 
 
 def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box: str = "interpolated",
@@ -61,81 +143,17 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     control set is not defined outside); its minimum is over the part inside.
     """
     from .falsify import _bar
-    from .rollout import _rk4, saved_slice_indices, value_gradient, worst_disturbance
 
-    if box not in ("interpolated", "cell_hull"):
-        raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
-    cs = verification.control_set
-    if cs is None:
-        raise ValueError("inclusion_reach needs the verification's control set; verify a controller with a "
-                         "ControlSet (monotone laws evaluated in the solve keep none)")
-    if "dynamics" not in verification.problem:
-        raise ValueError("inclusion_reach needs the verification's dynamics: use the Verification that verify() "
-                         "returned in this process (a reloaded one keeps only the value function)")
-    failure = verification.problem.get("failure") if failure is None else failure
-    if not callable(failure):
-        raise ValueError("inclusion_reach needs the failure function l(x) as a callable")
-    dyn = verification.problem["dynamics"]
-    vf = verification.value
-    grid = vf.grid
+    dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step = _model(verification, failure, dt, box,
+                                                                     "inclusion_reach")
     n = grid.ndim
-    if not dyn.time_invariant(n):
-        raise ValueError("inclusion_reach supports time-invariant dynamics only")
     states = jnp.asarray(states, jnp.float32)
     if states.ndim != 2 or states.shape[1] != n:
         raise ValueError(f"states must have shape (B, {n}), got {tuple(states.shape)}")
-    T = float(verification.horizon)
-    K = int(round(T / dt))
-    if K <= 0:
-        raise ValueError(f"the horizon ({T} s) must be at least one step dt = {dt} s")
-    ts = np.arange(K) * dt
-    grads = jnp.asarray(np.stack([value_gradient(grid, np.asarray(v)) for v in vf.values]), jnp.float32)
-    idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
-    if cs.lo.shape[0] == 1:
-        k_cs = jnp.zeros(K, jnp.int32)
-        lo, hi = jnp.concatenate([cs.lo, cs.lo]), jnp.concatenate([cs.hi, cs.hi])
-    else:
-        # the slice pair around t, as ControlSet.at reads it
-        k_cs = jnp.asarray(cs.pair_index(jnp.asarray(ts, jnp.float32)), jnp.int32)
-        lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
-    if box == "cell_hull":  # the layout Grid.cell_corners reads
-        lo, hi = jax.vmap(grid.pad_periodic)(lo), jax.vmap(grid.pad_periodic)(hi)
 
     def build():
-        args = dyn._args()
-        per = np.array([grid.is_periodic(i) for i in range(n)])
-        glo, ghi = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)
-        wrap = grid.wrap if grid.periodic_dims else (lambda y: y)
-
-        def clamp(x):  # inside the grid here; clamped only so that the gather stays finite
-            return jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
-
-        def at(values, x):
-            return grid.interpolate(values, clamp(x), out_of_bounds="nan")
-
-        def bounds(lo_k, hi_k, x):
-            if box == "interpolated":
-                return at(lo_k, x), at(hi_k, x)
-            m = lo_k.shape[-1]
-            return (grid.cell_corners(lo_k, clamp(x)).reshape(-1, m).min(0),
-                    grid.cell_corners(hi_k, clamp(x)).reshape(-1, m).max(0))
-
         def one(x0, grads, lo, hi, idx, k_cs):
-            def step(carry, inp):
-                x, alive = carry
-                i, k = inp
-                p = at(grads[i], x)
-                (lo0, hi0), (lo1, hi1) = bounds(lo[k], hi[k], x), bounds(lo[k + 1], hi[k + 1], x)
-                u_lo, u_hi = jnp.minimum(lo0, lo1), jnp.maximum(hi0, hi1)
-                c = p @ dyn.G(x, 0.0, *args)
-                u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
-                d = worst_disturbance(dyn, p, x)
-                x_new = wrap(_rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
-                inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
-                alive = alive & inside
-                return (x_new, alive), jnp.where(alive, failure(x_new), jnp.inf)
-
-            _, ls = jax.lax.scan(step, (x0, jnp.bool_(True)), (idx, k_cs))
+            _, (ls, _, _) = jax.lax.scan(lambda c, i: step(grads, lo, hi, c, i), (x0, jnp.bool_(True)), (idx, k_cs))
             return jnp.minimum(failure(x0), jnp.min(ls))
 
         return jax.jit(jax.vmap(one, in_axes=(0, None, None, None, None, None)))
@@ -151,6 +169,78 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
         out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs))[:len(ids)]
         bar.update(1)
     bar.close()
+    return out
+
+
+def inclusion_path(verification, x0, *, controller=None, error=None, failure=None, dt: float = 0.01,
+                   box: str = "cell_hull", tol: float = 1e-3) -> dict:
+    """One V-steered trajectory of the solver's inclusion (as ``inclusion_reach``), and where
+    its control lies outside what the controller can really produce at the state.
+
+    Args:
+        x0: (n,) start state at forward time 0.
+        controller, error: a TabulatedController and its error bound: then the controller's
+            range over the error box at each state of the path is computed exactly
+            (``bounds.table.box_argmin`` per control component: clipping is monotone, so
+            each end is exact) and compared with the control the model used there.
+        tol: a control counts as outside the range when it is further than this from it.
+
+    Returns a dict: ``times`` (K + 1,) s, ``states`` (K + 1, n), ``u`` (K, m) the model's
+    controls, ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``step_of_min``
+    and, with a controller, ``range_lo`` / ``range_hi`` (K, m), ``outside`` (K,) bool,
+    ``outside_steps`` and ``max_excess`` up to the step of the minimum (what the path to its
+    lowest l used that the closed loop cannot do there).
+    """
+    from .bounds import table as tb
+    from .controllers.tabulated import TabulatedController
+    from .errors import as_error
+
+    if controller is not None and not isinstance(controller, TabulatedController):
+        raise ValueError("inclusion_path checks a path against the controller's exact range only for a "
+                         f"TabulatedController (enumeration of its interpolant), got {type(controller).__name__}")
+    if (controller is None) != (error is None):
+        raise ValueError("give both the controller and its error bound, or neither")
+    dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step = _model(verification, failure, dt, box,
+                                                                     "inclusion_path")
+    x0 = jnp.asarray(x0, jnp.float32)
+    if x0.shape != (grid.ndim,):
+        raise ValueError(f"x0 must have shape ({grid.ndim},), got {tuple(x0.shape)}")
+    run = program("inclusion_path", (dyn, failure), (float(dt), grid, K, box),
+                  lambda: jax.jit(lambda x0, g, lo, hi, idx, k: jax.lax.scan(
+                      lambda c, i: step(g, lo, hi, c, i), (x0, jnp.bool_(True)), (idx, k))[1]))
+    ls, xs, us = (np.asarray(a) for a in run(x0, grads, lo, hi, idx, k_cs))
+    L = np.concatenate([[float(failure(x0))], ls]).astype(float)
+    X = np.concatenate([np.asarray(x0)[None], xs]).astype(float)
+    k_min = int(np.argmin(L))
+    out = {"times": np.arange(K + 1) * dt, "states": X, "u": us.astype(float), "l": L, "min_l": float(L[k_min]),
+           "step_of_min": k_min, "box": box}
+    if controller is None:
+        return out
+    err = as_error(error)
+    ebar = np.stack([np.asarray(err(t), np.float32) * np.ones(grid.ndim, np.float32) for t in out["times"][:-1]])
+    m = controller.m
+    u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
+    table2 = tb.padded_table(controller)
+    widths = tb.box_widths(controller.grid, ebar.max(0))
+    eye = jnp.eye(m, dtype=jnp.float32)
+
+    def ends(x, eb):
+        def comp(c):
+            e_lo = tb.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
+            e_hi = tb.box_argmin(controller, table2, x, eb, -c, widths, u_lo, u_hi)
+            return (jnp.clip(controller.one(x + e_lo), u_lo, u_hi) @ c,
+                    jnp.clip(controller.one(x + e_hi), u_lo, u_hi) @ c)
+
+        return jax.vmap(comp)(eye)
+
+    # the states the controls were used at: x_k for step k
+    r_lo, r_hi = (np.asarray(a, float) for a in jax.jit(jax.vmap(ends))(jnp.asarray(X[:-1], jnp.float32),
+                                                                         jnp.asarray(ebar)))
+    excess = np.maximum(r_lo - out["u"], out["u"] - r_hi).max(-1)
+    outside = excess > tol
+    upto = slice(0, max(k_min, 1))
+    out.update(range_lo=r_lo, range_hi=r_hi, outside=outside, outside_steps=int(outside[upto].sum()),
+               max_excess=float(max(0.0, excess[upto].max())))
     return out
 
 

@@ -318,6 +318,12 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     gap = attribute(ver)
     if exact_brt is not None:
         exact_gap = attribute(exact_brt)
+    # one path of that model, from the deepest unfalsified state, against what the table can
+    # really do at each of its states (the exact-range BRT when there is one: its boxes are the
+    # table's range at the nodes, so what lies outside is the grid's resolution alone)
+    solver_path = _solver_path(exact_brt if exact_brt is not None else ver, states, best, table, err, cfg.dt)
+    if solver_path is not None:
+        solver_path[0]["brt"] = "exact_range" if exact_brt is not None else "reported"
     cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
     from ..rollout import rollout
@@ -369,6 +375,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "gap": gap,
         "exact_range_brt": None if exact_brt is None else {
             **_exact_range_summary(exact_brt, ver, states, best), "gap": exact_gap},
+        "solver_path": None if solver_path is None else solver_path[0],
         "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
@@ -393,6 +400,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         figs = [_figure_brts(out, grid, vers, cfg), _figure_rollouts(out, ces),
                 rep.figure_nn(out, grid, net, sets["nn"], cfg.nn_figure_time, nominal, OBSTACLES, GOAL),
                 rep.figure_mc(out, grid, ver, states, mc, adv, cfg.mc_states, OBSTACLES, GOAL, exact_brt)]
+        if solver_path is not None:
+            figs.append(rep.figure_solver_path(out, *solver_path, OBSTACLES, GOAL))
         if lights:
             figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL))
             cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
@@ -401,6 +410,24 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         cache.save_json(summary, os.path.join(out, "summary.json"))
         summary["run_dir"] = out
     return summary
+
+
+def _solver_path(v, states, best, table, err, dt):
+    """(summary, paths) of the solver's inclusion from the unfalsified BRT state of v with the
+    lowest V, both readings of the boxes, checked against the table's exact range (None when
+    every BRT state of the slice was falsified)."""
+    from .. import consistency
+
+    vx = np.asarray(v.at(states, 0.0, out_of_bounds="nan"))
+    cand = np.flatnonzero((vx <= 0) & ~best.falsified)
+    if not len(cand):
+        return None
+    i = int(cand[np.argmin(vx[cand])])
+    paths = {b: consistency.inclusion_path(v, states[i], controller=table, error=err, dt=dt, box=b)
+             for b in ("cell_hull", "interpolated")}
+    keys = ("min_l", "step_of_min", "outside_steps", "max_excess")
+    return {"x0": np.asarray(states[i], float).tolist(), "V": float(vx[i]), "falsifiers_min_l": float(best.min_l[i]),
+            **{b: {k: p[k] for k in keys} for b, p in paths.items()}}, paths
 
 
 def _exact_range_summary(exact_brt, ver, states, best) -> dict:

@@ -101,6 +101,43 @@ def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal, exa
     return cache.save_figure(fig, os.path.join(out, "monte_carlo.png"))
 
 
+def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
+    """The solver's inclusion from its deepest unfalsified state: the paths of both box readings
+    (red dots: steps whose control the table cannot produce at that state), and along the
+    cell-hull path its control against the table's exact range over the error box."""
+    plt = _plt()
+    fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.2), layout="constrained")
+    _scene(a, obstacles, goal, plt)
+    for name, col in (("cell_hull", "tab:red"), ("interpolated", "tab:blue")):
+        p = paths[name]
+        k = p["step_of_min"] + 1
+        x = p["states"][:k + 1]
+        a.plot(x[:, 0], x[:, 1], color=col, lw=1.2, label=f"{name.replace('_', ' ')}: min l {p['min_l']:+.2f} m")
+        o = np.flatnonzero(p["outside"][:k])
+        a.plot(p["states"][o, 0], p["states"][o, 1], ".", color="red", ms=3)
+    x0 = summary["x0"]
+    a.plot(x0[0], x0[1], "ko", ms=4)
+    a.plot([], [], ".", color="red", label="control outside the table's range there")
+    a.set_xlim(max(0, x0[0] - 4), min(20, x0[0] + 4))
+    a.set_ylim(max(-5, x0[1] - 3), min(5, x0[1] + 3))
+    a.set_ylabel("p_y (m)")
+    a.set_title(f"solver's model from ({x0[0]:.2f}, {x0[1]:.2f}, {x0[2]:.2f}), V = {summary['V']:+.2f}; "
+                f"falsifiers: min l {summary['falsifiers_min_l']:+.2f}", fontsize=9)
+    a.legend(fontsize=7)
+    p = paths["cell_hull"]
+    k = p["step_of_min"] + 1
+    t = p["times"][:k]
+    b.fill_between(t, p["range_lo"][:k, 0], p["range_hi"][:k, 0], color="grey", alpha=0.4,
+                   label="table's range over the error box at the state")
+    b.plot(t, p["u"][:k, 0], color="tab:red", lw=1, label="cell-hull model's control")
+    b.set_xlabel("t (s)")
+    b.set_ylabel("w (rad/s)")
+    b.set_title(f"cell-hull path: {p['outside_steps']} of {k} steps outside the range (by up to "
+                f"{p['max_excess']:.2f} rad/s)", fontsize=9)
+    b.legend(fontsize=7)
+    return cache.save_figure(fig, os.path.join(out, "solver_path.png"))
+
+
 def figure_lights(out, lights: dict, obstacles, goal) -> str:
     """Lights-policy rollouts (worst-case errors while off); yellow dots: lights switched on."""
     plt = _plt()
@@ -159,6 +196,17 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
     gaps = "".join(f"<p>{esc(gap_text(g, w))}</p>" for g, w in (
         (summary.get("gap"), "reported BRT"), ((ex or {}).get("gap"), "exact-range BRT")) if g)
 
+    sp = summary.get("solver_path")
+    path_text = "" if not sp else (
+        f"<p>One path of that model, from the unfalsified state of the {'exact-range' if sp['brt'] == 'exact_range' else 'reported'} "
+        f"BRT with the lowest V ({', '.join(f'{v:.2f}' for v in sp['x0'])}; V = {sp['V']:+.2f}, the falsifiers' "
+        f"lowest l there {sp['falsifiers_min_l']:+.2f}): reading the boxes as cell hulls it reaches l = "
+        f"{sp['cell_hull']['min_l']:+.2f}, but {sp['cell_hull']['outside_steps']} of its "
+        f"{sp['cell_hull']['step_of_min'] + 1} steps use a control the table cannot produce at that state under "
+        f"any admissible error (by up to {sp['cell_hull']['max_excess']:.2f} rad/s): a node's box used away from "
+        f"the node. Interpolated, the path reaches l = {sp['interpolated']['min_l']:+.2f} "
+        f"({sp['interpolated']['outside_steps']} steps outside the range).</p>")
+
     def counts(d):
         return (f"{d['falsified']} of {d['states']} states falsified; {d['falsified_outside_brt']} outside the BRT "
                 f"(beyond the grid margin {d['margin']:.3f}; must be 0); {d['brt_not_falsified']} BRT states not "
@@ -192,6 +240,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
 {exact_range}
 {gaps}
+{path_text}
 <h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
 {esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
 <h2>NN imitation</h2><p>Validation MSE {summary['nn_mse']:.4f}; under perfect estimation
