@@ -138,6 +138,27 @@ def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
         consistency.inclusion_path(ver, np.ones(2))
 
 
+def test_the_path_is_checked_against_the_box_the_control_set_holds_at_that_time():
+    # pi = -x / 2, error growing as 0.2 t, control-set slices every 0.5 s: at a step in
+    # [t_k, t_k+1) the solve reads the slices k and k + 1, whose union is the later box 0.2 t_k+1,
+    # so the range the path is checked against is -(x -+ 0.2 t_k+1) / 2
+    from rovercore.controllers.tabulated import TabulatedController
+
+    grid = rc.Grid([-2.5], [4.0], [261])
+    tg = rc.Grid([-3.0], [4.5], [301])  # the same nodes, 0.5 beyond the largest box (0.4)
+    table = TabulatedController(tg, -0.5 * np.asarray(tg.axes[0]))
+    dyn = rc.ControlAffineDynamics(_f0, _G, [-1.0], [1.0])
+    err = rc.GrowingBoxError([0.2])
+    ver = rc.verify(dyn, table, err, grid, _failure, T, control_set_times=np.linspace(0.0, T, 5), progress=False)
+    p = consistency.inclusion_path(ver, np.array([1.0]), controller=table, error=err, box="interpolated")
+    t_next = (np.floor(p["times"][:-1] / 0.5 + 1e-6) + 1) * 0.5
+    x = p["states"][:-1, 0]
+    np.testing.assert_allclose(p["range_lo"][:, 0], -0.5 * (x + 0.2 * t_next), atol=2e-3)
+    np.testing.assert_allclose(p["range_hi"][:, 0], -0.5 * (x - 0.2 * t_next), atol=2e-3)
+    # the interpolated boxes of a linear table are that range itself: nothing lies outside
+    assert p["outside_steps"] == 0
+
+
 def test_refusals():
     grid, ver = _verify(lambda x: np.full_like(x, -1.0), lambda x: np.full_like(x, 0.5))
     with pytest.raises(ValueError, match="control set"):

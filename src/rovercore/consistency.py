@@ -182,7 +182,10 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
         controller, error: a TabulatedController and its error bound: then the controller's
             range over the error box at each state of the path is computed exactly
             (``bounds.table.box_argmin`` per control component: clipping is monotone, so
-            each end is exact) and compared with the control the model used there.
+            each end is exact) and compared with the control the model used there. The box
+            is the one the control set holds at that time (of a time-varying bound, the
+            later of the two slices the solve reads around t), so the comparison isolates
+            how the boxes are read between the nodes.
         tol: a control counts as outside the range when it is further than this from it.
 
     Returns a dict: ``times`` (K + 1,) s, ``states`` (K + 1, n), ``u`` (K, m) the model's
@@ -217,7 +220,16 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
     if controller is None:
         return out
     err = as_error(error)
-    ebar = np.stack([np.asarray(err(t), np.float32) * np.ones(grid.ndim, np.float32) for t in out["times"][:-1]])
+    cs = verification.control_set
+    bound = lambda t: np.asarray(err(t), np.float32) * np.ones(grid.ndim, np.float32)
+    if cs.lo.shape[0] == 1:
+        ebar = np.stack([bound(t) for t in out["times"][:-1]])
+    else:
+        # the error box of the later slice of the pair the solve reads at t (its box holds
+        # both): the range is compared with what the control set was computed for at that
+        # time, so what lies outside it is the reading between the nodes alone
+        ct = np.asarray(cs.times, float)
+        ebar = np.stack([np.maximum(bound(ct[k]), bound(ct[k + 1])) for k in np.asarray(k_cs)])
     m = controller.m
     u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
     table2 = tb.padded_table(controller)
