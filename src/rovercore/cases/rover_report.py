@@ -108,21 +108,23 @@ def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
     plt = _plt()
     fig, (a, b) = plt.subplots(1, 2, figsize=(13, 4.2), layout="constrained")
     _scene(a, obstacles, goal, plt)
-    for name, col in (("cell_hull", "tab:red"), ("interpolated", "tab:blue")):
+    for name, col, ls in (("cell_hull", "tab:red", "-"), ("interpolated", "tab:blue", "--")):
         p = paths[name]
         k = p["step_of_min"] + 1
-        x = p["states"][:k + 1]
-        a.plot(x[:, 0], x[:, 1], color=col, lw=1.2, label=f"{name.replace('_', ' ')}: min l {p['min_l']:+.2f} m")
         o = np.flatnonzero(p["outside"][:k])
-        a.plot(p["states"][o, 0], p["states"][o, 1], ".", color="red", ms=3)
+        a.plot(p["states"][o, 0], p["states"][o, 1], "o", color="red", ms=2.5, alpha=0.35, mew=0)
+        x = p["states"][:k + 1]
+        a.plot(x[:, 0], x[:, 1], ls, color=col, lw=1.2,
+               label=f"{name.replace('_', ' ')} boxes: min l {p['min_l']:+.3f} m, {p['outside_steps']} of {k} "
+                     "steps outside")
     x0 = summary["x0"]
     a.plot(x0[0], x0[1], "ko", ms=4)
-    a.plot([], [], ".", color="red", label="control outside the table's range there")
+    a.plot([], [], "o", color="red", ms=2.5, alpha=0.35, label="control outside the table's range there")
     a.set_xlim(max(0, x0[0] - 4), min(20, x0[0] + 4))
     a.set_ylim(max(-5, x0[1] - 3), min(5, x0[1] + 3))
     a.set_ylabel("p_y (m)")
     a.set_title(f"solver's model from ({x0[0]:.2f}, {x0[1]:.2f}, {x0[2]:.2f}), V = {summary['V']:+.2f}; "
-                f"falsifiers: min l {summary['falsifiers_min_l']:+.2f}", fontsize=9)
+                f"falsifiers' lowest l {summary['falsifiers_min_l']:+.3f} m", fontsize=9)
     a.legend(fontsize=7)
     p = paths["cell_hull"]
     k = p["step_of_min"] + 1
