@@ -202,11 +202,11 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
     path_text = "" if not sp else (
         f"<p>One path of that model, from the unfalsified state of the {'exact-range' if sp['brt'] == 'exact_range' else 'reported'} "
         f"BRT with the lowest V ({', '.join(f'{v:.2f}' for v in sp['x0'])}; V = {sp['V']:+.2f}, the falsifiers' "
-        f"lowest l there {sp['falsifiers_min_l']:+.2f}): reading the boxes as cell hulls it reaches l = "
-        f"{sp['cell_hull']['min_l']:+.2f}, but {sp['cell_hull']['outside_steps']} of its "
+        f"lowest l there {sp['falsifiers_min_l']:+.3f}): reading the boxes as cell hulls it reaches l = "
+        f"{sp['cell_hull']['min_l']:+.3f}, but {sp['cell_hull']['outside_steps']} of its "
         f"{sp['cell_hull']['step_of_min'] + 1} steps use a control the table cannot produce at that state under "
         f"any admissible error (by up to {sp['cell_hull']['max_excess']:.2f} rad/s): a node's box used away from "
-        f"the node. Interpolated, the path reaches l = {sp['interpolated']['min_l']:+.2f} "
+        f"the node. Interpolated, the path reaches l = {sp['interpolated']['min_l']:+.3f} "
         f"({sp['interpolated']['outside_steps']} steps outside the range).</p>")
 
     def counts(d):
