@@ -126,7 +126,7 @@ def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
     in_cell = (x > 0.475) & (x < 0.5)
     np.testing.assert_allclose(hull["range_lo"][in_cell, 0], 1 - 80 * (x[in_cell] - 0.475), atol=1e-3)
     assert hull["max_excess"] == pytest.approx(1.6, abs=1e-3)
-    assert hull["step_of_min"] == 53 and hull["min_l"] == pytest.approx(0.47 - 0.48, abs=1e-4)
+    assert hull["steps_to_min"] == 53 and hull["min_l"] == pytest.approx(0.47 - 0.48, abs=1e-4)
     np.testing.assert_allclose(hull["range_lo"], hull["range_hi"])  # zero error: a single control
     assert interp["outside_steps"] == 0 and interp["max_excess"] < 1e-3
     assert hull["states"].shape == (201, 1) and hull["u"].shape == (200, 1) and hull["l"].shape == (201,)

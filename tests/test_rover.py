@@ -155,7 +155,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     sp = s["solver_path"]
     assert sp["brt"] == "exact_range" and sp["V"] <= 0 and sp["falsifiers_min_l"] > 0
     for b in ("cell_hull", "interpolated"):
-        assert 0 <= sp[b]["outside_steps"] <= sp[b]["step_of_min"] + 1 and sp[b]["max_excess"] >= 0
+        assert 0 <= sp[b]["outside_steps"] <= sp[b]["steps_to_min"] and sp[b]["max_excess"] >= 0
         assert (sp[b]["outside_steps"] > 0) == (sp[b]["max_excess"] > 1e-3)
     assert set(s["counterexamples"]) == {"mpc", "nn"}
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the

@@ -189,10 +189,11 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
         tol: a control counts as outside the range when it is further than this from it.
 
     Returns a dict: ``times`` (K + 1,) s, ``states`` (K + 1, n), ``u`` (K, m) the model's
-    controls, ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``step_of_min``
-    and, with a controller, ``range_lo`` / ``range_hi`` (K, m), ``outside`` (K,) bool,
-    ``outside_steps`` and ``max_excess`` up to the step of the minimum (what the path to its
-    lowest l used that the closed loop cannot do there).
+    controls, ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``steps_to_min``
+    (the index of the lowest l: the steps taken to get there) and, with a controller,
+    ``range_lo`` / ``range_hi`` (K, m), ``outside`` (K,) bool, ``outside_steps`` and
+    ``max_excess`` over the steps to the minimum (what the path to its lowest l used that the
+    closed loop cannot do there).
     """
     from .bounds import table as tb
     from .controllers.tabulated import TabulatedController
@@ -216,7 +217,7 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
     X = np.concatenate([np.asarray(x0)[None], xs]).astype(float)
     k_min = int(np.argmin(L))
     out = {"times": np.arange(K + 1) * dt, "states": X, "u": us.astype(float), "l": L, "min_l": float(L[k_min]),
-           "step_of_min": k_min, "box": box}
+           "steps_to_min": k_min, "box": box}
     if controller is None:
         return out
     err = as_error(error)
@@ -250,9 +251,8 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
                                                                          jnp.asarray(ebar)))
     excess = np.maximum(r_lo - out["u"], out["u"] - r_hi).max(-1)
     outside = excess > tol
-    upto = slice(0, max(k_min, 1))
-    out.update(range_lo=r_lo, range_hi=r_hi, outside=outside, outside_steps=int(outside[upto].sum()),
-               max_excess=float(max(0.0, excess[upto].max())))
+    out.update(range_lo=r_lo, range_hi=r_hi, outside=outside, outside_steps=int(outside[:k_min].sum()),
+               max_excess=float(excess[:k_min].max()) if k_min and excess[:k_min].max() > 0 else 0.0)
     return out
 
 

@@ -425,7 +425,7 @@ def _solver_path(v, states, best, table, err, dt):
     i = int(cand[np.argmin(vx[cand])])
     paths = {b: consistency.inclusion_path(v, states[i], controller=table, error=err, dt=dt, box=b)
              for b in ("cell_hull", "interpolated")}
-    keys = ("min_l", "step_of_min", "outside_steps", "max_excess")
+    keys = ("min_l", "steps_to_min", "outside_steps", "max_excess")
     return {"x0": np.asarray(states[i], float).tolist(), "V": float(vx[i]), "falsifiers_min_l": float(best.min_l[i]),
             **{b: {k: p[k] for k in keys} for b, p in paths.items()}}, paths
 

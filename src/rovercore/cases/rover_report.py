@@ -110,7 +110,7 @@ def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
     _scene(a, obstacles, goal, plt)
     for name, col, ls in (("cell_hull", "tab:red", "-"), ("interpolated", "tab:blue", "--")):
         p = paths[name]
-        k = p["step_of_min"] + 1
+        k = p["steps_to_min"]
         o = np.flatnonzero(p["outside"][:k])
         a.plot(p["states"][o, 0], p["states"][o, 1], "o", color="red", ms=2.5, alpha=0.35, mew=0)
         x = p["states"][:k + 1]
@@ -127,7 +127,7 @@ def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
                 f"falsifiers' lowest l {summary['falsifiers_min_l']:+.3f} m", fontsize=9)
     a.legend(fontsize=7)
     p = paths["cell_hull"]
-    k = p["step_of_min"] + 1
+    k = max(p["steps_to_min"], 1)
     t = p["times"][:k]
     b.fill_between(t, p["range_lo"][:k, 0], p["range_hi"][:k, 0], color="grey", alpha=0.4,
                    label="table's range over the error box at the state")
@@ -204,7 +204,7 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
         f"BRT with the lowest V ({', '.join(f'{v:.2f}' for v in sp['x0'])}; V = {sp['V']:+.2f}, the falsifiers' "
         f"lowest l there {sp['falsifiers_min_l']:+.3f}): reading the boxes as cell hulls it reaches l = "
         f"{sp['cell_hull']['min_l']:+.3f}, but {sp['cell_hull']['outside_steps']} of its "
-        f"{sp['cell_hull']['step_of_min'] + 1} steps use a control the table cannot produce at that state under "
+        f"{sp['cell_hull']['steps_to_min']} steps to it use a control the table cannot produce at that state under "
         f"any admissible error (by up to {sp['cell_hull']['max_excess']:.2f} rad/s): a node's box used away from "
         f"the node. Interpolated, the path reaches l = {sp['interpolated']['min_l']:+.3f} "
         f"({sp['interpolated']['outside_steps']} steps outside the range).</p>")
