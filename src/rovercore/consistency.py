@@ -55,7 +55,8 @@ def _model(verification, failure, dt: float, box: str, caller: str):
 
     ``step`` is the scan body over (slice index, control-set pair index): carry (x, alive),
     output (l(x_new) while inside, else inf; x_new; u)."""
-    from .rollout import _rk4, saved_slice_indices, value_gradient, worst_disturbance
+    from .dynamics import rk4
+    from .rollout import saved_slice_indices, value_gradient, worst_disturbance
 
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
@@ -119,7 +120,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
         c = p @ dyn.G(x, 0.0, *args)
         u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
         d = worst_disturbance(dyn, p, x)
-        x_new = wrap(_rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
+        x_new = wrap(rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
         inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
         alive = alive & inside
         return (x_new, alive), (jnp.where(alive, failure(x_new), jnp.inf), x_new, u)
@@ -197,7 +198,7 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
     """
     from .bounds import table as tb
     from .controllers.tabulated import TabulatedController
-    from .errors import as_error
+    from .errors import error_bound
 
     if controller is not None and not isinstance(controller, TabulatedController):
         raise ValueError("inclusion_path checks a path against the controller's exact range only for a "
@@ -220,39 +221,42 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
            "steps_to_min": k_min, "box": box}
     if controller is None:
         return out
-    err = as_error(error)
     cs = verification.control_set
-    bound = lambda t: np.asarray(err(t), np.float32) * np.ones(grid.ndim, np.float32)
     if cs.lo.shape[0] == 1:
-        ebar = np.stack([bound(t) for t in out["times"][:-1]])
+        ebar = np.stack([error_bound(error, t, grid.ndim) for t in out["times"][:-1]])
     else:
         # the error box of the later slice of the pair the solve reads at t (its box holds
         # both): the range is compared with what the control set was computed for at that
         # time, so what lies outside it is the reading between the nodes alone
-        ct = np.asarray(cs.times, float)
-        ebar = np.stack([np.maximum(bound(ct[k]), bound(ct[k + 1])) for k in np.asarray(k_cs)])
-    m = controller.m
-    u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
-    table2 = tb.padded_table(controller)
+        eb = np.stack([error_bound(error, t, grid.ndim) for t in np.asarray(cs.times, float)])
+        k = np.asarray(k_cs)
+        ebar = np.maximum(eb[k], eb[k + 1])
+    ebar = ebar.astype(np.float32)  # what the search sees; its widths must hold these boxes
     widths = tb.box_widths(controller.grid, ebar.max(0))
-    eye = jnp.eye(m, dtype=jnp.float32)
 
-    def ends(x, eb):
-        def comp(c):
-            e_lo = tb.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
-            e_hi = tb.box_argmin(controller, table2, x, eb, -c, widths, u_lo, u_hi)
-            return (jnp.clip(controller.one(x + e_lo), u_lo, u_hi) @ c,
-                    jnp.clip(controller.one(x + e_hi), u_lo, u_hi) @ c)
+    def build():
+        u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
 
-        return jax.vmap(comp)(eye)
+        def ends(table2, x, eb):
+            def comp(c):
+                e_lo = tb.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
+                e_hi = tb.box_argmin(controller, table2, x, eb, -c, widths, u_lo, u_hi)
+                return (jnp.clip(controller.one(x + e_lo), u_lo, u_hi) @ c,
+                        jnp.clip(controller.one(x + e_hi), u_lo, u_hi) @ c)
 
+            return jax.vmap(comp)(jnp.eye(controller.m, dtype=jnp.float32))
+
+        return jax.jit(jax.vmap(ends, in_axes=(None, 0, 0)))
+
+    # one compiled range search per (table, system, box widths): the paths of both readings share it
+    ranges = program("inclusion_path_range", (controller, dyn), (widths,), build)
     # the states the controls were used at: x_k for step k
-    r_lo, r_hi = (np.asarray(a, float) for a in jax.jit(jax.vmap(ends))(jnp.asarray(X[:-1], jnp.float32),
-                                                                         jnp.asarray(ebar)))
+    r_lo, r_hi = (np.asarray(a, float) for a in ranges(tb.padded_table(controller), jnp.asarray(X[:-1], jnp.float32),
+                                                        jnp.asarray(ebar)))
     excess = np.maximum(r_lo - out["u"], out["u"] - r_hi).max(-1)
     outside = excess > tol
     out.update(range_lo=r_lo, range_hi=r_hi, outside=outside, outside_steps=int(outside[:k_min].sum()),
-               max_excess=float(excess[:k_min].max()) if k_min and excess[:k_min].max() > 0 else 0.0)
+               max_excess=float(np.max(excess[:k_min], initial=0.0)))
     return out
 
 

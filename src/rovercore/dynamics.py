@@ -23,7 +23,16 @@ import numpy as np
 
 from .hj.hamiltonian import Hamiltonian
 
-__all__ = ["ControlAffineDynamics", "depends_on_time", "box_support"]
+__all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4"]
+
+
+def rk4(f, x, dt):
+    """One classical Runge-Kutta step of x' = f(x) (NumPy or JAX arrays)."""
+    k1 = f(x)
+    k2 = f(x + 0.5 * dt * k1)
+    k3 = f(x + 0.5 * dt * k2)
+    k4 = f(x + dt * k3)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def depends_on_time(fn: Callable, n: int, params=None) -> bool:
@@ -126,12 +135,7 @@ class ControlAffineDynamics:
         dynamics): the exact flow when there is one and no disturbance acts, else RK4."""
         if self.exact_step is not None and d is None:
             return self.exact_step(x, u, dt, *self._args())
-        f = lambda y: self(y, u, 0.0, d)
-        k1 = f(x)
-        k2 = f(x + 0.5 * dt * k1)
-        k3 = f(x + 0.5 * dt * k2)
-        k4 = f(x + dt * k3)
-        return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return rk4(lambda y: self(y, u, 0.0, d), x, dt)
 
     def with_params(self, params) -> "ControlAffineDynamics":
         return replace(self, params=params)

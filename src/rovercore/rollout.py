@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .dynamics import rk4 as _rk4
 from .errors import as_error
 from .grid import Grid
 from .programs import program
@@ -82,14 +83,6 @@ def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
     st = np.asarray(solver_times, float)
     return np.asarray([int(np.argmin(np.where(st >= t - horizon - 1e-9, st - (t - horizon), np.inf)))
                        for t in np.asarray(ts, float)], np.int64)
-
-
-def _rk4(f, x, dt):
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
-    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):

@@ -321,9 +321,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     # one path of that model, from the deepest unfalsified state, against what the table can
     # really do at each of its states (the exact-range BRT when there is one: its boxes are the
     # table's range at the nodes, so what lies outside is the grid's resolution alone)
-    solver_path = _solver_path(exact_brt if exact_brt is not None else ver, states, best, table, err, cfg.dt)
-    if solver_path is not None:
-        solver_path[0]["brt"] = "exact_range" if exact_brt is not None else "reported"
+    solver_path = _solver_path(ver if exact_brt is None else exact_brt, "reported" if exact_brt is None else "exact_range",
+                               states, best, table, err, cfg.dt)
     cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
     from ..rollout import rollout
@@ -412,7 +411,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     return summary
 
 
-def _solver_path(v, states, best, table, err, dt):
+def _solver_path(v, brt: str, states, best, table, err, dt):
     """(summary, paths) of the solver's inclusion from the unfalsified BRT state of v with the
     lowest V, both readings of the boxes, checked against the table's exact range (None when
     every BRT state of the slice was falsified)."""
@@ -427,7 +426,7 @@ def _solver_path(v, states, best, table, err, dt):
              for b in ("cell_hull", "interpolated")}
     keys = ("min_l", "steps_to_min", "outside_steps", "max_excess")
     return {"x0": np.asarray(states[i], float).tolist(), "V": float(vx[i]), "falsifiers_min_l": float(best.min_l[i]),
-            **{b: {k: p[k] for k in keys} for b, p in paths.items()}}, paths
+            "brt": brt, **{b: {k: p[k] for k in keys} for b, p in paths.items()}}, paths
 
 
 def _exact_range_summary(exact_brt, ver, states, best) -> dict:
@@ -544,7 +543,8 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     """
     import jax
 
-    from ..rollout import _rk4, corner_signs, value_gradient, worst_error
+    from ..dynamics import rk4 as _rk4
+    from ..rollout import corner_signs, value_gradient, worst_error
 
     grid = vers[taus[0]].grid
     S = {len(vers[t].value.times) for t in taus}
