@@ -123,3 +123,21 @@ def test_cell_corners_are_the_nodes_of_the_cell(ndim, seed, periodic):
             assert got[off] == vals[node]
     if not periodic or ndim > 1:
         assert np.isnan(np.asarray(g.cell_corners(pad, jnp.full(ndim, 5.0, jnp.float32)))).all()
+
+
+def test_value_gradients_closed_form_and_computed_once():
+    from rovercore import ValueFunction
+
+    g = Grid([0, -1, -np.pi], [20, 1, np.pi], [11, 5, 16], periodic_dims=2)
+    X, Y, TH = (g.states()[..., i] for i in range(3))
+    V = 2 * X - 3 * Y + np.sin(TH)
+    vf = ValueFunction(np.stack([V, -0.5 * V]), np.array([0.0, -1.0]), g)
+    G = np.asarray(vf.gradients)
+    assert G.shape == (2, 11, 5, 16, 3) and G.dtype == np.float32
+    h = g.spacing[2]
+    # linear axes exact up to the boundary (one-sided there); the periodic axis wraps: the central
+    # difference of sin is cos(theta) sin(h) / h at every node, the first and last included
+    want = np.stack([np.full_like(X, 2.0), np.full_like(X, -3.0), np.cos(TH) * np.sin(h) / h], -1)
+    np.testing.assert_allclose(G[0], want, atol=2e-5)
+    np.testing.assert_allclose(G[1], -0.5 * want, atol=2e-5)
+    assert vf.gradients is vf.gradients  # cached: the steering users share one copy

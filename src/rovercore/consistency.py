@@ -55,8 +55,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
 
     ``step`` is the scan body over (slice index, control-set pair index): carry (x, alive),
     output (l(x_new) while inside, else inf; x_new; u)."""
-    from .dynamics import rk4
-    from .rollout import saved_slice_indices, value_gradient, worst_disturbance
+    from .rollout import saved_slice_indices, worst_disturbance
 
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
@@ -81,7 +80,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     if K <= 0:
         raise ValueError(f"the horizon ({T} s) must be at least one step dt = {dt} s")
     ts = np.arange(K) * dt
-    grads = jnp.asarray(np.stack([value_gradient(grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+    grads = vf.gradients
     idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
     if cs.lo.shape[0] == 1:
         k_cs = jnp.zeros(K, jnp.int32)
@@ -120,7 +119,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
         c = p @ dyn.G(x, 0.0, *args)
         u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
         d = worst_disturbance(dyn, p, x)
-        x_new = wrap(rk4(lambda y: dyn(y, u, 0.0, d), x, dt))
+        x_new = wrap(dyn.step(x, u, dt, d))  # stepped like the true loop (exact arc when there is one)
         inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
         alive = alive & inside
         return (x_new, alive), (jnp.where(alive, failure(x_new), jnp.inf), x_new, u)

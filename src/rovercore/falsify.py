@@ -355,10 +355,10 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     K = int(round(T / dt))
     if K <= 0:
         raise ValueError(f"horizon ({T} s) must be at least one step dt = {dt} s")
-    from .rollout import saved_slice_indices, value_gradient
+    from .rollout import saved_slice_indices
 
     vf = verification.value
-    grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+    grads = vf.gradients
     idx = jnp.asarray(saved_slice_indices(vf.times, np.arange(K) * dt, T), jnp.int32)
     ebar = _ebar_schedule(err, K, dt, n)
     keys = jax.random.split(jax.random.PRNGKey(0), K)
@@ -453,13 +453,13 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
     value change across one cell, the order of the grid's numerical error); its
     largest value is reported.
     """
-    from .rollout import value_gradient
+    from .value import node_gradient
 
     v = np.asarray(verification.at(falsified.states, t, out_of_bounds="nan"))
     if margin is None:
         vf = verification.value
         slice_ = np.asarray(vf._slice(t - verification.horizon))
-        g = np.asarray(vf.grid.interpolate(value_gradient(vf.grid, slice_), falsified.states, out_of_bounds="nan"))
+        g = np.asarray(vf.grid.interpolate(node_gradient(vf.grid, slice_), falsified.states, out_of_bounds="nan"))
         margin = math.hypot(*vf.grid.spacing) * np.linalg.norm(g, axis=-1)
     margin = np.broadcast_to(np.asarray(margin, float), v.shape)
     # a NaN margin (no gradient there) is no margin: a NaN would compare as "not outside"

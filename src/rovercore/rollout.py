@@ -28,10 +28,9 @@ import numpy as np
 
 from .dynamics import rk4 as _rk4
 from .errors import as_error
-from .grid import Grid
 from .programs import program
 
-__all__ = ["Rollout", "rollout", "counterexample", "value_gradient"]
+__all__ = ["Rollout", "rollout", "counterexample"]
 
 
 @dataclass(frozen=True)
@@ -65,18 +64,6 @@ class Rollout:
             "policy": self.policy, "collided": self.collided}
 
 
-def value_gradient(grid: Grid, values: np.ndarray) -> np.ndarray:
-    """Central-difference gradient of node values, (*shape, ndim); periodic axes wrap."""
-    v = np.asarray(values, float)
-    out = []
-    for i, dx in enumerate(grid.spacing):
-        if grid.is_periodic(i):
-            out.append((np.roll(v, -1, i) - np.roll(v, 1, i)) / (2 * dx))
-        else:
-            out.append(np.gradient(v, dx, axis=i))
-    return np.stack(out, -1)
-
-
 def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
     """For forward times ts (s), the index of the saved slice at or after solver time
     s = t - horizon (time to go horizon - t): the value the worst-case policy uses."""
@@ -96,7 +83,7 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
     if policy == "worst":
         vf = verification.value
         grid = vf.grid
-        grads = jnp.asarray(np.stack([value_gradient(vf.grid, np.asarray(v)) for v in vf.values]), jnp.float32)
+        grads = vf.gradients
         idx = jnp.asarray(saved_slice_indices(vf.times, ts[:-1], verification.horizon), jnp.int32)
     else:
         grads = jnp.zeros((1,) + (1,) * n + (n,), jnp.float32)
@@ -232,7 +219,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         if verification is None:
             raise ValueError("policy='worst' needs the Verification whose value function defines it")
         vf = verification.value
-        grads = [jnp.asarray(value_gradient(vf.grid, np.asarray(v))) for v in vf.values]
+        grads = vf.gradients
         s_times = np.asarray(vf.times, float)
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
         grad_at = jax.jit(lambda g, y: vf.grid.interpolate(g, y, out_of_bounds="nan"))

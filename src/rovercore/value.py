@@ -11,13 +11,27 @@ import json
 import os
 import tempfile
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
 
 from .grid import Grid
 
-__all__ = ["ValueFunction", "atomic_write_dir", "atomic_path"]
+__all__ = ["ValueFunction", "node_gradient", "atomic_write_dir", "atomic_path"]
+
+
+def node_gradient(grid: Grid, values) -> np.ndarray:
+    """Central-difference gradient of node values (*shape,) -> (*shape, ndim); periodic axes
+    wrap, the others are one-sided at the boundary (numpy.gradient)."""
+    v = np.asarray(values, float)
+    out = []
+    for i, dx in enumerate(grid.spacing):
+        if grid.is_periodic(i):
+            out.append((np.roll(v, -1, i) - np.roll(v, 1, i)) / (2 * dx))
+        else:
+            out.append(np.gradient(v, dx, axis=i))
+    return np.stack(out, -1)
 
 
 @dataclass(frozen=True)
@@ -40,6 +54,15 @@ class ValueFunction:
         v = np.asarray(self.values) if not hasattr(self.values, "shape") else self.values
         if tuple(v.shape) != (len(self.times),) + self.grid.shape:
             raise ValueError(f"values must have shape {(len(self.times),) + self.grid.shape}, got {v.shape}")
+
+    @cached_property
+    def gradients(self):
+        """grad V at every saved slice, (len(times), *grid.shape, ndim) float32 (JAX array),
+        by ``node_gradient``; computed once per ValueFunction (the falsifiers, rollouts and
+        consistency checks all steer by it)."""
+        import jax.numpy as jnp
+
+        return jnp.asarray(np.stack([node_gradient(self.grid, v) for v in self.values]), jnp.float32)
 
     def _slice(self, t) -> Any:
         """Values at solver time t: a saved slice, or linear in time between two."""

@@ -543,8 +543,8 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     """
     import jax
 
-    from ..dynamics import rk4 as _rk4
-    from ..rollout import corner_signs, value_gradient, worst_error
+    from ..rollout import corner_signs, worst_error
+    from ..value import node_gradient
 
     grid = vers[taus[0]].grid
     S = {len(vers[t].value.times) for t in taus}
@@ -552,16 +552,16 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
         raise ValueError(f"the lights-off value functions need the same number of saved slices, got {S}")
     n = grid.ndim
     V0 = jnp.asarray(np.stack([np.asarray(vers[t].value.values[-1]) for t in taus]), jnp.float32)
-    grads = jnp.asarray(np.stack([np.stack([value_gradient(grid, np.asarray(v)) for v in vers[t].value.values])
-                                  for t in taus]), jnp.float32)
+    # not ValueFunction.gradients: cached on every tau's value function, it would hold a second
+    # copy (1.5 GB at 100^3 x 11 taus x 11 slices) for the lifetime of the verifications
+    grads = jnp.asarray(np.stack([np.stack([node_gradient(grid, v) for v in vers[t].value.values]) for t in taus]),
+                        jnp.float32)
     s_times = jnp.asarray(np.stack([np.asarray(vers[t].value.times, float) for t in taus]), jnp.float32)
     tau_arr = jnp.asarray(taus, jnp.float32)
     tau_steps = jnp.asarray([int(round(t / dt)) for t in taus], jnp.int32)
     K = int(round(duration / dt))
-    args = dyn._args()
     u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
     pi = lambda xh: jnp.clip(ctrl.one(xh), u_lo, u_hi)
-    f = lambda x, u: dyn.f0(x, 0.0, *args) + dyn.G(x, 0.0, *args) @ u
     signs = corner_signs(n)
     search = not getattr(ctrl, "monotone", False)
     rate = jnp.asarray(rate, jnp.float32)
@@ -588,7 +588,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
             p = jnp.where(jnp.isfinite(p), p, 0.0)
             e = jnp.where(off, worst_error(dyn, pi, p, x, rate * t_el, signs, search), 0.0)
             u = pi(x + e)
-            x_new = _rk4(lambda y: f(y, u), x, dt)
+            x_new = dyn.step(x, u, dt)  # the exact arc, as in the falsifiers and rollouts
             rem_new = jnp.where(off, rem - 1, 0)
             return (x_new, rem_new, ti, el + 1), (x_new, x + e, off, off & (rem_new == 0), failure(x_new), ti)
 
@@ -641,10 +641,10 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
                    progress=False, saved_slices=2)
     # the lights-on BRT is the new failure set, inflated by the grid's numerical error (one
     # cell diagonal x |grad V|, the margin of the soundness reports): err towards "unsafe"
-    from ..rollout import value_gradient
+    from ..value import node_gradient
 
     v_on = np.asarray(on.value.values[-1])
-    margin = float(np.linalg.norm(grid.spacing)) * np.linalg.norm(value_gradient(grid, v_on), axis=-1)
+    margin = float(np.linalg.norm(grid.spacing)) * np.linalg.norm(node_gradient(grid, v_on), axis=-1)
     l_off = v_on - margin
     from .. import parallel
     from ..verification import from_arrays
