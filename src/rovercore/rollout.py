@@ -222,7 +222,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         grads = vf.gradients
         s_times = np.asarray(vf.times, float)
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
-        grad_at = jax.jit(lambda g, y: vf.grid.interpolate(g, y, out_of_bounds="nan"))
+        # the slice picked inside the program: indexed in Python, each step would copy a slice
+        grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
     ts = np.arange(steps + 1) * dt
     ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
     widths = None
@@ -239,7 +240,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
             # slice for the remaining horizon: solver time s = t - T, the saved one at or after it
             s = t - verification.horizon
             idx = int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf)))
-            p = np.asarray(grad_at(grads[idx], jnp.asarray(x, jnp.float32)), float)
+            p = np.asarray(grad_at(grads, idx, jnp.asarray(x, jnp.float32)), float)
             if not np.all(np.isfinite(p)):
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(jnp.asarray(x)))
