@@ -100,6 +100,31 @@ def test_tiny_run_keys_soundness_and_cache(tiny):
                 assert not r["collided"]
 
 
+def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
+    """The lights runs count the mission only: it ends at the first state within the goal radius
+    (or off the grid, or at the duration), and the fractions and segments cover exactly it."""
+    import json
+    import os
+
+    with open(os.path.join(run_dir, "lights_runs.json")) as fh:
+        runs = json.load(fh)
+    for name, L in lights.items():
+        rs = runs[name]
+        for r in rs:
+            x, e = np.asarray(r["x"], float), r["end_step"]
+            d = np.hypot(x[:, 0] - rover.GOAL[0], x[:, 1] - rover.GOAL[1])
+            assert r["end"] in ("goal", "left_grid", "duration")
+            if r["end"] == "goal":
+                assert d[e] <= goal_radius and np.all(d[:e] > goal_radius)
+            elif r["end"] == "duration":
+                assert np.all(d[:-1] > goal_radius) and e == len(x) - 1
+            assert sum(sg["duration"] for sg in r["segments"]) == pytest.approx(r["mission_time_s"])
+            assert r["lights_on_fraction"] == pytest.approx(r["lights_on_steps"] / e)
+        assert L["lights_on_fraction"] == pytest.approx(sum(r["lights_on_steps"] for r in rs) /
+                                                        sum(r["end_step"] for r in rs))
+        assert sum(L["missions_ended"].values()) == len(rs)
+
+
 def test_tiny_lights_policy(tiny):
     first, _ = tiny
     for name in ("mpc", "nn"):
@@ -109,6 +134,7 @@ def test_tiny_lights_policy(tiny):
         # run, report, and really switch the lights off for part of the time
         assert isinstance(lp["collisions"], int) and isinstance(lp["always_on_collisions"], int)
         assert 0.0 < lp["lights_on_fraction"] < 1.0
+    check_missions(first["lights"], first["run_dir"], rover.RoverConfig().goal_radius)
 
 
 # ~2 min on 2 cores: the whole `rover --quick` (the issue's acceptance run), in the default suite
@@ -164,6 +190,9 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     assert s["lights"]["mpc"]["collisions"] == 0 and s["lights"]["nn"]["collisions"] == 0
     for name in ("mpc", "nn"):
         assert 0.0 < s["lights"][name]["lights_on_fraction"] < 1.0
+    # the 10 s runs from starts 3-5 (x = 12-14 m) reach the goal: there their missions end
+    check_missions(s["lights"], "run", rover.RoverConfig().goal_radius)
+    assert all(s["lights"][n]["missions_ended"].get("goal", 0) >= 3 for n in ("mpc", "nn"))
     assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0
     for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png",
               "solver_path.png"):

@@ -532,7 +532,8 @@ def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accu
                                accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11))
 
 
-def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float) -> dict:
+def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float, goal=GOAL,
+                    goal_radius: float = 0.5) -> dict:
     """The lights policy from every start at once, as one compiled scan (vmapped).
 
     At each step with no off-period running: d = the largest tau with V_tau(x, 0) > 0; if
@@ -540,6 +541,12 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     of V_tau at time to go d - t, as in ``rollout(policy="worst")``), else they stay on
     for the step (zero error). The switch-on instant at the end of an off-period counts
     one step of lights on.
+
+    The mission of a run ends at the first state within ``goal_radius`` (m) of ``goal``, or
+    at the first state off the value functions' grid (d(x) is undefined there and the
+    lights stay on), else at ``duration``; ``lights_on_fraction`` and the segments count the
+    mission only (after the goal the rover drives on, lights on, which says nothing about
+    the policy). Collisions are judged on the whole simulated trajectory.
     """
     import jax
 
@@ -598,25 +605,32 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     xs, xh, off, switch, ls, ti = (np.asarray(a) for a in jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))(
         jnp.asarray(starts, jnp.float32), V0, grads, s_times))
     runs = []
+    glo, ghi = np.asarray(grid.lo), np.asarray(grid.hi)
+    per = np.array([grid.is_periodic(i) for i in range(n)])
     for b, x0 in enumerate(starts):
         X = np.concatenate([np.asarray(x0, np.float32)[None], xs[b]], 0)
-        on_pts = np.concatenate([X[:-1][~off[b]], xs[b][switch[b]]], 0)
+        at_goal = np.hypot(X[:, 0] - goal[0], X[:, 1] - goal[1]) <= goal_radius
+        off_grid = ~np.all(np.isfinite(X) & (per | ((X >= glo) & (X <= ghi))), 1)
+        ends = [(int(np.argmax(m[:K])), why) for m, why in ((at_goal, "goal"), (off_grid, "left_grid")) if m[:K].any()]
+        end, why = min(ends) if ends else (K, "duration")  # steps 0 .. end - 1 are the mission
+        on_pts = np.concatenate([X[:end][~off[b, :end]], xs[b][:end][switch[b, :end]]], 0)
         segs, k = [], 0
-        while k < K:  # run-length segments of the lights state
+        while k < end:  # run-length segments of the lights state
             j = k
-            while j < K and off[b, j] == off[b, k] and (not off[b, k] or ti[b, j] == ti[b, k]) and not (
+            while j < end and off[b, j] == off[b, k] and (not off[b, k] or ti[b, j] == ti[b, k]) and not (
                     j > k and off[b, k] and switch[b, j - 1]):
                 j += 1
             segs.append({"t0": k * dt, "duration": (j - k) * dt, "lights": "off" if off[b, k] else "on",
                          **({"tau": float(taus[ti[b, k]])} if off[b, k] else {}),
                          "min_l": float(np.nanmin(ls[b, k:j])) if np.isfinite(ls[b, k:j]).any() else None})
             k = j
-        on_steps = int((~off[b]).sum()) + int(switch[b].sum())
+        on_steps = int((~off[b, :end]).sum()) + int(switch[b, :end].sum())
         fin = np.isfinite(ls[b])
         runs.append({"x0": list(x0), "collided": bool(fin.any() and np.nanmin(ls[b]) <= 0),
                      "left_domain": bool(not np.all(np.isfinite(X))), "segments": segs, "x": X.tolist(),
                      "x_hat": xh[b].tolist(), "lights_on_points": on_pts.tolist(),
-                     "lights_on_fraction": on_steps / K})
+                     "end": why, "end_step": end, "mission_time_s": end * dt, "lights_on_steps": on_steps,
+                     "lights_on_fraction": on_steps / max(end, 1)})
     return {"runs": runs}
 
 
@@ -662,15 +676,20 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
     sim = simulate_lights(dyn, ctrl, np.asarray(cfg.error_rate, np.float32), taus, vers, STARTS,
-                          cfg.lights_duration, cfg.dt)
+                          cfg.lights_duration, cfg.dt, GOAL, cfg.goal_radius)
     runs = sim["runs"]
     collisions = sum(r["collided"] for r in runs)
-    on_time = sum(r["lights_on_fraction"] for r in runs)
+    mission_steps = sum(r["end_step"] for r in runs)
     always_on = [bool(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
                               policy="zero", dt=cfg.dt).collided) for x0 in STARTS]
     unstable = [u for tau, v in vers.items() for u in _unstable(v, controller=name, lights_off_tau=tau)]
     unstable += _unstable(on, controller=name, lights_on=True)
-    return {"unstable_solves": unstable, "collisions": collisions, "lights_on_fraction": on_time / len(STARTS),
+    ends = [r["end"] for r in runs]
+    return {"unstable_solves": unstable, "collisions": collisions,
+            # over the six missions' time together (start to goal, or to the grid's edge)
+            "lights_on_fraction": sum(r["lights_on_steps"] for r in runs) / max(mission_steps, 1),
+            "mission_time_s": mission_steps * cfg.dt,
+            "missions_ended": {w: ends.count(w) for w in ("goal", "left_grid", "duration") if w in ends},
             "runs": runs,
             "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
             "always_on_collisions": int(sum(always_on)), "always_on_fraction": 1.0, "taus": taus,

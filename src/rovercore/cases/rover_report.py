@@ -148,14 +148,18 @@ def figure_lights(out, lights: dict, obstacles, goal) -> str:
         _scene(ax, obstacles, goal, plt)
         for k, r in enumerate(L["runs"]):
             x = np.asarray(r["x"])
-            ax.plot(x[:, 0], x[:, 1], color=plt.get_cmap("tab10")(k), lw=1.2,
+            e = r.get("end_step", len(x) - 1)
+            c = plt.get_cmap("tab10")(k)
+            ax.plot(x[:e + 1, 0], x[:e + 1, 1], color=c, lw=1.2,
                     label=f"start {k + 1}" + (" (collides)" if r["collided"] else ""))
+            # after the mission (goal reached): faint, the policy is no longer in force
+            ax.plot(x[e:, 0], x[e:, 1], color=c, lw=0.6, alpha=0.3)
             p = np.asarray(r["lights_on_points"]).reshape(-1, 3)
             if len(p):
                 ax.plot(p[:, 0], p[:, 1], "o", color="yellow", mec="k", mew=0.4, ms=4)
         ax.plot([], [], "o", color="yellow", mec="k", label="lights on")
         ax.set_title(f"{name.upper()} lights policy: {L['collisions']} collisions, lights on "
-                     f"{100 * L['lights_on_fraction']:.0f} % of the time")
+                     f"{100 * L['lights_on_fraction']:.1f} % of the mission time")
         ax.set_ylabel("p_y (m)")
         ax.legend(fontsize=6)
     return cache.save_figure(fig, os.path.join(out, "lights.png"))
@@ -215,8 +219,9 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
                 "falsified")
 
     lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs, "
-                     f"lights on {100 * v['lights_on_fraction']:.1f} % of the time (always on: "
-                     f"{v['always_on_collisions']} collisions)</li>" for k, v in summary.get("lights", {}).items())
+                     f"lights on {100 * v['lights_on_fraction']:.1f} % of the mission time ({v['mission_time_s']:.1f} s "
+                     f"in all, from the starts to the goal; missions ended: {v['missions_ended']}); always on: "
+                     f"{v['always_on_collisions']} collisions</li>" for k, v in summary.get("lights", {}).items())
     bad = summary.get("unstable_solves", [])
     unstable = "" if not bad else (
         f'<p style="color:#b00"><b>{len(bad)} solve(s) look unstable</b> (V fell far below the range of l; '
