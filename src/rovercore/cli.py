@@ -193,8 +193,8 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
     typer.echo(f"worst-case rollouts from the six start states that collide: {result['counterexamples']}")
     for name, L in result.get("lights", {}).items():
         typer.echo(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights on "
-                   f"{100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s to the "
-                   f"goal; ends {L['missions_ended']}; always on: {L['always_on_collisions']} collisions)")
+                   f"{100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s of missions; "
+                   f"ended at {L['missions_ended']}; always on: {L['always_on_collisions']} collisions)")
     nom = result["nn_nominal"]
     typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 reach the "
                f"goal, {nom['collisions']}/6 collide; cache {result['cache']}")

@@ -220,7 +220,7 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
 
     lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs, "
                      f"lights on {100 * v['lights_on_fraction']:.1f} % of the mission time ({v['mission_time_s']:.1f} s "
-                     f"in all, from the starts to the goal; missions ended: {v['missions_ended']}); always on: "
+                     f"in all, start to end; missions ended at: {v['missions_ended']}); always on: "
                      f"{v['always_on_collisions']} collisions</li>" for k, v in summary.get("lights", {}).items())
     bad = summary.get("unstable_solves", [])
     unstable = "" if not bad else (
