@@ -220,12 +220,14 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
             raise ValueError("policy='worst' needs the Verification whose value function defines it")
         vf = verification.value
         grads = vf.gradients
-        s_times = np.asarray(vf.times, float)
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
         # the slice picked inside the program: indexed in Python, each step would copy a slice
         grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
     ts = np.arange(steps + 1) * dt
     ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
+    # per step, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
+    slice_of = saved_slice_indices(verification.value.times, ts[:-1], verification.horizon) \
+        if policy == "worst" else None
     widths = None
     if policy == "worst" and isinstance(controller, TabulatedController):
         from .bounds.table import box_widths
@@ -237,10 +239,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         ebar = ebars[k]
         d = None
         if policy == "worst":
-            # slice for the remaining horizon: solver time s = t - T, the saved one at or after it
-            s = t - verification.horizon
-            idx = int(np.argmin(np.where(s_times >= s - 1e-9, s_times - s, np.inf)))
-            p = np.asarray(grad_at(grads, idx, jnp.asarray(x, jnp.float32)), float)
+            p = np.asarray(grad_at(grads, int(slice_of[k]), jnp.asarray(x, jnp.float32)), float)
             if not np.all(np.isfinite(p)):
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(jnp.asarray(x)))

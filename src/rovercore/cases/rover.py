@@ -346,9 +346,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     for x0 in STARTS:
         r = rollout(dyn, net, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.nominal_duration,
                     policy="zero", dt=cfg.dt)
-        d_goal = np.hypot(r.x[:, 0] - GOAL[0], r.x[:, 1] - GOAL[1])
-        reached = bool(np.nanmin(d_goal) <= cfg.goal_radius)
-        end = int(np.argmax(d_goal <= cfg.goal_radius)) + 1 if reached else len(r.x)  # the run ends at the goal
+        k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
+        reached = k_goal is not None
+        end = k_goal + 1 if reached else len(r.x)  # the run ends at the goal
         nominal.append({"x0": list(x0), "collided": bool(np.nanmin(r.l[:end]) <= 0), "reached_goal": reached,
                         "x": r.x[:end].tolist()})
     cache.record(timings, "nn_nominal", t0, cfg.progress)
@@ -532,6 +532,14 @@ def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accu
                                accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11))
 
 
+def goal_step(xs, goal, radius: float):
+    """Index of the first state of xs (K, n) within ``radius`` (m) of ``goal`` in (p_x, p_y),
+    or None: where a run reaches the goal."""
+    xs = np.asarray(xs, float)
+    near = np.hypot(xs[:, 0] - goal[0], xs[:, 1] - goal[1]) <= radius
+    return int(np.argmax(near)) if near.any() else None
+
+
 def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float, goal=GOAL,
                     goal_radius: float = 0.5) -> dict:
     """The lights policy from every start at once, as one compiled scan (vmapped).
@@ -609,9 +617,10 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     per = np.array([grid.is_periodic(i) for i in range(n)])
     for b, x0 in enumerate(starts):
         X = np.concatenate([np.asarray(x0, np.float32)[None], xs[b]], 0)
-        at_goal = np.hypot(X[:, 0] - goal[0], X[:, 1] - goal[1]) <= goal_radius
-        off_grid = ~np.all(np.isfinite(X) & (per | ((X >= glo) & (X <= ghi))), 1)
-        ends = [(int(np.argmax(m[:K])), why) for m, why in ((at_goal, "goal"), (off_grid, "left_grid")) if m[:K].any()]
+        off_grid = ~np.all(np.isfinite(X[:K]) & (per | ((X[:K] >= glo) & (X[:K] <= ghi))), 1)
+        ends = [(k, why) for k, why in ((goal_step(X[:K], goal, goal_radius), "goal"),
+                                        (int(np.argmax(off_grid)) if off_grid.any() else None, "left_grid"))
+                if k is not None]
         end, why = min(ends) if ends else (K, "duration")  # steps 0 .. end - 1 are the mission
         on_pts = np.concatenate([X[:end][~off[b, :end]], xs[b][:end][switch[b, :end]]], 0)
         segs, k = [], 0
