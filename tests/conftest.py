@@ -1,8 +1,25 @@
 import pathlib
+import shutil
+import tempfile
 
 import pytest
 
+from rovercore.programs import persistent_compilation_cache
+
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
+
+# One on-disk XLA cache per test session, empty at the start: a program compiled by one test
+# (or the first of two runs in a cache test) is not compiled again by the next. Nothing
+# carries over between sessions, so every session still compiles everything once.
+_XLA_CACHE = tempfile.mkdtemp(prefix="rovercore-xla-")
+
+
+def pytest_configure(config):
+    persistent_compilation_cache(_XLA_CACHE)
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(_XLA_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
