@@ -1,3 +1,4 @@
+import os
 import pathlib
 import shutil
 import tempfile
@@ -15,6 +16,7 @@ _XLA_CACHE = tempfile.mkdtemp(prefix="rovercore-xla-")
 
 
 def pytest_configure(config):
+    os.environ["ROVERCORE_XLA_CACHE"] = _XLA_CACHE  # the CLI under test uses it too, not ~/.cache
     persistent_compilation_cache(_XLA_CACHE)
 
 

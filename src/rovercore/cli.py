@@ -38,6 +38,13 @@ def _run_case(run, cfg, out):
     """Run a case study; bad input and failed units become clear errors (exit 2 / 3)."""
     from .parallel import UnitFailed
 
+    if getattr(cfg, "cache_dir", None) is not None:
+        # compiled programs too: a rerun skips most of its XLA compilation (rover --quick: 154 -> 44 s)
+        from .programs import default_compilation_cache_dir, persistent_compilation_cache
+
+        path = default_compilation_cache_dir()
+        if path is not None:
+            persistent_compilation_cache(path)
     try:
         return run(cfg, out=out)
     except UnitFailed as exc:
@@ -62,7 +69,8 @@ def _out_option(name: str):
 
 
 JSON_OPTION = typer.Option(False, "--json", help="Print the summary as JSON.")
-NO_CACHE_HELP = "Recompute the cached artefacts (MPC table or labels, the NN)."
+NO_CACHE_HELP = ("Recompute the cached artefacts (MPC table or labels, the NN) and compile every program "
+                 "afresh (compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCORE_XLA_CACHE).")
 
 
 def _units_line(u: dict) -> str:

@@ -9,7 +9,7 @@ lives. jax has no cache keyed by closed-over objects, hence this dict.
 
 ``persistent_compilation_cache`` turns on jax's own on-disk cache of compiled XLA
 executables (keyed by the lowered program, so it also catches programs rebuilt for new
-but equal objects, e.g. a second run of a case with the same config).
+but equal objects, and a second run of a case with the same config in a new process).
 """
 
 from __future__ import annotations
@@ -28,15 +28,43 @@ def program(site: str, objects: tuple, settings: tuple, build: Callable[[], Call
     return _PROGRAMS[key][0]
 
 
-def persistent_compilation_cache(path: str) -> None:
-    """Keep every compiled XLA executable under ``path`` (created if missing) and reuse it.
+def default_compilation_cache_dir() -> str | None:
+    """Where the CLI keeps compiled programs: ``$ROVERCORE_XLA_CACHE`` ("off" for none), else
+    ``$XDG_CACHE_HOME/rovercore/xla`` (``~/.cache/rovercore/xla``).
+
+    Not under the run's ``runs/cache``: an executable in the cache is native code that jax runs,
+    so it must live where only this user writes, never in a folder that travels with results.
+    """
+    env = os.environ.get("ROVERCORE_XLA_CACHE")
+    if env is not None:
+        return None if env.strip().lower() in ("", "off", "none", "0") else env
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "rovercore", "xla")
+
+
+def persistent_compilation_cache(path: str, max_bytes: int = 2 << 30) -> bool:
+    """Keep compiled XLA executables under ``path`` and reuse them; True when enabled.
 
     Every program is kept, however fast it compiled: on a CPU a run compiles hundreds of
-    programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few.
+    programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few. The
+    least recently used entries go beyond ``max_bytes``. jax runs what it finds there, so a
+    folder that someone else owns or may write to is refused (False, with a warning).
+    Process-wide, and fixed by the first compilation that consults it.
     """
+    import stat
+    import warnings
+
     import jax
 
-    os.makedirs(path, exist_ok=True)
+    os.makedirs(path, mode=0o700, exist_ok=True)
+    st = os.stat(path)
+    if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+        warnings.warn(f"not using the compilation cache {path}: it must be owned by this user and writable by "
+                      f"no one else (jax runs the programs it finds there); fix with `chmod go-w {path}` or set "
+                      f"ROVERCORE_XLA_CACHE to another folder (or to 'off')", stacklevel=2)
+        return False
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
+    return True
