@@ -17,7 +17,7 @@ _XLA_CACHE = tempfile.mkdtemp(prefix="rovercore-xla-")
 
 def pytest_configure(config):
     os.environ["ROVERCORE_XLA_CACHE"] = _XLA_CACHE  # the CLI under test uses it too, not ~/.cache
-    persistent_compilation_cache(_XLA_CACHE)
+    persistent_compilation_cache(_XLA_CACHE, max_bytes=None)
 
 
 def pytest_unconfigure(config):

@@ -35,7 +35,7 @@ def test_a_folder_others_may_write_is_refused(tmp_path):
 
 
 _KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-         "jax_persistent_cache_min_entry_size_bytes", "jax_compilation_cache_max_size")
+         "jax_persistent_cache_min_entry_size_bytes")
 
 
 def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path):
@@ -43,11 +43,10 @@ def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path):
     saved = {k: getattr(jax.config, k) for k in _KEYS}
     d = tmp_path / "new" / "xla"
     try:
-        assert programs.persistent_compilation_cache(str(d), max_bytes=123 << 20) is True
+        assert programs.persistent_compilation_cache(str(d)) is True
         assert stat.S_IMODE(os.stat(d).st_mode) & 0o077 == 0
         assert jax.config.jax_compilation_cache_dir == str(d)
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
-        assert jax.config.jax_compilation_cache_max_size == 123 << 20
     finally:
         for k, v in saved.items():
             jax.config.update(k, v)
@@ -62,3 +61,14 @@ def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path):
 
     jax.jit(rovercore_cache_probe)(jnp.arange(3.0)).block_until_ready()
     assert any("rovercore_cache_probe" in f for f in os.listdir(path))
+
+
+def test_prune_deletes_the_oldest_until_within_the_bound(tmp_path):
+    for i, size in enumerate([300, 200, 100, 400]):
+        f = tmp_path / f"e{i}-cache"
+        f.write_bytes(b"x" * size)
+        os.utime(f, ns=(10**18 + i * 10**9, 10**18 + i * 10**9))  # e0 oldest ... e3 newest
+    assert programs.prune_cache(str(tmp_path), 1000) == 0  # exactly at the bound: kept
+    assert programs.prune_cache(str(tmp_path), 600) == 2  # 1000 -> 700 (e0) -> 500 (e1)
+    assert sorted(os.listdir(tmp_path)) == ["e2-cache", "e3-cache"]
+    assert programs.prune_cache(str(tmp_path), 0) == 2 and os.listdir(tmp_path) == []

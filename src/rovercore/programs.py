@@ -42,14 +42,16 @@ def default_compilation_cache_dir() -> str | None:
     return os.path.join(base, "rovercore", "xla")
 
 
-def persistent_compilation_cache(path: str, max_bytes: int = 2 << 30) -> bool:
+def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> bool:
     """Keep compiled XLA executables under ``path`` and reuse them; True when enabled.
 
     Every program is kept, however fast it compiled: on a CPU a run compiles hundreds of
-    programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few. The
-    least recently used entries go beyond ``max_bytes``. jax runs what it finds there, so a
-    folder that someone else owns or may write to is refused (False, with a warning).
-    Process-wide, and fixed by the first compilation that consults it.
+    programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few.
+    ``max_bytes``: when the folder holds more, the oldest entries are deleted here, once
+    (jax's own LRU bound rescans the whole folder on every write: with the thousands of
+    entries of a test session that made the suite several times slower); None: no bound.
+    jax runs what it finds there, so a folder that someone else owns or may write to is
+    refused (False, with a warning). Process-wide, and fixed by the first compilation.
     """
     import stat
     import warnings
@@ -58,13 +60,37 @@ def persistent_compilation_cache(path: str, max_bytes: int = 2 << 30) -> bool:
 
     os.makedirs(path, mode=0o700, exist_ok=True)
     st = os.stat(path)
-    if st.st_uid != os.getuid() or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
+    uid = os.getuid() if hasattr(os, "getuid") else st.st_uid  # no owners to compare on Windows
+    if st.st_uid != uid or st.st_mode & (stat.S_IWGRP | stat.S_IWOTH):
         warnings.warn(f"not using the compilation cache {path}: it must be owned by this user and writable by "
                       f"no one else (jax runs the programs it finds there); fix with `chmod go-w {path}` or set "
                       f"ROVERCORE_XLA_CACHE to another folder (or to 'off')", stacklevel=2)
         return False
+    if max_bytes is not None:
+        prune_cache(path, max_bytes)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
     return True
+
+
+def prune_cache(path: str, max_bytes: int) -> int:
+    """Delete the oldest files of ``path`` (by modification time) until it holds at most
+    ``max_bytes``; returns how many were deleted."""
+    entries = []
+    for e in os.scandir(path):
+        if e.is_file(follow_symlinks=False):
+            s = e.stat(follow_symlinks=False)
+            entries.append((s.st_mtime_ns, s.st_size, e.path))
+    total = sum(size for _, size, _ in entries)
+    removed = 0
+    for _, size, p in sorted(entries):
+        if total <= max_bytes:
+            break
+        try:
+            os.remove(p)
+        except FileNotFoundError:  # another process pruned it first
+            pass
+        total -= size
+        removed += 1
+    return removed
