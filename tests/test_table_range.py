@@ -38,6 +38,10 @@ def wrap(tg, pts):
 
 def enumerated_range(ctrl, x, ebar):
     pts = wrap(ctrl.grid, list(itertools.product(*candidates(ctrl.grid, x, ebar))))
+    # padded to a power of two with copies of the first point (the extremes are unchanged): a few
+    # array shapes, so the controller is compiled a few times, not once per box
+    n = len(pts)
+    pts = np.concatenate([pts, np.repeat(pts[:1], (1 << (n - 1).bit_length()) - n, 0)])
     v = np.asarray(ctrl(jnp.asarray(pts, jnp.float32), out_of_bounds="raise"))[:, 0]
     return v.min(), v.max()
 
