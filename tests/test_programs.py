@@ -34,8 +34,7 @@ def test_a_folder_others_may_write_is_refused(tmp_path):
     assert jax.config.jax_compilation_cache_dir == before  # nothing switched
 
 
-_KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
-         "jax_persistent_cache_min_entry_size_bytes")
+_KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
 
 
 def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path):

@@ -49,7 +49,7 @@ def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> 
     programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few.
     ``max_bytes``: when the folder holds more, the oldest entries are deleted here, once
     (jax's own LRU bound rescans the whole folder on every write: with the thousands of
-    entries of a test session that made the suite several times slower); None: no bound.
+    entries of a test session that made the suite about 1.5-2x slower); None: no bound.
     jax runs what it finds there, so a folder that someone else owns or may write to is
     refused (False, with a warning). Process-wide, and fixed by the first compilation.
     """
@@ -70,7 +70,6 @@ def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> 
         prune_cache(path, max_bytes)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return True
 
 

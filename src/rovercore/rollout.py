@@ -214,6 +214,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if lf is None:
         raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
                          "cannot be evaluated along a trajectory)")
+    ts = np.arange(steps + 1) * dt
+    ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
     grads = None
     if policy == "worst":
         if verification is None:
@@ -223,11 +225,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
         # the slice picked inside the program: indexed in Python, each step would copy a slice
         grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
-    ts = np.arange(steps + 1) * dt
-    ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
-    # per step, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
-    slice_of = saved_slice_indices(verification.value.times, ts[:-1], verification.horizon) \
-        if policy == "worst" else None
+        # per step, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
+        slice_of = saved_slice_indices(vf.times, ts[:-1], verification.horizon)
     widths = None
     if policy == "worst" and isinstance(controller, TabulatedController):
         from .bounds.table import box_widths

@@ -532,12 +532,16 @@ def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accu
                                accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11))
 
 
+def _first(mask):
+    """Index of the first True of a 1-D mask, or None."""
+    return int(np.argmax(mask)) if np.any(mask) else None
+
+
 def goal_step(xs, goal, radius: float):
     """Index of the first state of xs (K, n) within ``radius`` (m) of ``goal`` in (p_x, p_y),
     or None: where a run reaches the goal."""
     xs = np.asarray(xs, float)
-    near = np.hypot(xs[:, 0] - goal[0], xs[:, 1] - goal[1]) <= radius
-    return int(np.argmax(near)) if near.any() else None
+    return _first(np.hypot(xs[:, 0] - goal[0], xs[:, 1] - goal[1]) <= radius)
 
 
 def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: float, goal=GOAL,
@@ -619,7 +623,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
         X = np.concatenate([np.asarray(x0, np.float32)[None], xs[b]], 0)
         off_grid = ~np.all(np.isfinite(X[:K]) & (per | ((X[:K] >= glo) & (X[:K] <= ghi))), 1)
         ends = [(k, why) for k, why in ((goal_step(X[:K], goal, goal_radius), "goal"),
-                                        (int(np.argmax(off_grid)) if off_grid.any() else None, "left_grid"))
+                                        (_first(off_grid), "left_grid"))
                 if k is not None]
         end, why = min(ends) if ends else (K, "duration")  # steps 0 .. end - 1 are the mission
         on_pts = np.concatenate([X[:end][~off[b, :end]], xs[b][:end][switch[b, :end]]], 0)
