@@ -1,4 +1,4 @@
-"""Rover case: deterministic MPC, agreement with scipy, a tiny run (cache), `rover --quick` via the CLI."""
+"""Rover case: deterministic MPC, agreement with scipy, `rover --quick` via the CLI (and its cached rerun)."""
 
 
 import jax
@@ -56,50 +56,6 @@ def test_mpc_nearest_obstacles_is_exact_and_guarded():
         mpc.table(np.full((4, 3), np.nan), progress=False)
 
 
-TINY = dict(grid=(25, 25, 16), horizons=(1.0, 2.0), time_slices=9, nn_hidden=(32, 32), nn_epochs=5,
-            nn_dagger_rounds=1, nn_dagger_starts=50, nn_dagger_epochs=2, nn_dagger_horizon=4.0, mc_states=5,
-            mc_samples=10, adversarial_iterations=10, dt=0.05, lights_taus=(1.0, 2.0), lights_duration=4.0,
-            progress=False)
-
-
-@pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("cache")
-    cfg = rover.RoverConfig(cache_dir=str(cache), **TINY)
-    first = rover.run(cfg, out=str(tmp_path_factory.mktemp("run") / "r"))
-    second = rover.run(cfg)
-    return first, second
-
-
-def test_tiny_run_keys_soundness_and_cache(tiny):
-    first, second = tiny
-    for key in ("brt_volume", "mc", "adversarial", "nn_mse", "timings"):
-        assert key in first
-    assert set(first["brt_volume"]) == {"mpc", "nn"} and set(first["brt_volume"]["mpc"]) == {"1.0", "2.0"}
-    assert first["mc"]["falsified_outside_brt"] == 0 and first["adversarial"]["falsified_outside_brt"] == 0
-    v = first["brt_volume"]["mpc"]
-    assert v["2.0"] >= v["1.0"] > 0
-    assert first["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}
-    assert second["cache"] == {"mpc_table": "hit", "nn": "hit", "control_set_nn": "hit"}
-    assert second["brt_volume"] == first["brt_volume"]
-    # the run directory: report, figures (NN bounds + nominal rollouts, MC, lights), results
-    import os
-
-    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "nn_bounds.png", "monte_carlo.png",
-              "lights.png", "lights_runs.json"):
-        assert os.path.isfile(os.path.join(first["run_dir"], f)), f
-    nom = first["nn_nominal"]
-    assert 0 <= nom["reached_goal"] <= 6 and 0 <= nom["collisions"] <= 6
-    # counterexamples are real: a rollout that collides has min l <= 0 on the simulated trajectory
-    for name in ("mpc", "nn"):
-        rs = first["rollouts"][name]
-        assert first["counterexamples"][name] == sum(r["collided"] for r in rs)
-        for r in rs:
-            assert r["collided"] == (r["min_l"] <= 0)
-            if r["value_x0"] > 0.3:  # clearly safe start: the worst case must not collide
-                assert not r["collided"]
-
-
 def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
     """The lights runs count the mission only: it ends at the first state within the goal radius
     (or off the grid, or at the duration), and the fractions and segments cover exactly it."""
@@ -125,19 +81,7 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
         assert sum(L["missions_ended"].values()) == len(rs)
 
 
-def test_tiny_lights_policy(tiny):
-    first, _ = tiny
-    for name in ("mpc", "nn"):
-        lp = first["lights"][name]
-        # on this very coarse grid (25 x 25 x 16) the BRTs carry a large numerical error, so
-        # the no-collision claim is not asserted here (see the issue notes); the policy must
-        # run, report, and really switch the lights off for part of the time
-        assert isinstance(lp["collisions"], int) and isinstance(lp["always_on_collisions"], int)
-        assert 0.0 < lp["lights_on_fraction"] < 1.0
-    check_missions(first["lights"], first["run_dir"], rover.RoverConfig().goal_radius)
-
-
-# ~2 min on 2 cores: the whole `rover --quick` (the issue's acceptance run), in the default suite
+# ~3 min on 2 cores: the whole `rover --quick` (the issue's acceptance run) and its cached rerun, in the default suite
 def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     import json
     import os
@@ -153,6 +97,9 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for key in ("brt_volume", "mc", "adversarial", "counterexamples", "lights", "nn_mse", "timings"):
         assert key in s, key
     assert set(s["brt_volume"]) == {"mpc", "nn"} and set(s["brt_volume"]["nn"]) == {"1.0", "2.0", "3.0", "4.0", "5.0"}
+    for v in s["brt_volume"].values():  # the tube grows with the horizon
+        vs = [v[k] for k in ("1.0", "2.0", "3.0", "4.0", "5.0")]
+        assert vs[0] > 0 and all(b >= a for a, b in zip(vs, vs[1:])), vs
     for k in ("states", "falsified", "falsified_outside_brt", "brt_not_falsified"):
         assert k in s["mc"] and k in s["adversarial"]
     assert s["mc"]["samples"] == 100 and s["adversarial"]["iterations"] > 0
@@ -184,6 +131,14 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
         assert 0 <= sp[b]["outside_steps"] <= sp[b]["steps_to_min"] and sp[b]["max_excess"] >= 0
         assert (sp[b]["outside_steps"] > 0) == (sp[b]["max_excess"] > 1e-3)
     assert set(s["counterexamples"]) == {"mpc", "nn"}
+    # counterexamples are real: a rollout that collides has min l <= 0 on the simulated trajectory
+    for name in ("mpc", "nn"):
+        rs = s["rollouts"][name]
+        assert s["counterexamples"][name] == sum(r["collided"] for r in rs)
+        for r in rs:
+            assert r["collided"] == (r["min_l"] <= 0)
+            if r["value_x0"] > 0.3:  # clearly safe start: the worst case must not collide
+                assert not r["collided"]
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the
     # lights policy (worst-case errors while the lights are off) never collides
     assert s["nn_nominal"]["collisions"] == 0 and s["nn_nominal"]["reached_goal"] == 6
@@ -194,9 +149,18 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     check_missions(s["lights"], "run", rover.RoverConfig().goal_radius)
     assert all(s["lights"][n]["missions_ended"].get("goal", 0) >= 3 for n in ("mpc", "nn"))
     assert s["nn_mse"] > 0 and s["timings"]["total_s"] > 0
-    for f in ("report.html", "summary.json", "brts.png", "monte_carlo.png", "lights.png", "nn_bounds.png",
-              "solver_path.png"):
+    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "lights.png",
+              "lights_runs.json", "nn_bounds.png", "solver_path.png"):
         assert os.path.isfile(os.path.join("run", f)), f
+    # the rerun with the same config reads the MPC table, the NN and its control set from the
+    # cache (runs/cache under the working directory) and gives the same answer
+    assert s["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}
+    res2 = CliRunner().invoke(app, ["rover", "--quick", "--json", "--out", "run2", "--scheduler", "inprocess"])
+    assert res2.exit_code == 0, res2.output
+    s2 = json.loads(res2.stdout)
+    assert s2["cache"] == {"mpc_table": "hit", "nn": "hit", "control_set_nn": "hit"}
+    assert s2["brt_volume"] == s["brt_volume"] and s2["nn_mse"] == s["nn_mse"]
+    assert s2["mc"] == s["mc"] and s2["counterexamples"] == s["counterexamples"]
 
 
 @pytest.mark.slow  # ~6 min on 2 cores: the full default MPC table and NN training (with DAgger)
