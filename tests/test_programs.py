@@ -37,15 +37,24 @@ def test_a_folder_others_may_write_is_refused(tmp_path):
 _KEYS = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
 
 
-def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path):
+def test_new_folder_is_private_and_the_session_cache_is_used(tmp_path, monkeypatch):
     # a folder it creates is the user's alone, and the settings keep every program
     saved = {k: getattr(jax.config, k) for k in _KEYS}
+    for k in _KEYS:  # restored after the test (monkeypatch records them now)
+        monkeypatch.setenv(k.upper(), os.environ.get(k.upper(), "placeholder"))
     d = tmp_path / "new" / "xla"
     try:
         assert programs.persistent_compilation_cache(str(d)) is True
         assert stat.S_IMODE(os.stat(d).st_mode) & 0o077 == 0
         assert jax.config.jax_compilation_cache_dir == str(d)
         assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+        # worker processes started from here (a local Dask cluster) read the same settings
+        import subprocess
+        import sys
+
+        probe = "import jax; print(jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)"
+        got = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.split()
+        assert got == [str(d), "0.0"]
     finally:
         for k, v in saved.items():
             jax.config.update(k, v)

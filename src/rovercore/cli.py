@@ -34,11 +34,11 @@ SCHEDULER_HELP = ("Where sweeps, tiles and batches run: auto (DASK_SCHEDULER_ADD
 RESUME_HELP = "Reuse the finished units in --out (a run that was stopped part-way) and compute only the rest."
 
 
-def _run_case(run, cfg, out):
+def _run_case(run, cfg, out, compile_cache: bool):
     """Run a case study; bad input and failed units become clear errors (exit 2 / 3)."""
     from .parallel import UnitFailed
 
-    if getattr(cfg, "cache_dir", None) is not None:
+    if compile_cache:
         # compiled programs too: a rerun skips most of its XLA compilation (rover --quick: 154 -> 44 s)
         from .programs import default_compilation_cache_dir, persistent_compilation_cache
 
@@ -69,6 +69,8 @@ def _out_option(name: str):
 
 
 JSON_OPTION = typer.Option(False, "--json", help="Print the summary as JSON.")
+NO_COMPILE_CACHE_HELP = ("Compile every program afresh (compiled ones are kept in ~/.cache/rovercore/xla, or "
+                         "$ROVERCORE_XLA_CACHE; 'off' there for never).")
 NO_CACHE_HELP = ("Recompute the cached artefacts (MPC table or labels, the NN) and compile every program "
                  "afresh (compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCORE_XLA_CACHE).")
 
@@ -110,6 +112,7 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             out: Optional[str] = _out_option("taxinet"),
             scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
             resume: bool = typer.Option(False, "--resume", help=RESUME_HELP),
+            no_cache: bool = typer.Option(False, "--no-cache", help=NO_COMPILE_CACHE_HELP),
             as_json: bool = JSON_OPTION):
     """Aircraft taxiing (TaxiNet): verification across error coverage, error budget, robust design."""
 
@@ -131,7 +134,7 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
     if quick:
         cfg = case.quick(cfg)
     out = _out(out, resume, "taxinet")
-    result = _run_case(case.run, cfg, out)
+    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
     if as_json:
         typer.echo(json.dumps(result, indent=1, default=str))
         return
@@ -187,7 +190,7 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
     if mc_states is not None:
         cfg = replace(cfg, mc_states=mc_states)
     out = _out(out, resume, "rover")
-    result = _run_case(case.run, cfg, out)
+    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
     if as_json:
         typer.echo(json.dumps(result, indent=1, default=str))
         return
@@ -230,7 +233,7 @@ def compare(quick: bool = typer.Option(False, "--quick", help="Coarser grid, few
         except ValueError:
             raise typer.BadParameter(f"--horizons must be comma-separated numbers, got {horizons!r}")
     out = _out(out, False, "compare")
-    result = _run_case(case.run, cfg, out)
+    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
     if as_json:
         typer.echo(json.dumps(result, indent=1, default=str))
         return

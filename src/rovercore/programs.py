@@ -51,7 +51,9 @@ def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> 
     (jax's own LRU bound rescans the whole folder on every write: with the thousands of
     entries of a test session that made the suite about 1.5-2x slower); None: no bound.
     jax runs what it finds there, so a folder that someone else owns or may write to is
-    refused (False, with a warning). Process-wide, and fixed by the first compilation.
+    refused (False, with a warning). Process-wide, and fixed by the first compilation; the
+    environment carries it to processes started after this call (a local Dask cluster's
+    workers), which read jax's settings from it.
     """
     import stat
     import warnings
@@ -70,6 +72,8 @@ def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> 
         prune_cache(path, max_bytes)
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
     return True
 
 
