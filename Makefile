@@ -3,6 +3,9 @@ PYTHON ?= python3.11
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# test processes (pytest-xdist, a file per worker): much of the suite is XLA compilation, which
+# runs on one core, so two workers overlap it; each worker holds its own jax (GBs in the big tests)
+TEST_WORKERS ?= 2
 
 .PHONY: demo test bench clean
 
@@ -18,7 +21,7 @@ demo: $(STAMP)
 	$(BIN)/rovercore taxinet
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q --durations=12
+	$(BIN)/python -m pytest -q --durations=12 -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/solver_vs_hj_reachability.py
