@@ -210,3 +210,34 @@ def test_soundness_report_reads_nan_margins_as_none_and_counts_off_grid_states()
     assert nan["falsified_outside_brt"] == zero["falsified_outside_brt"] == \
         zero["falsified_outside_brt_without_margin"] - zero["falsified_off_grid"]
     assert nan["falsified_off_grid"] == 1 and np.isfinite(nan["margin"])
+
+
+def test_trajectories_reuse_one_program_for_new_network_weights():
+    # DAgger rolls out a new MLP every round: its weights are arguments, not constants
+    from rovercore import programs
+    from rovercore.controllers import MLPController
+    from rovercore.systems import dubins_car
+
+    dyn = dubins_car(1.0, 1.0)
+    rng = np.random.default_rng(3)
+
+    def net(seed):
+        r = np.random.default_rng(seed)
+        ws = [(r.standard_normal((16, 4)), r.standard_normal(16)), (r.standard_normal((1, 16)) / 4, np.zeros(1))]
+        return MLPController(ws, ("relu", "identity"), 3, (2,), u_lo=[-1.0], u_hi=[1.0])
+
+    class Opaque:  # not a pytree: the program closes over it
+        def __init__(self, inner):
+            self.inner = inner
+
+        def one(self, xhat):
+            return self.inner.one(xhat)
+
+    x0 = rng.uniform([0, -2, -3], [5, 2, 3], (7, 3))
+    a, b = net(0), net(1)
+    xa = falsify.trajectories(dyn, a, x0, 1.0, 0.05)
+    xb = falsify.trajectories(dyn, b, x0, 1.0, 0.05)
+    run = [p for k, (p, objs) in programs._PROGRAMS.items() if k[0] == "trajectories" and objs == (dyn,)]
+    assert len(run) == 1 and run[0]._cache_size() == 1  # one program, compiled once for both networks
+    assert not np.allclose(xa, xb)  # and really used its own weights
+    np.testing.assert_allclose(xb, falsify.trajectories(dyn, Opaque(b), x0, 1.0, 0.05), atol=1e-5)

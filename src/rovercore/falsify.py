@@ -113,16 +113,27 @@ def trajectories(dynamics, controller, x0s, duration: float, dt: float, errors=N
     errors = jnp.asarray(errors, jnp.float32)
     if errors.shape != (x0s.shape[0], K, x0s.shape[1]):
         raise ValueError(f"errors must be (B, K, n) = {(x0s.shape[0], K, x0s.shape[1])}, got {errors.shape}")
-    step = _closed_loop_step(dynamics, controller)
 
-    def one(x0, es):
-        def body(x, e):
-            x = step(x, e, dt)
-            return x, x
+    def rollouts(ctrl, x0s, errors):
+        step = _closed_loop_step(dynamics, ctrl)
 
-        return jnp.concatenate([x0[None], jax.lax.scan(body, x0, es)[1]], 0)
+        def one(x0, es):
+            def body(x, e):
+                x = step(x, e, dt)
+                return x, x
 
-    return np.asarray(jax.jit(jax.vmap(one))(x0s, errors))
+            return jnp.concatenate([x0[None], jax.lax.scan(body, x0, es)[1]], 0)
+
+        return jax.vmap(one)(x0s, errors)
+
+    leaves, treedef = jax.tree_util.tree_flatten(controller)
+    if len(leaves) == 1 and leaves[0] is controller:  # not a pytree (a table): a constant of the program
+        run = program("trajectories", (dynamics, controller), (K, float(dt)),
+                      lambda: jax.jit(lambda x, e: rollouts(controller, x, e)))
+        return np.asarray(run(x0s, errors))
+    # a pytree controller (an MLP) is an argument: new weights (DAgger's rounds) reuse the program
+    run = program("trajectories", (dynamics,), (K, float(dt), treedef), lambda: jax.jit(rollouts))
+    return np.asarray(run(controller, x0s, errors))
 
 
 def _hash32(h):
