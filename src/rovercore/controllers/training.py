@@ -119,8 +119,10 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
 
     step = jax.jit(_step)
 
+    # the data are arguments: closed over, they would be constants of the program (tens of MB
+    # compiled into it, and into every entry of the on-disk compilation cache)
     @jax.jit
-    def epoch_scan(p, s, batches):
+    def epoch_scan(p, s, Fn, Yn, batches):
         def body(c, idx):
             p, s, _ = _step(*c, Fn[idx], Yn[idx])
             return (p, s), None
@@ -140,7 +142,7 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
         order = tr_idx[np.random.default_rng(seed + 1 + epoch).permutation(len(tr_idx))]
         full = len(order) // batch_size * batch_size
         if full:
-            params, state = epoch_scan(params, state, jnp.asarray(order[:full].reshape(-1, batch_size)))
+            params, state = epoch_scan(params, state, Fn, Yn, jnp.asarray(order[:full].reshape(-1, batch_size)))
         if full < len(order):  # the last, partial minibatch
             idx = order[full:]
             params, state, _ = step(params, state, Fn[idx], Yn[idx])
