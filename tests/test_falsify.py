@@ -237,7 +237,7 @@ def test_trajectories_reuse_one_program_for_new_network_weights():
     a, b = net(0), net(1)
     xa = falsify.trajectories(dyn, a, x0, 1.0, 0.05)
     xb = falsify.trajectories(dyn, b, x0, 1.0, 0.05)
-    run = [p for k, (p, objs) in programs._PROGRAMS.items() if k[0] == "trajectories" and objs == (dyn,)]
+    run = [p for k, (p, objs) in programs._PROGRAMS.items() if k[0] == "trajectories" and objs[0] is dyn]
     assert len(run) == 1 and run[0]._cache_size() == 1  # one program, compiled once for both networks
     assert not np.allclose(xa, xb)  # and really used its own weights
     np.testing.assert_allclose(xb, falsify.trajectories(dyn, Opaque(b), x0, 1.0, 0.05), atol=1e-5)
