@@ -69,10 +69,10 @@ def _out_option(name: str):
 
 
 JSON_OPTION = typer.Option(False, "--json", help="Print the summary as JSON.")
-NO_COMPILE_CACHE_HELP = ("Compile every program afresh (compiled ones are kept in ~/.cache/rovercore/xla, or "
-                         "$ROVERCORE_XLA_CACHE; 'off' there for never).")
+_COMPILED_WHERE = "compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCORE_XLA_CACHE"
+NO_COMPILE_CACHE_HELP = f"Compile every program afresh ({_COMPILED_WHERE}; 'off' there for never)."
 NO_CACHE_HELP = ("Recompute the cached artefacts (MPC table or labels, the NN) and compile every program "
-                 "afresh (compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCORE_XLA_CACHE).")
+                 f"afresh ({_COMPILED_WHERE}).")
 
 
 def _units_line(u: dict) -> str:
