@@ -160,7 +160,8 @@ def save_dataset(ds, path) -> str:
     final, tmp = atomic_path(path)
     try:
         if final.endswith(".zarr"):
-            ds.to_zarr(tmp, mode="w")
+            # not consolidated: zarr 3 warns that consolidated metadata is outside its spec
+            ds.to_zarr(tmp, mode="w", consolidated=False)
             atomic_write_dir(tmp, final)
         elif final.endswith(".nc"):
             ds.to_netcdf(tmp, engine="h5netcdf")
@@ -181,5 +182,5 @@ def open_dataset(path):
     if not os.path.exists(path):
         raise FileNotFoundError(f"no saved result at {path!r}")
     if path.endswith(".zarr"):
-        return xr.open_zarr(path).load()
+        return xr.open_zarr(path, consolidated=False).load()  # reads consolidated stores too
     return xr.load_dataset(path, engine="h5netcdf")
