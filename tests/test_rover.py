@@ -81,6 +81,48 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
         assert sum(L["missions_ended"].values()) == len(rs)
 
 
+def check_saved(s: dict, run_dir: str) -> None:
+    """The run directory's data files reload and agree with the summary; the saved error
+    signals, replayed on the MPC table, really drive the rover into an obstacle."""
+    import json
+    import os
+
+    import xarray as xr
+
+    from rovercore import falsify, verification
+    from rovercore.systems import dubins_car
+
+    sv = s["saved"]
+    for name in ("mpc", "nn"):
+        for T in ("1", "2", "3", "4", "5"):
+            v = verification.load(os.path.join(run_dir, sv[f"brt_{name}_T{T}"]))
+            assert v.horizon == float(T) and not v.exact
+            assert v.volume(0.0) == pytest.approx(s["brt_volume"][name][f"{T}.0"], rel=1e-6)
+    f = np.load(os.path.join(run_dir, sv["falsification"]))  # no pickles: allow_pickle stays False
+    assert len(f["states"]) == s["mc"]["states"]
+    assert int((f["min_l_monte_carlo"] <= 0).sum()) == s["mc"]["falsified"]
+    assert int((f["min_l_adversarial"] <= 0).sum()) == s["adversarial"]["falsified"]
+    assert int((f["min_l_monte_carlo_10"] <= 0).sum()) == s["mc"]["snapshots_falsified"]["10"]
+    idx, errs = f["falsified_index"], f["errors"]
+    assert len(idx) >= s["adversarial"]["falsified"] and errs.shape[:1] == idx.shape and errs.shape[2] == 3
+    meta = json.loads(str(f["meta"]))
+    table, hit = rover.mpc_table(rover.quick())
+    assert hit
+    dyn = dubins_car(1.0, 1.0)
+    replay = jax.jit(jax.vmap(lambda x0, e: falsify.simulate(dyn, table, rover.failure, x0, e, meta["dt"])[0]))
+    m = np.asarray(replay(jnp.asarray(f["states"][idx]), jnp.asarray(errs)))
+    assert np.all(m <= 0), m.max()
+    # the error stays in its box: |e_k| <= rate * t_k at the step's start
+    t = np.arange(errs.shape[1]) * meta["dt"]
+    assert np.all(np.abs(errs) <= np.asarray(meta["error_rate"]) * t[:, None] + 1e-6)
+    for name in ("mpc", "nn"):
+        ds = xr.load_dataset(os.path.join(run_dir, sv[f"lights_{name}"]), engine="h5netcdf")
+        d, v_on = ds["lights_off_duration"].values, ds["lights_on_value"].values
+        taus = json.loads(ds.attrs["taus"])
+        assert set(np.unique(d).tolist()) <= {0.0, *taus} and (d > 0).any()
+        assert np.all(d[v_on <= 0] == 0)  # inside the lights-on BRT no lights-off time is safe
+
+
 # ~3 min on 2 cores: the whole `rover --quick` (the issue's acceptance run) and its cached rerun, in the default suite
 def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     import json
@@ -152,6 +194,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "lights.png",
               "lights_runs.json", "nn_bounds.png", "solver_path.png"):
         assert os.path.isfile(os.path.join("run", f)), f
+    check_saved(s, "run")
     # the rerun with the same config reads the MPC table, the NN and its control set from the
     # cache (runs/cache under the working directory) and gives the same answer
     assert s["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}

@@ -380,7 +380,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
                        "goal_radius_m": cfg.goal_radius},
         "rollouts": ces,
-        "lights": {k: {kk: vv for kk, vv in v.items() if kk != "runs"} for k, v in lights.items()},
+        "lights": {k: {kk: vv for kk, vv in v.items() if kk not in ("runs", "maps")} for k, v in lights.items()},
         "cache": {"mpc_table": "hit" if hit else "computed", "nn": "hit" if nn_hit else "computed",
                   "control_set_nn": "hit" if cs_hits["nn"] else "computed"},
         "answer": {"mpc": sets["mpc"].method, "nn": sets["nn"].method},
@@ -404,6 +404,13 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         if lights:
             figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL))
             cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
+        summary["saved"] = rep.write_results(
+            out, vers, {"monte_carlo": mc, "value_guided": vg, "adversarial": adv, "best": best},
+            ver.at(states, 0.0, out_of_bounds="nan"), lights, grid,
+            {"controller": "mpc", "horizon": T_max, "theta": 0.0, "error_rate": list(cfg.error_rate),
+             "samples": cfg.mc_samples, "adversarial_iterations": cfg.adversarial_iterations})
+        if lights:
+            summary["saved"]["lights_runs"] = "lights_runs.json"
         summary["timings"]["report_s"] = time.perf_counter() - t0
         rep.write_html(out, summary, figs)
         cache.save_json(summary, os.path.join(out, "summary.json"))
@@ -688,6 +695,9 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     res.raise_failed()
     vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
+    d_map = np.zeros(grid.shape, np.float32)
+    for tau in taus:  # ascending: the largest tau whose BRT leaves x out wins
+        d_map = np.where(np.asarray(vers[tau].value.values[-1]) > 0, np.float32(tau), d_map)
     sim = simulate_lights(dyn, ctrl, np.asarray(cfg.error_rate, np.float32), taus, vers, STARTS,
                           cfg.lights_duration, cfg.dt, GOAL, cfg.goal_radius)
     runs = sim["runs"]
@@ -706,5 +716,7 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
             "runs": runs,
             "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
             "always_on_collisions": int(sum(always_on)), "always_on_fraction": 1.0, "taus": taus,
+            # grid arrays for the run directory (not the JSON summary)
+            "maps": {"lights_off_duration": d_map, "lights_on_value": v_on},
             "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "
                     "the lights-off BRTs: the lights-on BRT inflated by one cell diagonal x |grad V|"}

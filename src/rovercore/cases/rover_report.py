@@ -1,6 +1,7 @@
-"""Figures and the HTML report of the rover case (``rovercore.cases.rover``).
+"""Figures, data files and the HTML report of the rover case (``rovercore.cases.rover``).
 
-Every figure is written through a temporary name and a rename (``cache.save_figure``).
+Every file is written through a temporary name and a rename (``cache.save_figure``,
+``cache.save_npz``, ``value.save_dataset``).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import numpy as np
 
 from . import cache
 
-__all__ = ["figure_nn", "figure_mc", "figure_lights", "write_html"]
+__all__ = ["figure_nn", "figure_mc", "figure_lights", "write_results", "write_html"]
 
 
 def _plt():
@@ -165,6 +166,66 @@ def figure_lights(out, lights: dict, obstacles, goal) -> str:
     return cache.save_figure(fig, os.path.join(out, "lights.png"))
 
 
+def write_results(out, vers: dict, falsifiers: dict, brt_slice, lights: dict, grid, meta: dict) -> dict:
+    """The run's numbers as data beside the figures (no pickles: zarr, netCDF, npz).
+
+    * ``values/<controller>_T<T>.zarr`` for every (controller, T) of ``vers``: the
+      Verification (V over solver time s = t - T, horizon, exact or conservative, control
+      set, scheme and grid in its attributes); ``rovercore.verification.load`` reads it back.
+    * ``falsification.npz``: the theta = 0 slice's ``states`` (B, 3), ``value`` (B,) V(x, 0)
+      of the reported T-max MPC BRT, ``min_l_<falsifier>`` (B,) for each falsifier (Monte Carlo
+      also ``min_l_monte_carlo_<N>`` at its snapshots), and for the F states the best of
+      them falsified: ``falsified_index`` (F,) and ``errors`` (F, K, 3), the error signal held
+      over each step of ``dt`` that drives the true state into failure (replayable with
+      ``falsify.simulate``); ``meta``: JSON text.
+    * ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
+      tau whose lights-off BRT leaves x out, 0 if none) and ``lights_on_value`` V of the
+      lights-on BRT at t = 0.
+
+    ``falsifiers``: {name: Falsification} on the same states, the best of them last under
+    the key "best". Returns {what: path relative to ``out``}.
+    """
+    import json
+
+    import xarray as xr
+
+    from ..value import save_dataset
+
+    saved = {}
+    for (name, T), ver in vers.items():
+        rel = os.path.join("values", f"{name}_T{T:g}.zarr")
+        ver.save(os.path.join(out, rel))
+        saved[f"brt_{name}_T{T:g}"] = rel
+    best = falsifiers["best"]
+    arrays = {"states": np.asarray(best.states, np.float32), "value": np.asarray(brt_slice, np.float32)}
+    for name, f in falsifiers.items():
+        if name == "best":
+            continue
+        arrays[f"min_l_{name}"] = np.asarray(f.min_l, np.float32)
+        for N, m in f.snapshots.items():
+            arrays[f"min_l_{name}_{N}"] = np.asarray(m, np.float32)
+    idx = np.flatnonzero(best.falsified)
+    arrays["falsified_index"] = idx
+    arrays["errors"] = np.asarray(best.errors, np.float32)[idx] if best.errors.ndim == 3 \
+        else np.zeros((0, 0, best.states.shape[1]), np.float32)
+    arrays["meta"] = np.asarray(json.dumps({**meta, "dt": best.dt, "best_of": best.method,
+                                            "falsified": "min_l <= 0 on the simulated trajectory"}))
+    cache.save_npz(arrays, os.path.join(out, "falsification.npz"))
+    saved["falsification"] = "falsification.npz"
+    dims = tuple(f"x{i}" for i in range(grid.ndim))
+    coords = {d: a for d, a in zip(dims, grid.axes)}
+    for name, L in lights.items():
+        m = L["maps"]
+        ds = xr.Dataset({"lights_off_duration": (dims, np.asarray(m["lights_off_duration"], np.float32)),
+                         "lights_on_value": (dims, np.asarray(m["lights_on_value"], np.float32))}, coords=coords)
+        ds.attrs.update(grid=json.dumps(grid.describe()), taus=json.dumps(L["taus"]), rule=L["rule"],
+                        units="lights_off_duration in s; x0, x1 in m, x2 in rad")
+        rel = f"lights_{name}.nc"
+        save_dataset(ds, os.path.join(out, rel))
+        saved[f"lights_{name}"] = rel
+    return saved
+
+
 def write_html(out, summary: dict, figures: list[str]) -> str:
     esc = html.escape
     vol = summary["brt_volume"]
@@ -229,6 +290,7 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
             f"{b['controller']} " + (f"T = {b['horizon']} s" if "horizon" in b else "lights on" if b.get("lights_on")
                                      else f"lights-off tau = {b['lights_off_tau']} s") + f" (min V {b['min_value']:.3g})"
             for b in bad)) + "</p>")
+    saved = "".join(f"<li>{esc(k)}: <code>{esc(v)}</code></li>" for k, v in summary.get("saved", {}).items())
     t = summary["timings"]
     imgs = "".join(f'<p><img src="{esc(os.path.basename(f))}" style="max-width:100%"></p>' for f in figures)
     doc = f"""<!doctype html><html><head><meta charset="utf-8"><title>rovercore rover</title>
@@ -254,6 +316,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 {summary['nn_nominal']['reached_goal']} of 6 runs reach the goal, {summary['nn_nominal']['collisions']} collide.</p>
 <h2>Lights policy</h2><ul>{lights}</ul>
 {imgs}
+<h2>Data</h2><ul>{saved}</ul>
 <p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
     path = os.path.join(out, "report.html")
     with open(path + ".tmp", "w") as fh:
