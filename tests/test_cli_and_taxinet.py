@@ -22,7 +22,7 @@ def test_taxinet_bound_json_small_grid(tmp_path):
     r = runner.invoke(app, ["taxinet", "--grid", "41,41", "--bounds", "1.0,0.05", "--no-design", "--json",
                             "--out", str(tmp_path / "run")])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.output)
+    out = json.loads(r.stdout)  # the JSON alone on stdout (progress goes to stderr)
     assert out["safe"] == [out["value_x0"][0] > 0]
     assert out["grid"]["shape"] == [41, 41] and out["exact"] is True
 

@@ -127,6 +127,7 @@ def check_saved(s: dict, run_dir: str) -> None:
 def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     import json
     import os
+    import re
 
     from typer.testing import CliRunner
 
@@ -136,6 +137,9 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     res = CliRunner().invoke(app, ["rover", "--quick", "--json", "--out", "run", "--scheduler", "inprocess"])
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
+    # with --json too, every stage's time is printed as it finishes (on stderr)
+    for stage in ("mpc table", "nn training", "monte carlo", "adversarial", "lights"):
+        assert re.search(rf"(?:^|\r)  {stage}: \d+\.\d s$", res.stderr, re.M), (stage, res.stderr[-2000:])
     for key in ("brt_volume", "mc", "adversarial", "counterexamples", "lights", "nn_mse", "timings"):
         assert key in s, key
     assert set(s["brt_volume"]) == {"mpc", "nn"} and set(s["brt_volume"]["nn"]) == {"1.0", "2.0", "3.0", "4.0", "5.0"}

@@ -68,7 +68,8 @@ def _out_option(name: str):
     return typer.Option(None, "--out", help=f"Run directory (default runs/{name}-<time>).")
 
 
-JSON_OPTION = typer.Option(False, "--json", help="Print the summary as JSON.")
+JSON_OPTION = typer.Option(False, "--json",
+                           help="Print the summary as JSON on stdout (progress and stage times stay on stderr).")
 _COMPILED_WHERE = "compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCORE_XLA_CACHE"
 NO_COMPILE_CACHE_HELP = f"Compile every program afresh ({_COMPILED_WHERE}; 'off' there for never)."
 NO_CACHE_HELP = ("Recompute the cached artefacts (MPC table or labels, the NN) and compile every program "
@@ -129,8 +130,7 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
                              max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
                              he_in_degrees=not he_radians, design=design,
                              design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
-                             design_coverage=design_coverage, scheduler=scheduler, resume=resume,
-                             progress=not as_json)
+                             design_coverage=design_coverage, scheduler=scheduler, resume=resume)
     if quick:
         cfg = case.quick(cfg)
     out = _out(out, resume, "taxinet")
@@ -181,7 +181,7 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
 
     from .cases import rover as case
 
-    cfg = case.RoverConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache", scheduler=scheduler,
+    cfg = case.RoverConfig(cache_dir=None if no_cache else "runs/cache", scheduler=scheduler,
                            resume=resume)
     if quick:
         cfg = case.quick(cfg)
@@ -224,7 +224,7 @@ def compare(quick: bool = typer.Option(False, "--quick", help="Coarser grid, few
 
     from .cases import set_comparison as case
 
-    cfg = case.SetComparisonConfig(progress=not as_json, cache_dir=None if no_cache else "runs/cache")
+    cfg = case.SetComparisonConfig(cache_dir=None if no_cache else "runs/cache")
     if quick:
         cfg = case.quick(cfg)
     if horizons:
