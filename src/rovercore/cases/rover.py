@@ -402,7 +402,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         if solver_path is not None:
             figs.append(rep.figure_solver_path(out, *solver_path, OBSTACLES, GOAL))
         if lights:
-            figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL))
+            figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL, grid))
             cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
         summary["saved"] = rep.write_results(
             out, vers, {"monte_carlo": mc, "value_guided": vg, "adversarial": adv, "best": best},

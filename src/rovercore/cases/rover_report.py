@@ -141,11 +141,20 @@ def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
     return cache.save_figure(fig, os.path.join(out, "solver_path.png"))
 
 
-def figure_lights(out, lights: dict, obstacles, goal) -> str:
-    """Lights-policy rollouts (worst-case errors while off); yellow dots: lights switched on."""
+def figure_lights(out, lights: dict, obstacles, goal, grid=None) -> str:
+    """Lights-policy rollouts (worst-case errors while off); yellow dots: lights switched on.
+    With ``grid``, the background is d(x), the longest safe lights-off time, on the theta
+    slice nearest 0 (the rollouts' headings vary: a guide, not their d)."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(lights), figsize=(7 * len(lights), 4.2), squeeze=False, layout="constrained")
     for ax, (name, L) in zip(axes.flat, lights.items()):
+        if grid is not None and "maps" in L:
+            k0 = int(np.argmin(np.abs(np.asarray(grid.axes[2]))))
+            d = np.asarray(L["maps"]["lights_off_duration"])[:, :, k0]
+            im = ax.pcolormesh(grid.axes[0], grid.axes[1], d.T, shading="nearest", cmap="Blues", vmin=0,
+                               vmax=max(L["taus"]))
+            fig.colorbar(im, ax=ax, shrink=0.8,
+                         label=f"safe lights-off time d(x) (s), θ = {float(grid.axes[2][k0]):.2f}")
         _scene(ax, obstacles, goal, plt)
         for k, r in enumerate(L["runs"]):
             x = np.asarray(r["x"])
