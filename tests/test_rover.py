@@ -97,7 +97,7 @@ def check_saved(s: dict, run_dir: str) -> None:
         for T in ("1", "2", "3", "4", "5"):
             v = verification.load(os.path.join(run_dir, sv[f"brt_{name}_T{T}"]))
             assert v.horizon == float(T) and not v.exact
-            assert v.volume(0.0) == pytest.approx(s["brt_volume"][name][f"{T}.0"], rel=1e-6)
+            assert v.volume(0.0) == s["brt_volume"][name][f"{T}.0"]  # the same float32 values
     f = np.load(os.path.join(run_dir, sv["falsification"]))  # no pickles: allow_pickle stays False
     assert len(f["states"]) == s["mc"]["states"]
     assert int((f["min_l_monte_carlo"] <= 0).sum()) == s["mc"]["falsified"]

@@ -101,13 +101,7 @@ class ValueFunction:
 
     # ---------------------------------------------------------------- storage
     def to_xarray(self, name: str = "value"):
-        import xarray as xr
-
-        dims = ("time",) + tuple(f"x{i}" for i in range(self.grid.ndim))
-        coords = {"time": np.asarray(self.times, float)}
-        coords.update({f"x{i}": a for i, a in enumerate(self.grid.axes)})
-        ds = xr.Dataset({name: (dims, np.asarray(self.values))}, coords=coords)
-        ds.attrs["grid"] = json.dumps(self.grid.describe())
+        ds = grid_dataset(self.grid, {name: np.asarray(self.values)}, time=np.asarray(self.times, float))
         ds.attrs["metadata"] = json.dumps(self.metadata, default=_json_default)
         return ds
 
@@ -121,6 +115,19 @@ class ValueFunction:
     def save(self, path: str | os.PathLike) -> str:
         """Write to netCDF (.nc) or zarr (.zarr), atomically (temporary name, then rename)."""
         return save_dataset(self.to_xarray(), path)
+
+
+def grid_dataset(grid: Grid, arrays: dict, time=None):
+    """An xarray Dataset of arrays on ``grid`` (dims x0 .. x{n-1}, preceded by "time" when
+    ``time`` (S,) is given), with the grid's description in its attributes."""
+    import xarray as xr
+
+    dims = (() if time is None else ("time",)) + tuple(f"x{i}" for i in range(grid.ndim))
+    coords = {} if time is None else {"time": time}
+    coords.update({f"x{i}": a for i, a in enumerate(grid.axes)})
+    ds = xr.Dataset({k: (dims, v) for k, v in arrays.items()}, coords=coords)
+    ds.attrs["grid"] = json.dumps(grid.describe())
+    return ds
 
 
 def load_value_function(path) -> ValueFunction:

@@ -403,14 +403,11 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             figs.append(rep.figure_solver_path(out, *solver_path, OBSTACLES, GOAL))
         if lights:
             figs.append(rep.figure_lights(out, lights, OBSTACLES, GOAL, grid))
-            cache.save_json({k: v["runs"] for k, v in lights.items()}, os.path.join(out, "lights_runs.json"))
         summary["saved"] = rep.write_results(
-            out, vers, {"monte_carlo": mc, "value_guided": vg, "adversarial": adv, "best": best},
+            out, vers, {"monte_carlo": mc, "value_guided": vg, "adversarial": adv}, best,
             ver.at(states, 0.0, out_of_bounds="nan"), lights, grid,
             {"controller": "mpc", "horizon": T_max, "theta": 0.0, "error_rate": list(cfg.error_rate),
              "samples": cfg.mc_samples, "adversarial_iterations": cfg.adversarial_iterations})
-        if lights:
-            summary["saved"]["lights_runs"] = "lights_runs.json"
         summary["timings"]["report_s"] = time.perf_counter() - t0
         rep.write_html(out, summary, figs)
         cache.save_json(summary, os.path.join(out, "summary.json"))

@@ -175,63 +175,59 @@ def figure_lights(out, lights: dict, obstacles, goal, grid=None) -> str:
     return cache.save_figure(fig, os.path.join(out, "lights.png"))
 
 
-def write_results(out, vers: dict, falsifiers: dict, brt_slice, lights: dict, grid, meta: dict) -> dict:
-    """The run's numbers as data beside the figures (no pickles: zarr, netCDF, npz).
+def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: dict, grid, meta: dict) -> dict:
+    """The run's numbers as data beside the figures (no pickles: zarr, netCDF, npz, JSON).
 
     * ``values/<controller>_T<T>.zarr`` for every (controller, T) of ``vers``: the
       Verification (V over solver time s = t - T, horizon, exact or conservative, control
       set, scheme and grid in its attributes); ``rovercore.verification.load`` reads it back.
     * ``falsification.npz``: the theta = 0 slice's ``states`` (B, 3), ``value`` (B,) V(x, 0)
-      of the reported T-max MPC BRT, ``min_l_<falsifier>`` (B,) for each falsifier (Monte Carlo
-      also ``min_l_monte_carlo_<N>`` at its snapshots), and for the F states the best of
-      them falsified: ``falsified_index`` (F,) and ``errors`` (F, K, 3), the error signal held
-      over each step of ``dt`` that drives the true state into failure (replayable with
+      of the reported T-max MPC BRT, ``min_l_<falsifier>`` (B,) for each of ``falsifiers``
+      ({name: Falsification} on the same states; Monte Carlo also ``min_l_monte_carlo_<N>``
+      at its snapshots), and for the F states that ``best`` (their best_of) falsified:
+      ``falsified_index`` (F,) and ``errors`` (F, K, 3), the error signal held over each step
+      of ``dt`` that drives the true state into failure (replayable with
       ``falsify.simulate``); ``meta``: JSON text.
     * ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
       tau whose lights-off BRT leaves x out, 0 if none) and ``lights_on_value`` V of the
-      lights-on BRT at t = 0.
+      lights-on BRT at t = 0; ``lights_runs.json``: the lights policy's runs.
 
-    ``falsifiers``: {name: Falsification} on the same states, the best of them last under
-    the key "best". Returns {what: path relative to ``out``}.
+    Returns {what: path relative to ``out``}.
     """
     import json
 
-    import xarray as xr
-
-    from ..value import save_dataset
+    from ..value import grid_dataset, save_dataset
 
     saved = {}
     for (name, T), ver in vers.items():
         rel = os.path.join("values", f"{name}_T{T:g}.zarr")
         ver.save(os.path.join(out, rel))
         saved[f"brt_{name}_T{T:g}"] = rel
-    best = falsifiers["best"]
+    if best.errors.ndim != 3:
+        raise ValueError("write_results needs the error signals of the best falsifier (keep_errors)")
     arrays = {"states": np.asarray(best.states, np.float32), "value": np.asarray(brt_slice, np.float32)}
     for name, f in falsifiers.items():
-        if name == "best":
-            continue
         arrays[f"min_l_{name}"] = np.asarray(f.min_l, np.float32)
         for N, m in f.snapshots.items():
             arrays[f"min_l_{name}_{N}"] = np.asarray(m, np.float32)
     idx = np.flatnonzero(best.falsified)
     arrays["falsified_index"] = idx
-    arrays["errors"] = np.asarray(best.errors, np.float32)[idx] if best.errors.ndim == 3 \
-        else np.zeros((0, 0, best.states.shape[1]), np.float32)
+    arrays["errors"] = np.asarray(best.errors, np.float32)[idx]
     arrays["meta"] = np.asarray(json.dumps({**meta, "dt": best.dt, "best_of": best.method,
                                             "falsified": "min_l <= 0 on the simulated trajectory"}))
     cache.save_npz(arrays, os.path.join(out, "falsification.npz"))
     saved["falsification"] = "falsification.npz"
-    dims = tuple(f"x{i}" for i in range(grid.ndim))
-    coords = {d: a for d, a in zip(dims, grid.axes)}
     for name, L in lights.items():
         m = L["maps"]
-        ds = xr.Dataset({"lights_off_duration": (dims, np.asarray(m["lights_off_duration"], np.float32)),
-                         "lights_on_value": (dims, np.asarray(m["lights_on_value"], np.float32))}, coords=coords)
-        ds.attrs.update(grid=json.dumps(grid.describe()), taus=json.dumps(L["taus"]), rule=L["rule"],
+        ds = grid_dataset(grid, {k: np.asarray(m[k], np.float32) for k in ("lights_off_duration", "lights_on_value")})
+        ds.attrs.update(taus=json.dumps(L["taus"]), rule=L["rule"],
                         units="lights_off_duration in s; x0, x1 in m, x2 in rad")
         rel = f"lights_{name}.nc"
         save_dataset(ds, os.path.join(out, rel))
         saved[f"lights_{name}"] = rel
+    if lights:
+        saved["lights_runs"] = os.path.basename(cache.save_json({k: v["runs"] for k, v in lights.items()},
+                                                                os.path.join(out, "lights_runs.json")))
     return saved
 
 
