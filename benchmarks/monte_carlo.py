@@ -1,12 +1,14 @@
 """Monte Carlo falsifier throughput on the rover (MPC table controller, growing error).
 
-rovercore's ``falsify.monte_carlo`` (uniforms from a counter hash inside the rollout
-loop, the Dubins car's exact arc step, the table read as one 2^n block per lookup)
-against a straightforward JAX peer written here: one threefry key per rollout, the
-(K, n) error signal drawn up front, RK4 steps, ``Grid.interpolate`` (2^n point gathers). Both
-run the same states, samples, dt = 0.01 s and 5 s horizon in this process; printed:
-rollout steps per second, the ratio, and what the paper's default (100 x 100 states x
-10^4 samples x 500 steps) would take at the measured rate.
+rovercore's ``falsify.monte_carlo`` on its two backends: "numba" (the CPU kernel of
+``rovercore.cpu_rollouts``, with and without the speed-bound stop) and "jax" (uniforms from
+a counter hash inside the rollout loop, the Dubins car's exact arc step, the table read as
+one 2^n block per lookup), against a straightforward JAX peer written here: one threefry
+key per rollout, the (K, n) error signal drawn up front, RK4 steps, ``Grid.interpolate``
+(2^n point gathers). All run the same states, samples, dt = 0.01 s and 5 s horizon in this
+process; printed: rollout steps per second (of the full 500-step rollouts, so a stopped
+rollout counts all its steps), the ratios, and what the paper's default (100 x 100 states x
+10^4 samples x 500 steps) would take at each measured rate.
 
     python benchmarks/monte_carlo.py [--states 1000] [--samples 128]
 """
@@ -14,6 +16,7 @@ rollout steps per second, the ratio, and what the paper's default (100 x 100 sta
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import jax
@@ -71,21 +74,28 @@ def main():
     states = np.stack([rng.uniform(0, 20, S), rng.uniform(-5, 5, S), np.zeros(S)], -1).astype(np.float32)
     states = states[np.asarray(jax.vmap(rover.failure)(jnp.asarray(states))) > 0]
     S = len(states)
-    falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False)  # compile
-    t0 = time.perf_counter()
-    ours = falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False)
-    t_ours = time.perf_counter() - t0
+    steps = S * N * K
+    runs = {}
+    for label, opts in (("numba, speed bound", {"backend": "numba"}),
+                        ("numba, every step", {"backend": "numba", "speed_bound": False}),
+                        ("jax", {"backend": "jax"})):
+        # compile (and warm the replay programs) on the same shapes first
+        falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False, **opts)
+        t0 = time.perf_counter()
+        res = falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False, **opts)
+        runs[label] = (time.perf_counter() - t0, res)
     ebar = jnp.asarray(np.stack([np.asarray(err(k * dt)) for k in range(K)]), jnp.float32)
     t_peer, m_peer = peer(dyn, table, ebar, rover.failure, states, N, dt, K)
-    steps = S * N * K
-    print(f"Monte Carlo, {S} states x {N} samples x {K} steps (rover, MPC table, 2 cores)")
-    print(f"  rovercore: {steps / t_ours:.3g} steps/s ({t_ours:.1f} s); peer (threefry + RK4): "
-          f"{steps / t_peer:.3g} steps/s ({t_peer:.1f} s) -> {t_peer / t_ours:.2f}x")
-    print(f"  falsified states: rovercore {int(ours.falsified.sum())}, peer {int((m_peer <= 0).sum())} "
-          f"(different random streams; same distribution)")
+    print(f"Monte Carlo, {S} states x {N} samples x {K} steps (rover, MPC table, {os.cpu_count()} cores)")
+    print(f"  peer (threefry + RK4): {steps / t_peer:.3g} steps/s ({t_peer:.1f} s), {int((m_peer <= 0).sum())} falsified")
     full = 100 * 100 * 10_000 * K
-    print(f"  the paper's default MC ({full:.1e} steps) at this rate: {full / (steps / t_ours) / 60:.0f} min")
-
+    for label, (t, res) in runs.items():
+        print(f"  rovercore {label}: {steps / t:.3g} steps/s ({t:.1f} s) -> {t_peer / t:.2f}x the peer, "
+              f"{runs['jax'][0] / t:.2f}x rovercore jax; {int(res.falsified.sum())} falsified; "
+              f"the paper's default at this rate: {full / (steps / t) / 60:.0f} min")
+    same = [np.array_equal(runs["jax"][1].falsified, r.falsified) for r in (v[1] for v in runs.values())]
+    print(f"  falsified states identical on every rovercore backend: {all(same)} "
+          f"(same random stream; the peer's is another, same distribution)")
 
 if __name__ == "__main__":
     main()

@@ -165,7 +165,8 @@ def _ebar_schedule(error, K, dt, n):
 
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
                 dt: float = 0.01, seed: int = 0, batch: int = 32768, index_offset: int = 0,
-                stop_when_falsified: bool = True, progress: bool = True) -> Falsification:
+                stop_when_falsified: bool = True, backend: str = "auto", speed_bound: bool = True,
+                progress: bool = True) -> Falsification:
     """Uniform random errors at every step; snapshots of the running minimum at 10^k samples.
 
     ``stop_when_falsified``: a state whose running minimum is <= 0 at a snapshot gets no more
@@ -177,12 +178,23 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     (batches on Dask agree with one serial run), and ``errors`` (B, K, n), the signal of
     each state's best sample, reproduces its ``min_l`` through ``simulate``. Memory is
     O(states): the minimum runs over samples instead of keeping every sample's result.
+
+    ``backend``: "jax" (the compiled JAX rollout, any problem, any device); "numba" (the CPU
+    kernel of ``cpu_rollouts``: a table controller on the Dubins car among
+    ``failure_sets.Discs``, 4-5x faster on a CPU; an error for other problems); "auto"
+    (default): numba where it applies, is installed and JAX runs on the CPU, else jax.
+    With numba, each state's chosen sample (its lowest l in the kernel's float64 rollouts) is
+    replayed through ``simulate`` at every snapshot and min_l is that replay (the float32
+    closed loop all falsifiers share; a falsified state's saved signal reaches l <= 0 there),
+    and ``speed_bound`` stops rollouts that can no longer reach a disc (falsified counts
+    unchanged; see ``cpu_rollouts``). ``Falsification.method`` names the backend.
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
     K = int(round(horizon / dt))
     if K <= 0 or samples < 1:
         raise ValueError(f"need horizon >= dt ({dt} s) and samples >= 1, got {horizon}, {samples}")
+    kernel = _mc_backend(backend, dynamics, controller, failure, dt)
     ebar = _ebar_schedule(error, K, dt, n)
     step = _closed_loop_step(dynamics, controller)
 
@@ -203,9 +215,30 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         (_, m), _ = jax.lax.scan(body, (x0, failure(x0)), jnp.arange(K))
         return m
 
-    # one compiled program per problem (units of in_batches and repeated calls reuse it)
-    run = program("monte_carlo", (dynamics, controller, failure), (K, float(dt), int(seed), np.asarray(ebar).tobytes()),
-                  lambda: jax.jit(jax.vmap(one)))
+    settings = (K, float(dt), int(seed), np.asarray(ebar).tobytes())
+    if kernel:
+        from . import cpu_rollouts
+
+        ebar64 = np.asarray(ebar, np.float64)
+        run = lambda x, sid, j: cpu_rollouts.minima(dynamics, controller, failure, x, sid, j, seed, ebar64, dt,
+                                                    speed_bound)
+        replay_run = program("monte_carlo_replay", (dynamics, controller, failure), settings,
+                             lambda: jax.jit(jax.vmap(lambda x0, sid, j: simulate(
+                                 dynamics, controller, failure, x0, signal(sid, j), dt)[0])))
+
+        def replay(idx, js):
+            """min l of sample js of states idx, through ``simulate`` (padded shapes)."""
+            res = np.empty(len(idx), np.float32)
+            for c in range(0, len(idx), 4096):
+                i, j = idx[c:c + 4096], js[c:c + 4096]
+                pad = (1 << max(8, (len(i) - 1).bit_length())) - len(i)
+                i_p, j_p = np.concatenate([i, np.repeat(i[-1:], pad)]), np.concatenate([j, np.repeat(j[-1:], pad)])
+                res[c:c + len(i)] = np.asarray(replay_run(states[i_p], jnp.asarray(i_p + index_offset),
+                                                          jnp.asarray(j_p)))[:len(i)]
+            return res
+    else:
+        # one compiled program per problem (units of in_batches and repeated calls reuse it)
+        run = program("monte_carlo", (dynamics, controller, failure), settings, lambda: jax.jit(jax.vmap(one)))
 
     marks = []
     N = 10
@@ -213,7 +246,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         marks.append(N)
         N *= 10
     marks.append(samples)
-    min_l = np.full(B, np.inf, np.float32)
+    min_l = np.full(B, np.inf, np.float64 if kernel else np.float32)  # the chosen samples' minima
+    reported = min_l  # with the kernel: their replays through simulate
     best = np.zeros(B, np.int64)
     snaps = {}
     bar = _bar(samples, progress, "Monte Carlo (samples)")
@@ -222,7 +256,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         # between snapshots the set of states is fixed; a state falsified by a snapshot gets no
         # more samples when stop_when_falsified (the decision depends on its own samples only,
         # so batches of states still agree with one call)
-        active = np.flatnonzero(min_l > 0) if stop_when_falsified else np.arange(B)
+        active = np.flatnonzero(reported > 0) if stop_when_falsified else np.arange(B)
         per_chunk = max(1, batch // max(1, len(active)))  # samples per call when all states fit
         state_chunks = [active[c:c + batch] for c in range(0, len(active), batch)]
         j = j0
@@ -234,14 +268,17 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                 # table lookups hit nearby memory
                 st = np.repeat(sidx, S)
                 sm = np.tile(np.arange(j, j1), len(sidx))
-                # pad to a power of two (a few compiled shapes, little wasted work)
-                pad = min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
+                # pad to a power of two (a few compiled shapes, little wasted work; the kernel needs none)
+                pad = 0 if kernel else min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
                 if pad > 0:
                     st_p = np.concatenate([st, np.repeat(st[-1:], pad)])
                     sm_p = np.concatenate([sm, np.repeat(sm[-1:], pad)])
                 else:
                     st_p, sm_p = st, sm
-                out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
+                if kernel:
+                    out = run(np.asarray(states)[st_p], st_p + index_offset, sm_p)
+                else:
+                    out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
                 out = out.reshape(len(sidx), S)
                 arg = out.argmin(1)
                 m = out[np.arange(len(sidx)), arg]
@@ -250,12 +287,37 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                 best[sidx[better]] = j + arg[better]
             bar.update(j1 - j)
             j = j1
-        snaps[mark] = min_l.copy()
+        if kernel:
+            reported = reported.copy() if reported is min_l else reported
+            reported[active] = replay(active, best[active])
+        snaps[mark] = reported.astype(np.float32)
         j0 = mark
     bar.close()
     errs = np.asarray(jax.jit(jax.vmap(signal))(jnp.arange(B) + index_offset, jnp.asarray(best))) \
         if B * K * n <= 5e7 else np.empty((0,))
-    return Falsification(np.asarray(states), min_l, errs, "monte carlo", snaps, dt)
+    method = "monte carlo" + (f" (numba CPU kernel{', speed-bound stop' if speed_bound else ''}; "
+                              "chosen samples replayed through simulate)" if kernel else " (jax)")
+    return Falsification(np.asarray(states), reported.astype(np.float32), errs, method, snaps, dt)
+
+
+def _mc_backend(backend, dynamics, controller, failure, dt) -> bool:
+    """True when monte_carlo runs on the numba kernel (see its ``backend``)."""
+    from . import cpu_rollouts
+
+    if backend not in ("auto", "jax", "numba"):
+        raise ValueError(f"backend must be 'auto', 'jax' or 'numba', got {backend!r}")
+    if backend == "jax":
+        return False
+    why = cpu_rollouts.unsupported_reason(dynamics, controller, failure, dt)
+    if backend == "numba":
+        if why is not None:
+            raise ValueError(f"backend='numba' cannot run this problem: {why}; use backend='jax' (or 'auto')")
+        try:
+            import numba  # noqa: F401
+        except ImportError as exc:
+            raise ValueError("backend='numba' needs numba (pip install numba), or use backend='jax'") from exc
+        return True
+    return why is None and cpu_rollouts.available()
 
 
 def adversarial(dynamics, controller, error, failure, states, horizon: float, *, starts: int = 4,
@@ -412,7 +474,8 @@ def _batch_unit(method, offset, states, dynamics, controller, error, failure, ho
         options = {**options, "init_errors": init_errors}
     r = fn(dynamics, controller, error, failure, np.asarray(states, np.float32), horizon, index_offset=offset,
            progress=False, **options)
-    return {"min_l": r.min_l, "errors": r.errors, **{f"snap_{k}": v for k, v in r.snapshots.items()}}
+    return {"min_l": r.min_l, "errors": r.errors, "method": np.asarray(r.method),
+            **{f"snap_{k}": v for k, v in r.snapshots.items()}}
 
 
 def in_batches(method: str, dynamics, controller, error, failure, states, horizon: float, *,
@@ -450,7 +513,10 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
     errs = [p["errors"] for p in parts]
     errors = np.concatenate(errs) if all(e.ndim == 3 for e in errs) else np.empty((0,))
     snaps = {int(k[5:]): np.concatenate([p[k] for p in parts]) for k in parts[0] if k.startswith("snap_")}
-    label = "monte carlo" if method == "monte_carlo" else "adversarial (projected gradient)"
+    # the falsifier's own label (which Monte Carlo backend ran); unit files written before it was kept lack it
+    labels = sorted({str(p["method"]) for p in parts if "method" in p})
+    label = " / ".join(labels) if labels else "monte carlo" if method == "monte_carlo" else \
+        "adversarial (projected gradient)"
     return Falsification(states, min_l, errors, label, dict(sorted(snaps.items())), float(options.get("dt", 0.01)))
 
 

@@ -30,6 +30,7 @@ from . import cache
 from ..controllers import MLPController, TabulatedController
 from ..controllers.mpc import RoverMPC
 from ..errors import GrowingBoxError
+from ..failure_sets import Discs
 from ..grid import Grid
 from ..systems import dubins_car
 
@@ -99,10 +100,8 @@ def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
                    lights_duration=10.0, exact_counterexamples=False)
 
 
-def failure(x):
-    obs = jnp.asarray(OBSTACLES, jnp.float32)
-    # sqrt of the squares: XLA's overflow-safe hypot costs twice as much, for nothing at these scales
-    return jnp.min(jnp.sqrt(jnp.square(x[0] - obs[:, 0]) + jnp.square(x[1] - obs[:, 1])) - obs[:, 2])
+# l(x): signed distance to the nearest obstacle (m); a typed set, so Monte Carlo can use its geometry
+failure = Discs(OBSTACLES)
 
 
 def _grids(cfg: RoverConfig):
@@ -264,8 +263,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     states = states[np.asarray(jax.vmap(failure)(jnp.asarray(states, jnp.float32))) > 0]
     ver = vers[("mpc", T_max)]
     par = _parallel(cfg, out)
+    # the backend in the key: the numba kernel's minima are replays (unit files of the two never mix)
     mkey = cache.key("rover-mc", _fingerprint(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
-                     states)
+                     states, falsify._mc_backend("auto", dyn, table, failure, cfg.dt))
     mc = falsify.in_batches("monte_carlo", dyn, table, err, failure, states, T_max, samples=cfg.mc_samples,
                             dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
     rep_mc = falsify.soundness_report(ver, mc)
@@ -363,7 +363,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     summary = {
         "grid": grid.describe(), "table_grid": tg.describe(), "accuracy": cfg.accuracy,
         "max_principle": cfg.max_principle, "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
-        "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples,
+        "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples, "method": mc.method,
                "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations,
                         "starts": "projected gradient from the value-guided signal"
