@@ -3,26 +3,30 @@
 Why hand-written: on a CPU, XLA runs ``falsify.monte_carlo``'s vmapped closed-loop step as
 a chain of whole-batch loops with scalar gathers for the table lookup, about 10^7 steps/s
 on 2 cores, so the paper's default Monte Carlo (100 x 100 states x 10^4 samples x 500
-steps) takes over an hour. No library offers a vectorised closed-loop Monte Carlo for a
-tabulated controller. Here each block of ``LANES`` rollouts (samples of one state, which
-stay close together in the table) advances through one loop that LLVM vectorises, 4-5x the
-JAX program's rate on the same cores. JAX remains the reference (and the path on GPUs).
+steps) takes about an hour. No installable library runs a closed-loop Monte Carlo of a
+tabulated controller; numba compiles this one. Each block of ``LANES`` rollouts (samples
+of one state, close together in the table) advances in phases (errors, table lookup,
+step, discs), each a loop over the block that LLVM can vectorise. JAX remains the
+reference, the path for every other problem and the one on GPUs.
 
 The model is ``falsify.monte_carlo``'s: the error of (state id, sample j, step k) comes from
 the same counter hash (seed, id, j, k), e_k = u * ebar_k with u uniform on [-1, 1);
 x_hat = x + e; w = clip(multilinear table interpolant at x_hat, u_lo, u_hi); the exact arc
 over dt; l = min over the discs. A rollout whose estimate leaves the table's domain on a
 non-periodic axis stops counting (the JAX path's NaN from there on). Differences, both
-small: float64 arithmetic (JAX's is float32) and the heading's cos/sin advanced by exact
-rotations. ``falsify.monte_carlo`` therefore replays each state's chosen sample through the
-shared float32 ``simulate`` and reports that value.
+small (about 1e-5 m in a rollout's minimum, more where the law switches): float64
+arithmetic on the float32 table (JAX's is float32 throughout), and the heading's cos/sin
+advanced by exact rotations. ``falsify.monte_carlo`` therefore replays each state's chosen
+sample through the shared float32 ``simulate`` and reports that value.
 
 Speed bound (``speed_bound=True``): the Dubins car moves at v and l is 1-Lipschitz in the
 position (``failure_sets.Discs``), so a rollout with l > v * (time left) can no longer
-fail, and one with l <= 0 already has. A block stops when all its rollouts are in one of
-these states (or stopped counting): whether each rollout fails is unchanged, its minimum
-is then the minimum up to the stop (>= the full rollout's; a chosen sample is replayed in
-full). About 30 % fewer steps on the rover's theta = 0 slice.
+fail, and one with l <= 0 already has. Every ``_CHECK_EVERY`` steps a block drops the
+discs none of its live, unfailed rollouts can still reach, and stops when each rollout
+has failed, can no longer fail, or stopped counting. Whether a rollout fails is unchanged;
+its minimum is then taken up to the stop and over the discs it could still reach (>= the
+full rollout's; the chosen sample is replayed in full). About 40 % less work on the
+rover's theta = 0 slice.
 """
 
 from __future__ import annotations
@@ -118,6 +122,10 @@ def _kernel():
         out = np.empty(R)
         blocks = (R + L - 1) // L
         seed_h = (np.uint64(seed) * np.uint64(0x9E3779B9)) & M
+        flat = table.ravel()
+        sy = table.shape[1]
+        sz_ = table.shape[2]
+        sxy = sy * sz_
         for b in prange(blocks):
             base = np.empty(L, np.uint64)
             x = np.empty(L)
@@ -128,6 +136,12 @@ def _kernel():
             m = np.empty(L)
             lc = np.empty(L)
             alive = np.ones(L, np.bool_)
+            rel = np.arange(nd)  # the discs the block's rollouts are measured against
+            nrel = nd
+            ex = np.empty(L)
+            ey = np.empty(L)
+            et = np.empty(L)
+            wq = np.empty(L)
             for q in range(L):
                 r = min(b * L + q, R - 1)  # a short last block repeats its last rollout
                 h = h32((seed_h + np.uint64(sids[r])) & M)
@@ -151,26 +165,45 @@ def _kernel():
                         done = done and ((not alive[q]) or m[q] <= 0.0 or lc[q] > reach)
                     if done:
                         break
+                    # the discs some rollout still counting and not yet failed can reach (a shrinking list)
+                    kept = 0
+                    for ii in range(nrel):
+                        i = rel[ii]
+                        near = False
+                        for q in range(L):
+                            d = np.sqrt((x[q] - discs[i, 0]) ** 2 + (y[q] - discs[i, 1]) ** 2) - discs[i, 2]
+                            near = near or (alive[q] and m[q] > 0.0 and d <= reach)
+                        if near:
+                            rel[kept] = i
+                            kept += 1
+                    nrel = kept
                 word = np.uint64(k * 3)
                 e0 = ebar[k, 0]
                 e1 = ebar[k, 1]
                 e2 = ebar[k, 2]
+                # phases over the block, each a loop LLVM can vectorise: errors, table, step, discs
                 for q in range(L):
                     w0 = base[q] + word
-                    xh = x[q] + pm1(w0) * e0
-                    yh = y[q] + pm1(w0 + np.uint64(1)) * e1
-                    th_h = th[q] + pm1(w0 + np.uint64(2)) * e2
+                    ex[q] = pm1(w0) * e0
+                    ey[q] = pm1(w0 + np.uint64(1)) * e1
+                    et[q] = pm1(w0 + np.uint64(2)) * e2
+                for q in range(L):
+                    xh = x[q] + ex[q]
+                    yh = y[q] + ey[q]
+                    th_h = th[q] + et[q]
                     ix, fx, in_x = axis(xh, lo[0], hi[0], sp[0], shape[0])
                     iy, fy, in_y = axis(yh, lo[1], hi[1], sp[1], shape[1])
                     it, ft = periodic_axis(th_h, lo[2], sp[2], shape[2])
-                    t000 = table[ix, iy, it]
-                    t001 = table[ix, iy, it + 1]
-                    t010 = table[ix, iy + 1, it]
-                    t011 = table[ix, iy + 1, it + 1]
-                    t100 = table[ix + 1, iy, it]
-                    t101 = table[ix + 1, iy, it + 1]
-                    t110 = table[ix + 1, iy + 1, it]
-                    t111 = table[ix + 1, iy + 1, it + 1]
+                    # flat offsets of the cell's 8 corners (one gather each)
+                    o = (ix * sy + iy) * sz_ + it
+                    t000 = np.float64(flat[o])
+                    t001 = np.float64(flat[o + 1])
+                    t010 = np.float64(flat[o + sz_])
+                    t011 = np.float64(flat[o + sz_ + 1])
+                    t100 = np.float64(flat[o + sxy])
+                    t101 = np.float64(flat[o + sxy + 1])
+                    t110 = np.float64(flat[o + sxy + sz_])
+                    t111 = np.float64(flat[o + sxy + sz_ + 1])
                     # the JAX interpolant's order: blend x, then y, then theta
                     a00 = t000 + fx * (t100 - t000)
                     a01 = t001 + fx * (t101 - t001)
@@ -178,8 +211,10 @@ def _kernel():
                     a11 = t011 + fx * (t111 - t011)
                     b0 = a00 + fy * (a10 - a00)
                     b1 = a01 + fy * (a11 - a01)
-                    w = min(max(b0 + ft * (b1 - b0), u_lo), u_hi)
-                    z = 0.5 * dt * w
+                    wq[q] = min(max(b0 + ft * (b1 - b0), u_lo), u_hi)
+                    alive[q] = alive[q] & in_x & in_y
+                for q in range(L):
+                    z = 0.5 * dt * wq[q]
                     z2 = z * z
                     # |z| <= 0.05 (unsupported_reason): the remainders, < z^8 / 40320 < 1e-15, are float64 rounding
                     sinc = 1.0 - z2 * (1.0 / 6.0) + z2 * z2 * (1.0 / 120.0) - z2 * z2 * z2 * (1.0 / 5040.0)
@@ -190,18 +225,21 @@ def _kernel():
                     step = v * dt * sinc
                     xn = x[q] + step * cm
                     yn = y[q] + step * sm
-                    ok = alive[q] & in_x & in_y
                     x[q] = xn
                     y[q] = yn
                     c[q] = cm * cz - sm * sz
                     s[q] = sm * cz + cm * sz
                     th[q] = th[q] + 2.0 * z
-                    ll = 1e30
-                    for i in range(nd):
-                        ll = min(ll, np.sqrt((xn - discs[i, 0]) ** 2 + (yn - discs[i, 1]) ** 2) - discs[i, 2])
-                    lc[q] = ll
-                    m[q] = min(m[q], ll) if ok else m[q]
-                    alive[q] = ok
+                    lc[q] = 1e30
+                # the discs outside the loop over rollouts: an inner loop there would keep LLVM
+                # from vectorising it
+                for ii in range(nrel):
+                    i = rel[ii]
+                    cx, cy, rr = discs[i, 0], discs[i, 1], discs[i, 2]
+                    for q in range(L):
+                        lc[q] = min(lc[q], np.sqrt((x[q] - cx) ** 2 + (y[q] - cy) ** 2) - rr)
+                for q in range(L):
+                    m[q] = min(m[q], lc[q]) if alive[q] else m[q]
             for q in range(L):
                 r = b * L + q
                 if r < R:
@@ -241,5 +279,5 @@ def _table64(controller) -> np.ndarray:
     key = id(controller)
     if key not in _TABLES or _TABLES[key][0] is not controller:
         _TABLES.clear()  # one controller at a time: a 100^3 table is 8 MB
-        _TABLES[key] = (controller, np.ascontiguousarray(np.asarray(controller._padded, np.float64)[..., 0]))
+        _TABLES[key] = (controller, np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))
     return _TABLES[key][1]

@@ -258,6 +258,11 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         # so batches of states still agree with one call)
         active = np.flatnonzero(reported > 0) if stop_when_falsified else np.arange(B)
         per_chunk = max(1, batch // max(1, len(active)))  # samples per call when all states fit
+        if kernel:
+            # whole blocks of the kernel per state: its speed-bound stop is per block
+            from .cpu_rollouts import LANES
+
+            per_chunk = -(-per_chunk // LANES) * LANES
         state_chunks = [active[c:c + batch] for c in range(0, len(active), batch)]
         j = j0
         while j < mark:
@@ -505,8 +510,13 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
              for i, c in enumerate(starts)]
     shared = {"method": method, "dynamics": dynamics, "controller": controller, "error": error,
               "failure": failure, "horizon": float(horizon), "options": options}
+    # the numba kernel already runs on every core: "auto" keeps its units in this process (a local
+    # cluster on the same cores would only add its start-up and a compile per worker)
+    threaded = method == "monte_carlo" and _mc_backend(options.get("backend", "auto"), dynamics, controller, failure,
+                                                       float(options.get("dt", 0.01)))
     res = parallel.run_units(_batch_unit, units, run_dir, key=key, shared=shared, scheduler=scheduler,
-                             resume=resume, progress=progress, desc=method.replace("_", " "))
+                             resume=resume, progress=progress, desc=method.replace("_", " "),
+                             min_cluster_units=1 << 30 if threaded else 4)
     res.raise_failed()
     parts = [res.results[u.name] for u in units]
     min_l = np.concatenate([p["min_l"] for p in parts])
