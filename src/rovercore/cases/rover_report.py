@@ -311,7 +311,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 <h2>Baselines on the theta = 0 slice (MPC, {summary['mc']['samples']} samples per state)</h2>
 <ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>value-guided worst case: {esc(counts(summary['value_guided']))}</li>
 <li>adversarial ({esc(summary['adversarial'].get('starts', ''))}): {esc(counts(summary['adversarial']))}</li>
-<li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}</li></ul>
+<li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}; ran as {esc(summary['mc'].get('method', 'monte carlo'))}</li></ul>
 {exact_range}
 {gaps}
 {path_text}
