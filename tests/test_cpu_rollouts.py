@@ -103,6 +103,15 @@ def test_backend_choice_and_errors():
         falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 1.0, samples=3, dt=0.2, progress=False, backend="numba")
     with pytest.raises(ValueError, match="backend must be"):
         falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 0.5, samples=3, progress=False, backend="gpu")
+    eb = np.full((10, 3), 0.01)
+    bad = x0.copy()
+    bad[1, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        cpu_rollouts.minima(dyn, ctrl, DISCS, bad, np.arange(len(x0)), np.arange(len(x0)), 0, eb, 0.01)
+    with pytest.raises(ValueError, match="one row per rollout"):
+        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, np.arange(len(x0) - 1), np.arange(len(x0)), 0, eb, 0.01)
+    with pytest.raises(ValueError, match=">= 0"):
+        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, np.arange(len(x0)), np.arange(len(x0)), 0, -eb, 0.01)
     g2 = rc.Grid([-1.0, -4.0, -np.pi], [11.0, 4.0, np.pi], [9, 9, 8])  # theta not periodic
     ctrl2 = rc.TabulatedController(g2, np.zeros(g2.shape, np.float32))
     assert "periodic" in cpu_rollouts.unsupported_reason(dyn, ctrl2, DISCS, 0.01)
@@ -122,3 +131,19 @@ def test_discs_is_the_signed_distance():
     assert float(d(jnp.asarray([3.0, 0.0, 0.2]))) == pytest.approx(0.5)
     assert float(d(jnp.asarray([0.0, 0.5, 0.0]))) == pytest.approx(-0.5)
     assert d == Discs([[0, 0, 1], [4, 0, 0.5]]) and hash(d) == hash(Discs([[0, 0, 1], [4, 0, 0.5]]))
+
+
+def test_kernel_batches_of_states_equal_one_call():
+    """The kernel keys its stream by the global state index too: in_batches units (as on Dask)
+    reproduce one call, snapshots included."""
+    dyn, ctrl, err = problem()
+    x0 = states(40, seed=3)
+    one = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 3.0, samples=40, progress=False, backend="numba")
+    parts = falsify.in_batches("monte_carlo", dyn, ctrl, err, DISCS, x0, 3.0, states_per_unit=7, scheduler="inprocess",
+                               progress=False, samples=40, backend="numba")
+    np.testing.assert_array_equal(one.min_l, parts.min_l)
+    np.testing.assert_array_equal(one.errors, parts.errors)
+    assert set(one.snapshots) == set(parts.snapshots) == {10, 40}
+    for k in one.snapshots:
+        np.testing.assert_array_equal(one.snapshots[k], parts.snapshots[k])
+    assert parts.method == one.method and "numba" in parts.method

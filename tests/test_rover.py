@@ -149,6 +149,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for k in ("states", "falsified", "falsified_outside_brt", "brt_not_falsified"):
         assert k in s["mc"] and k in s["adversarial"]
     assert s["mc"]["samples"] == 100 and s["adversarial"]["iterations"] > 0
+    assert "numba" in s["mc"]["method"]  # the rover's Monte Carlo runs on the CPU kernel (cpu_rollouts)
     assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
     assert s["unstable_solves"] == [] and s["max_principle"]  # no solve blew up (the seam limiter is on)
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]

@@ -31,6 +31,8 @@ rover's theta = 0 slice.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 __all__ = ["available", "unsupported_reason", "minima", "LANES"]
@@ -159,7 +161,7 @@ def _kernel():
             for k in range(K):
                 if speed_bound and k % _CHECK_EVERY == 0:
                     # chord <= arc = v dt per step; the slack covers float64 rounding
-                    reach = (K - k) * v * dt * (1.0 + 1e-9) + 1e-9
+                    reach = (K - k) * abs(v) * dt * (1.0 + 1e-9) + 1e-9
                     done = True
                     for q in range(L):
                         done = done and ((not alive[q]) or m[q] <= 0.0 or lc[q] > reach)
@@ -259,12 +261,22 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt:
     if why is not None:
         raise ValueError(f"the CPU Monte Carlo kernel cannot run this problem: {why}; use backend='jax'")
     g = controller.grid
-    table = _table64(controller)
+    table = _table(controller)
     states = np.ascontiguousarray(states, np.float64)
     if states.ndim != 2 or states.shape[1] != 3:
         raise ValueError(f"states must be (R, 3), got {states.shape}")
+    if not np.all(np.isfinite(states)):
+        raise ValueError(f"states contain {int((~np.isfinite(states)).any(1).sum())} rows with NaN or inf")
     ebar = np.ascontiguousarray(ebar, np.float64)
-    return _kernel()(states, np.ascontiguousarray(sids, np.int64), np.ascontiguousarray(js, np.int64), int(seed),
+    if ebar.ndim != 2 or ebar.shape[1] != 3 or not np.all(np.isfinite(ebar)) or np.any(ebar < 0):
+        raise ValueError(f"ebar must be (K, 3), finite and >= 0, got shape {ebar.shape}")
+    if not (len(sids) == len(js) == len(states)):
+        raise ValueError(f"states, sids and js must have one row per rollout, got {len(states)}, {len(sids)}, {len(js)}")
+    kernel = _kernel()
+    # numba's default threading layer must not be entered from two threads at once (a Dask
+    # worker with several threads): one call at a time per process, each on every core
+    with _LOCK:
+        return kernel(states, np.ascontiguousarray(sids, np.int64), np.ascontiguousarray(js, np.int64), int(seed),
                      ebar, table, np.asarray(g.lo, float), np.asarray(g.hi, float), np.asarray(g.spacing, float),
                      np.asarray(g.shape, np.int64),
                      float(np.asarray(dynamics.u_lo).ravel()[0]), float(np.asarray(dynamics.u_hi).ravel()[0]),
@@ -272,12 +284,14 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt:
 
 
 _TABLES: dict = {}
+_LOCK = threading.Lock()
 
 
-def _table64(controller) -> np.ndarray:
-    """The controller's periodic-padded table as float64 (x, y, theta), kept per controller."""
+def _table(controller) -> np.ndarray:
+    """The controller's periodic-padded table (x, y, theta), float32 as stored (read as float64
+    in the kernel), kept per controller."""
     key = id(controller)
     if key not in _TABLES or _TABLES[key][0] is not controller:
-        _TABLES.clear()  # one controller at a time: a 100^3 table is 8 MB
+        _TABLES.clear()  # one controller at a time: a 100^3 table is 4 MB
         _TABLES[key] = (controller, np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))
     return _TABLES[key][1]

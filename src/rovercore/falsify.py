@@ -11,7 +11,9 @@ follows the dynamics' exact flow when it has one (the Dubins car), else RK4.
   Its uniforms come from a hand-written counter hash evaluated inside the rollout
   loop: jax.random's threefry (with one key per rollout and a (K, n) signal in memory)
   cost more than the whole closed-loop step on a CPU, and 10^4 samples x 10^4 states
-  x 500 steps is the paper's default.
+  x 500 steps is the paper's default. For a table controller on the Dubins car among
+  ``failure_sets.Discs`` (the rover) it runs on the numba kernel of ``cpu_rollouts`` on
+  CPUs (same random stream, chosen samples replayed here), 5-6x faster.
 * ``adversarial``: projected-gradient descent on a soft minimum of l along the
   rollout over the whole error signal, from several random starts; stronger than
   sampling.
@@ -218,8 +220,10 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     settings = (K, float(dt), int(seed), np.asarray(ebar).tobytes())
     if kernel:
         from . import cpu_rollouts
+        from .cpu_rollouts import LANES
 
         ebar64 = np.asarray(ebar, np.float64)
+        states_np = np.asarray(states)
         run = lambda x, sid, j: cpu_rollouts.minima(dynamics, controller, failure, x, sid, j, seed, ebar64, dt,
                                                     speed_bound)
         replay_run = program("monte_carlo_replay", (dynamics, controller, failure), settings,
@@ -259,10 +263,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         active = np.flatnonzero(reported > 0) if stop_when_falsified else np.arange(B)
         per_chunk = max(1, batch // max(1, len(active)))  # samples per call when all states fit
         if kernel:
-            # whole blocks of the kernel per state: its speed-bound stop is per block
-            from .cpu_rollouts import LANES
-
-            per_chunk = -(-per_chunk // LANES) * LANES
+            per_chunk = -(-per_chunk // LANES) * LANES  # whole blocks of the kernel per state
         state_chunks = [active[c:c + batch] for c in range(0, len(active), batch)]
         j = j0
         while j < mark:
@@ -281,7 +282,13 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                 else:
                     st_p, sm_p = st, sm
                 if kernel:
-                    out = run(np.asarray(states)[st_p], st_p + index_offset, sm_p)
+                    # each state's samples padded (repeating its last) to whole blocks of the
+                    # kernel: a block then holds samples j0 + 32 a .. of one state whatever the
+                    # batching, so its stop, and every result, is the same in any batch of states
+                    Sp = -(-S // LANES) * LANES
+                    st_k = np.repeat(sidx, Sp)
+                    sm_k = np.tile(np.minimum(np.arange(j, j + Sp), j1 - 1), len(sidx))
+                    out = run(states_np[st_k], st_k + index_offset, sm_k).reshape(len(sidx), Sp)[:, :S]
                 else:
                     out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
                 out = out.reshape(len(sidx), S)
