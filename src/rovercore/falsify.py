@@ -183,7 +183,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
 
     ``backend``: "jax" (the compiled JAX rollout, any problem, any device); "numba" (the CPU
     kernel of ``cpu_rollouts``: a table controller on the Dubins car among
-    ``failure_sets.Discs``, 4-5x faster on a CPU; an error for other problems); "auto"
+    ``failure_sets.Discs``, about 3x faster on a CPU, 5-6x with ``speed_bound``; an error
+    for other problems); "auto"
     (default): numba where it applies, is installed and JAX runs on the CPU, else jax.
     With numba, each state's chosen sample (its lowest l in the kernel's float64 rollouts) is
     replayed through ``simulate`` at every snapshot and min_l is that replay (the float32
