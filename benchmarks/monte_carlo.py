@@ -97,5 +97,6 @@ def main():
     print(f"  falsified states identical on every rovercore backend: {all(same)} "
           f"(same random stream; the peer's is another, same distribution)")
 
+
 if __name__ == "__main__":
     main()

@@ -115,6 +115,11 @@ def _kernel():
         i = min(max(int(np.floor(pos)), 0), n - 1)
         return i, pos - i
 
+    @njit(inline="always")
+    def gap(x, y, discs, i):
+        """l of disc i at the position (x, y) (Discs.__call__ for one disc)."""
+        return np.sqrt((x - discs[i, 0]) ** 2 + (y - discs[i, 1]) ** 2) - discs[i, 2]
+
     @njit(parallel=True, fastmath=True, cache=True)
     def run(states, sids, js, seed, ebar, table, lo, hi, sp, shape, u_lo, u_hi, discs, v, dt, speed_bound):
         R = states.shape[0]
@@ -155,7 +160,7 @@ def _kernel():
                 s[q] = np.sin(th[q])
                 ll = 1e30
                 for i in range(nd):
-                    ll = min(ll, np.sqrt((x[q] - discs[i, 0]) ** 2 + (y[q] - discs[i, 1]) ** 2) - discs[i, 2])
+                    ll = min(ll, gap(x[q], y[q], discs, i))
                 m[q] = ll
                 lc[q] = ll
             for k in range(K):
@@ -173,8 +178,7 @@ def _kernel():
                         i = rel[ii]
                         near = False
                         for q in range(L):
-                            d = np.sqrt((x[q] - discs[i, 0]) ** 2 + (y[q] - discs[i, 1]) ** 2) - discs[i, 2]
-                            near = near or (alive[q] and m[q] > 0.0 and d <= reach)
+                            near = near or (alive[q] and m[q] > 0.0 and gap(x[q], y[q], discs, i) <= reach)
                         if near:
                             rel[kept] = i
                             kept += 1
@@ -237,9 +241,8 @@ def _kernel():
                 # from vectorising it
                 for ii in range(nrel):
                     i = rel[ii]
-                    cx, cy, rr = discs[i, 0], discs[i, 1], discs[i, 2]
                     for q in range(L):
-                        lc[q] = min(lc[q], np.sqrt((x[q] - cx) ** 2 + (y[q] - cy) ** 2) - rr)
+                        lc[q] = min(lc[q], gap(x[q], y[q], discs, i))
                 for q in range(L):
                     m[q] = min(m[q], lc[q]) if alive[q] else m[q]
             for q in range(L):
@@ -283,15 +286,13 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt:
                      failure.array, float(dynamics.params["v"]), float(dt), bool(speed_bound))
 
 
-_TABLES: dict = {}
 _LOCK = threading.Lock()
 
 
 def _table(controller) -> np.ndarray:
     """The controller's periodic-padded table (x, y, theta), float32 as stored (read as float64
-    in the kernel), kept per controller."""
-    key = id(controller)
-    if key not in _TABLES or _TABLES[key][0] is not controller:
-        _TABLES.clear()  # one controller at a time: a 100^3 table is 4 MB
-        _TABLES[key] = (controller, np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))
-    return _TABLES[key][1]
+    in the kernel), kept per controller (``programs.program``'s per-object store)."""
+    from .programs import program
+
+    return program("cpu_rollouts_table", (controller,), (),
+                   lambda: np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))

@@ -252,7 +252,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         N *= 10
     marks.append(samples)
     min_l = np.full(B, np.inf, np.float64 if kernel else np.float32)  # the chosen samples' minima
-    reported = min_l  # with the kernel: their replays through simulate
+    # what is reported: with the kernel, those samples' replays through simulate
+    reported = np.full(B, np.inf, np.float32) if kernel else min_l
     best = np.zeros(B, np.int64)
     snaps = {}
     bar = _bar(samples, progress, "Monte Carlo (samples)")
@@ -273,26 +274,24 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                 S = j1 - j
                 # state-major: the samples of one state are neighbours in the batch, so their
                 # table lookups hit nearby memory
-                st = np.repeat(sidx, S)
-                sm = np.tile(np.arange(j, j1), len(sidx))
-                # pad to a power of two (a few compiled shapes, little wasted work; the kernel needs none)
-                pad = 0 if kernel else min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
-                if pad > 0:
-                    st_p = np.concatenate([st, np.repeat(st[-1:], pad)])
-                    sm_p = np.concatenate([sm, np.repeat(sm[-1:], pad)])
-                else:
-                    st_p, sm_p = st, sm
                 if kernel:
                     # each state's samples padded (repeating its last) to whole blocks of the
                     # kernel: a block then holds samples j0 + 32 a .. of one state whatever the
                     # batching, so its stop, and every result, is the same in any batch of states
                     Sp = -(-S // LANES) * LANES
-                    st_k = np.repeat(sidx, Sp)
-                    sm_k = np.tile(np.minimum(np.arange(j, j + Sp), j1 - 1), len(sidx))
-                    out = run(states_np[st_k], st_k + index_offset, sm_k).reshape(len(sidx), Sp)[:, :S]
+                    st = np.repeat(sidx, Sp)
+                    sm = np.tile(np.minimum(np.arange(j, j + Sp), j1 - 1), len(sidx))
+                    out = run(states_np[st], st + index_offset, sm).reshape(len(sidx), Sp)[:, :S]
                 else:
-                    out = np.asarray(run(states[st_p], jnp.asarray(st_p + index_offset), jnp.asarray(sm_p)))[:len(st)]
-                out = out.reshape(len(sidx), S)
+                    st = np.repeat(sidx, S)
+                    sm = np.tile(np.arange(j, j1), len(sidx))
+                    # pad to a power of two (a few compiled shapes, little wasted work)
+                    pad = min(batch, 1 << max(10, (len(st) - 1).bit_length())) - len(st)
+                    if pad > 0:
+                        st = np.concatenate([st, np.repeat(st[-1:], pad)])
+                        sm = np.concatenate([sm, np.repeat(sm[-1:], pad)])
+                    out = np.asarray(run(states[st], jnp.asarray(st + index_offset), jnp.asarray(sm)))[:len(sidx) * S]
+                    out = out.reshape(len(sidx), S)
                 arg = out.argmin(1)
                 m = out[np.arange(len(sidx)), arg]
                 better = m < min_l[sidx]  # strict: the first sample reaching the minimum wins
@@ -301,16 +300,15 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
             bar.update(j1 - j)
             j = j1
         if kernel:
-            reported = reported.copy() if reported is min_l else reported
             reported[active] = replay(active, best[active])
-        snaps[mark] = reported.astype(np.float32)
+        snaps[mark] = reported.copy()
         j0 = mark
     bar.close()
     errs = np.asarray(jax.jit(jax.vmap(signal))(jnp.arange(B) + index_offset, jnp.asarray(best))) \
         if B * K * n <= 5e7 else np.empty((0,))
     method = "monte carlo" + (f" (numba CPU kernel{', speed-bound stop' if speed_bound else ''}; "
                               "chosen samples replayed through simulate)" if kernel else " (jax)")
-    return Falsification(np.asarray(states), reported.astype(np.float32), errs, method, snaps, dt)
+    return Falsification(np.asarray(states), reported, errs, method, snaps, dt)
 
 
 def _mc_backend(backend, dynamics, controller, failure, dt) -> bool:
