@@ -26,7 +26,42 @@ from .bounds.control_set import ControlSet, corner_range
 from .dynamics import ControlAffineDynamics, affine_dissipation, affine_value
 from .hj.hamiltonian import Hamiltonian
 
-__all__ = ["closed_loop_hamiltonian", "ClosedLoopParams"]
+__all__ = ["closed_loop_hamiltonian", "ClosedLoopParams", "SolverBoxes"]
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class SolverBoxes:
+    """A ControlSet as the solver reads it: per control component j, ``lo[j]`` and
+    ``hi[j]`` of shape (n_times, *grid.shape), and the forward times (n_times,) (s).
+
+    Why not the ControlSet's (n_times, *grid.shape, m) arrays: with that trailing axis
+    the fused CFL reduction over the slice at t ran ~9x slower on XLA's CPU backend
+    (18 ms against 2 ms a step on 100^3), which made a time-varying solve 2x longer.
+    """
+
+    lo: tuple
+    hi: tuple
+    times: Any
+
+    @classmethod
+    def of(cls, cs: ControlSet) -> "SolverBoxes":
+        m = cs.lo.shape[-1]
+        # a trailing axis of one is dropped by a reshape (no copy for NumPy input)
+        comp = (lambda a, j: jnp.reshape(a, a.shape[:-1])) if m == 1 else (lambda a, j: a[..., j])
+        return cls(tuple(comp(cs.lo, j) for j in range(m)), tuple(comp(cs.hi, j) for j in range(m)),
+                   jnp.asarray(cs.times))
+
+    def at(self, t):
+        """(lo, hi), tuples of m arrays (*grid.shape) at forward time t: the union of the two
+        slices around t, as ``ControlSet.at``."""
+        if self.lo[0].shape[0] == 1:
+            return tuple(a[0] for a in self.lo), tuple(a[0] for a in self.hi)
+        n = self.times.shape[0]
+        k = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, n - 2)
+        at = lambda a, i: jax.lax.dynamic_index_in_dim(a, i, axis=0, keepdims=False)
+        return (tuple(jnp.minimum(at(a, k), at(a, k + 1)) for a in self.lo),
+                tuple(jnp.maximum(at(a, k), at(a, k + 1)) for a in self.hi))
 
 
 @jax.tree_util.register_dataclass
@@ -41,7 +76,7 @@ class ClosedLoopParams:
 
     dynamics: ControlAffineDynamics
     horizon: Any
-    control_set: ControlSet | None = None
+    control_set: SolverBoxes | None = None
     controller: Any = None
     error: Any = None
     time_invariant_error: bool = field(default=True, metadata=dict(static=True))
@@ -55,11 +90,10 @@ def _u_limits(dyn):
 def _control_box(t, x, P: ClosedLoopParams):
     """(lo, hi) as tuples of m arrays (*shape) at solver time t."""
     if P.control_set is not None:
-        lo, hi = P.control_set.at(P.horizon + t)
-    else:
-        u_lo, u_hi = _u_limits(P.dynamics)
-        ebar = jnp.asarray(P.error(P.horizon + t), x[0].dtype)
-        lo, hi, _, _ = corner_range(P.controller.one, x, ebar, u_lo, u_hi)
+        return P.control_set.at(P.horizon + t)
+    u_lo, u_hi = _u_limits(P.dynamics)
+    ebar = jnp.asarray(P.error(P.horizon + t), x[0].dtype)
+    lo, hi, _, _ = corner_range(P.controller.one, x, ebar, u_lo, u_hi)
     m = lo.shape[-1]
     return tuple(lo[..., j] for j in range(m)), tuple(hi[..., j] for j in range(m))
 
@@ -69,7 +103,7 @@ def _precompute(x, P: ClosedLoopParams):
     if P.time_invariant_dynamics:
         pre["fields"] = P.dynamics.fields(x, 0.0)
     if P.control_set is None and P.time_invariant_error or (
-            P.control_set is not None and P.control_set.lo.shape[0] == 1):
+            P.control_set is not None and P.control_set.times.shape[0] == 1):
         pre["U"] = _control_box(jnp.zeros((), x[0].dtype), x, P)
     return pre
 
@@ -109,8 +143,7 @@ def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control
     else:
         ti_err = control_set.lo.shape[0] == 1
         # the solver needs the boxes only; provenance stays with the caller's ControlSet
-        control_set = ControlSet(control_set.lo, control_set.hi, control_set.times, control_set.exact,
-                                 control_set.method, None)
+        control_set = SolverBoxes.of(control_set)
     ti_dyn = dynamics.time_invariant(n)
     P = ClosedLoopParams(dynamics, jnp.asarray(horizon, jnp.float32), control_set, controller, error, ti_err,
                          ti_dyn)

@@ -231,8 +231,18 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
     else:
         cap = jnp.asarray(jnp.inf, values.dtype)
 
+    def settle(raw, lo, hi):
+        """The step's end values: the limiter and the obstacle applied to the RK result."""
+        v = jnp.clip(raw, lo, hi) if settings.max_principle else raw
+        return v if obstacle is None else jnp.maximum(v, obstacle)
+
+    # The limiter's neighbourhood extrema (concatenates along the axes) are computed from
+    # the step's start values and applied at the start of the next iteration (and after
+    # the loop): fused into the last RK stage they kept XLA's CPU backend from vectorising
+    # that whole loop (a 100^3 WENO5 step of the rover took 1.8x longer).
     def body(carry):
-        t, v, k = carry
+        t, raw, lo, hi, k = carry
+        v = settle(raw, lo, hi)
         _, _, dt_max = terms(t)
         h = jnp.minimum(jnp.minimum(dt_max, cap), jnp.abs(t1 - t))  # step length, >= 0
         if fixed is None:
@@ -253,23 +263,19 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
             v_half = 0.75 * v + 0.25 * v2
             v3 = stage(t + direction * 0.5 * h, v_half, h)
             v_new = (1.0 / 3.0) * v + (2.0 / 3.0) * v3
-        if settings.max_principle:
-            nlo, nhi = neighbourhood_extrema(grid, v)
-            v_new = jnp.clip(v_new, nlo, nhi)
-        if obstacle is not None:
-            v_new = jnp.maximum(v_new, obstacle)
+        lo, hi = neighbourhood_extrema(grid, v) if settings.max_principle else (None, None)
         if progress:
             jax.debug.callback(_progress_hook, t_next)
-        return t_next, v_new, k + 1
+        return t_next, v_new, lo, hi, k + 1
 
     def cond(carry):
-        t, _, _ = carry
-        return jnp.abs(t1 - t) > 0
+        return jnp.abs(t1 - carry[0]) > 0
 
     t0 = jnp.asarray(t0, values.dtype)
     t1 = jnp.asarray(t1, values.dtype)
-    _, v, steps = jax.lax.while_loop(cond, body, (t0, values, jnp.asarray(0, jnp.int32)))
-    return v, steps
+    bounds = (values, values) if settings.max_principle else (None, None)  # clip(values, values, values) = values
+    _, raw, lo, hi, steps = jax.lax.while_loop(cond, body, (t0, values, *bounds, jnp.asarray(0, jnp.int32)))
+    return settle(raw, lo, hi), steps
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "grid", "progress"))
