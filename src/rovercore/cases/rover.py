@@ -687,8 +687,10 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
         "dynamics": dyn, "controller": ctrl, "error": err, "grid": grid, "l_off": l_off, "control_set": cs,
         "accuracy": cfg.accuracy, "max_principle": cfg.max_principle}, scheduler=cfg.scheduler, resume=cfg.resume, progress=cfg.progress,
         desc=f"lights-off BRTs ({name})",
-        # a solve on a small grid takes a second or two: less than starting workers and compiling there
-        min_cluster_units=4 if int(np.prod(cfg.grid)) >= 200_000 else 1 << 30)
+        # XLA already runs one solve on every core: "auto" keeps the horizons in this process (on
+        # 2 cores a local cluster took 88 s for the MPC's, against 62 s here: one compile, no
+        # shipping of the control set); an address or "local" still spreads them
+        min_cluster_units=1 << 30)
     res.raise_failed()
     vers = {tau: from_arrays(res.results[u.name]) for tau, u in zip(cfg.lights_taus, units)}
     taus = sorted(cfg.lights_taus)
