@@ -108,6 +108,13 @@ def test_adversarial_seeded_by_the_value_guided_signal_keeps_what_the_seed_found
     adv = falsify.adversarial(dyn, ctrl, err, fail, states, 1.0, iterations=3, starts=1, init_errors=vg.errors,
                               progress=False)
     assert np.all(adv.min_l <= vg.min_l + 1e-4) and np.all(adv.falsified[vg.falsified])
+    # a seed that falsifies is kept unsearched: its own signal and minimum; searching every seed
+    # (no stop) falsifies the same states
+    np.testing.assert_array_equal(adv.errors[vg.falsified], np.clip(vg.errors[vg.falsified], -1.5, 1.5))
+    searched = falsify.adversarial(dyn, ctrl, err, fail, states, 1.0, iterations=3, starts=1,
+                                   init_errors=vg.errors, stop_when_falsified=False, progress=False)
+    np.testing.assert_array_equal(adv.falsified, searched.falsified)
+    assert np.all(searched.min_l[vg.falsified] <= adv.min_l[vg.falsified] + 1e-6)
     parts = falsify.in_batches("adversarial", dyn, ctrl, err, fail, states, 1.0, states_per_unit=7,
                                scheduler="inprocess", progress=False, iterations=3, starts=1,
                                init_errors=vg.errors)

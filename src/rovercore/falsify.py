@@ -345,7 +345,8 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
     the box half-width. The reported min l is the hard minimum of the final signal.
     Start s of state i is drawn from a key of (seed, s, index_offset + i), so batches of
     states agree with one run over all of them. ``stop_when_falsified``: a state with
-    min l <= 0 after a start gets no further starts (its min_l is then that witness's).
+    min l <= 0 after a start gets no further starts (its min_l is then that witness's), and
+    a seed of ``init_errors`` that already reaches l <= 0 is kept as it is, unsearched.
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
@@ -388,11 +389,22 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         if not np.all(np.isfinite(init_errors)):
             raise ValueError("init_errors contain non-finite values")
         init_errors = np.clip(init_errors, -np.asarray(ebar), np.asarray(ebar))
+        if stop_when_falsified:
+            # a seed that already reaches failure is a witness as it is: no search from it
+            # (the search keeps its start among the candidates, so the falsified set is the same)
+            hard = jax.jit(jax.vmap(lambda x0, e: simulate(dynamics, controller, failure, x0, e, dt)[0]))
+            for c in range(0, B, batch):
+                ids = np.arange(c, min(c + batch, B))
+                pad = batch - len(ids)
+                full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+                m = np.asarray(hard(states[full], jnp.asarray(init_errors[full])))[:len(ids)]
+                hit = ids[m <= 0]
+                best_l[hit], best_e[hit] = m[m <= 0], init_errors[hit]
     first = -1 if init_errors is not None else 0
     bar = _bar((starts - first) * B, progress, "adversarial search (state-starts)")
     for s in range(first, starts):
-        # a state falsified by an earlier start is proven unsafe: no more starts for it
-        active = np.flatnonzero(best_l > 0) if (stop_when_falsified and s > first) else np.arange(B)
+        # a state falsified by an earlier start (or by its seed) is proven unsafe: no more starts for it
+        active = np.flatnonzero(best_l > 0) if stop_when_falsified else np.arange(B)
         bar.update(B - len(active))
         for c in range(0, len(active), batch):
             idx = active[c:c + batch]
