@@ -46,10 +46,14 @@ def problem():
     return grid, ctrl, dyn, err, cs
 
 
-def hj_solve(grid, cs, accuracy):
+def hj_table_loop(grid, cs, horizon=T):
+    """(hj_reachability Dynamics, hj Grid) of the Dubins closed loop whose turn rate is anywhere
+    in the node's box of ``cs`` at forward time horizon + t (the union of the two slices
+    around it, as verify() reads them). Also the peer of benchmarks/closed_loop_table_brt.py."""
     lo_c, hi_c = jnp.asarray(cs.lo)[..., 0], jnp.asarray(cs.hi)[..., 0]
     times = jnp.asarray(cs.times, jnp.float32)
     g_lo, h = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.spacing, jnp.float32)
+    n_th = grid.shape[2]
 
     class TableLoop(hj.Dynamics):
         def __init__(self):
@@ -57,10 +61,10 @@ def hj_solve(grid, cs, accuracy):
             super().__init__("min", "max", box, hj.sets.Box(jnp.zeros(1), jnp.zeros(1)))
 
         def box(self, state, time):
-            # the node's box at forward time T + time: the union of the two slices around it
+            # the node's box at forward time horizon + time: the union of the two slices around it
             i = jnp.round((state - g_lo) / h).astype(jnp.int32)
-            i = (i[0], i[1], jnp.mod(i[2], SHAPE[2]))
-            k = jnp.clip(jnp.searchsorted(times, T + time, side="right") - 1, 0, times.shape[0] - 2)
+            i = (i[0], i[1], jnp.mod(i[2], n_th))
+            k = jnp.clip(jnp.searchsorted(times, horizon + time, side="right") - 1, 0, times.shape[0] - 2)
             return (jnp.minimum(lo_c[k][i], lo_c[k + 1][i]), jnp.maximum(hi_c[k][i], hi_c[k + 1][i]))
 
         def __call__(self, state, control, disturbance, time):
@@ -76,11 +80,17 @@ def hj_solve(grid, cs, accuracy):
                               jnp.maximum(jnp.abs(lo), jnp.abs(hi))])
 
     hg = hj.Grid.from_lattice_parameters_and_boundary_conditions(
-        hj.sets.Box(jnp.array(LO), jnp.array(HI)), SHAPE, periodic_dims=2)
+        hj.sets.Box(jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)), grid.shape,
+        periodic_dims=2)
     np.testing.assert_allclose(np.asarray(hg.states), grid.states(np.float32), atol=1e-5)
-    l0 = jax.vmap(failure)(hg.states.reshape(-1, 3)).reshape(SHAPE)
+    return TableLoop(), hg
+
+
+def hj_solve(grid, cs, accuracy):
+    dyn, hg = hj_table_loop(grid, cs)
+    l0 = jax.vmap(failure)(hg.states.reshape(-1, 3)).reshape(grid.shape)
     ss = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
-    return np.asarray(hj.solve(ss, TableLoop(), hg, jnp.array([0.0, -T]), l0, progress_bar=False)[-1])
+    return np.asarray(hj.solve(ss, dyn, hg, jnp.array([0.0, -T]), l0, progress_bar=False)[-1])
 
 
 def _compare(ours, theirs):
