@@ -47,7 +47,7 @@ class SolverBoxes:
     @classmethod
     def of(cls, cs: ControlSet) -> "SolverBoxes":
         m = cs.lo.shape[-1]
-        # a trailing axis of one is dropped by a reshape (no copy for NumPy input)
+        # one control: a reshape drops the trailing axis; several: each component is a copy
         comp = (lambda a, j: jnp.reshape(a, a.shape[:-1])) if m == 1 else (lambda a, j: a[..., j])
         return cls(tuple(comp(cs.lo, j) for j in range(m)), tuple(comp(cs.hi, j) for j in range(m)),
                    jnp.asarray(cs.times))
