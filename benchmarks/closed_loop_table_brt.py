@@ -15,9 +15,7 @@ maximum-principle limiter (what the rover case uses; hj_reachability has none).
 
 from __future__ import annotations
 
-import argparse
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -25,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from _rover_table import smooth_rover_table
+from _solver_runs import grid_sizes, timed_twice
 
 T = 5.0
 RATE = (0.1, 0.1, 0.02)
@@ -48,11 +47,8 @@ def run_rovercore(grid, dyn, cs, l0, max_principle: bool):
     from rovercore.hj import solve
 
     ham = closed_loop_hamiltonian(dyn, T, control_set=cs, n=3)
-    times = []
-    for _ in range(2):
-        t = time.perf_counter()
-        vf = solve(ham, grid, l0, [0.0, -T], accuracy="very_high", max_principle=max_principle, progress=False)
-        times.append(time.perf_counter() - t)
+    vf, times = timed_twice(lambda: solve(ham, grid, l0, [0.0, -T], accuracy="very_high",
+                                          max_principle=max_principle, progress=False))
     return np.asarray(vf.values[-1]), times, vf.metadata["steps"]
 
 
@@ -66,20 +62,12 @@ def run_hj(grid, cs, l0):
     dyn, hg = hj_table_loop(grid, cs, T)
     settings = hj.SolverSettings.with_accuracy("very_high",
                                                hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
-    times = []
-    for _ in range(2):
-        t = time.perf_counter()
-        v = hj.step(settings, dyn, hg, 0.0, jnp.asarray(l0), -T, progress_bar=False).block_until_ready()
-        times.append(time.perf_counter() - t)
+    v, times = timed_twice(lambda: hj.step(settings, dyn, hg, 0.0, jnp.asarray(l0), -T, progress_bar=False))
     return np.asarray(v), times
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, action="append", help="nodes per axis (repeatable); default 61")
-    args = ap.parse_args()
-    print(f"jax {jax.__version__}, devices {jax.devices()}")
-    for n in args.n or [61]:
+    for n in grid_sizes(__doc__):
         grid, dyn, cs, l0 = problem(n)
         v_rc, t_rc, steps = run_rovercore(grid, dyn, cs, l0, False)
         v_lim, t_lim, _ = run_rovercore(grid, dyn, cs, l0, True)

@@ -12,13 +12,11 @@ steady state) and the ratio uses the steady state.
 
 from __future__ import annotations
 
-import argparse
 import resource
-import time
 
-import jax
 import jax.numpy as jnp
 import numpy as np
+from _solver_runs import grid_sizes, timed_twice
 
 A, B, V, EBAR = -0.013, -0.44, 5.0, (1.0, 0.05)
 LO, HI, T = (-11.0, 100.0, -0.49), (11.0, 250.0, 0.49), 20.0
@@ -69,11 +67,7 @@ def run_hj(n: int):
     settings = hj.SolverSettings.with_accuracy("very_high",
                                                hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
     dyn = TaxiClosedLoop()
-    times = []
-    for _ in range(2):
-        t = time.perf_counter()
-        v = hj.step(settings, dyn, grid, 0.0, l, -T, progress_bar=False).block_until_ready()
-        times.append(time.perf_counter() - t)
+    v, times = timed_twice(lambda: hj.step(settings, dyn, grid, 0.0, l, -T, progress_bar=False))
     return np.asarray(v), float(grid.interpolate(v, jnp.asarray(X0))), times
 
 
@@ -86,20 +80,12 @@ def run_rovercore(n: int):
     from rovercore.hj import solve
 
     ham = closed_loop_hamiltonian(dyn, T, controller=ctrl, error=taxinet.error_box(cfg, 3), n=3)
-    times = []
-    for _ in range(2):
-        t = time.perf_counter()
-        vf = solve(ham, grid, failure, [0.0, -T], accuracy="very_high", progress=False)
-        times.append(time.perf_counter() - t)
+    vf, times = timed_twice(lambda: solve(ham, grid, failure, [0.0, -T], accuracy="very_high", progress=False))
     return np.asarray(vf.values[-1]), float(vf.at(x0)), times, vf.metadata["steps"]
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--n", type=int, action="append", help="nodes per axis (repeatable); default 61")
-    args = ap.parse_args()
-    print(f"jax {jax.__version__}, devices {jax.devices()}")
-    for n in args.n or [61]:
+    for n in grid_sizes(__doc__):
         v_rc, x0_rc, t_rc, steps = run_rovercore(n)
         mem_rc = peak_rss_mb()
         v_hj, x0_hj, t_hj = run_hj(n)
