@@ -22,7 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .bounds.control_set import ControlSet, corner_range
+from .bounds.control_set import ControlSet, corner_range, pair_index
 from .dynamics import ControlAffineDynamics, affine_dissipation, affine_value
 from .hj.hamiltonian import Hamiltonian
 
@@ -57,8 +57,7 @@ class SolverBoxes:
         slices around t, as ``ControlSet.at``."""
         if self.lo[0].shape[0] == 1:
             return tuple(a[0] for a in self.lo), tuple(a[0] for a in self.hi)
-        n = self.times.shape[0]
-        k = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, n - 2)
+        k = pair_index(self.times, t)
         at = lambda a, i: jax.lax.dynamic_index_in_dim(a, i, axis=0, keepdims=False)
         return (tuple(jnp.minimum(at(a, k), at(a, k + 1)) for a in self.lo),
                 tuple(jnp.maximum(at(a, k), at(a, k + 1)) for a in self.hi))

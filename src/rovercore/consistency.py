@@ -142,7 +142,7 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     A trajectory that leaves the grid on a non-periodic axis stops counting there (the
     control set is not defined outside); its minimum is over the part inside.
     """
-    from .falsify import _bar
+    from .falsify import _bar, _padded
 
     dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step = _model(verification, failure, dt, box,
                                                                      "inclusion_reach")
@@ -164,8 +164,7 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     bar = _bar(len(chunks), progress, "solver-model rollouts")
     for c in chunks:
         ids = np.arange(c, min(c + batch, states.shape[0]))
-        pad = batch - len(ids)
-        full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+        full = _padded(ids, batch)
         out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs))[:len(ids)]
         bar.update(1)
     bar.close()

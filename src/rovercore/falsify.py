@@ -221,7 +221,6 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     settings = (K, float(dt), int(seed), np.asarray(ebar).tobytes())
     if kernel:
         from . import cpu_rollouts
-        from .cpu_rollouts import LANES
 
         ebar64 = np.asarray(ebar, np.float64)
         states_np = np.asarray(states)
@@ -265,7 +264,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         active = np.flatnonzero(reported > 0) if stop_when_falsified else np.arange(B)
         per_chunk = max(1, batch // max(1, len(active)))  # samples per call when all states fit
         if kernel:
-            per_chunk = -(-per_chunk // LANES) * LANES  # whole blocks of the kernel per state
+            per_chunk = -(-per_chunk // cpu_rollouts.LANES) * cpu_rollouts.LANES  # whole blocks of the kernel per state
         state_chunks = [active[c:c + batch] for c in range(0, len(active), batch)]
         j = j0
         while j < mark:
@@ -278,7 +277,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                     # each state's samples padded (repeating its last) to whole blocks of the
                     # kernel: a block then holds samples j0 + 32 a .. of one state whatever the
                     # batching, so its stop, and every result, is the same in any batch of states
-                    Sp = -(-S // LANES) * LANES
+                    Sp = -(-S // cpu_rollouts.LANES) * cpu_rollouts.LANES
                     st = np.repeat(sidx, Sp)
                     sm = np.tile(np.minimum(np.arange(j, j + Sp), j1 - 1), len(sidx))
                     out = run(states_np[st], st + index_offset, sm).reshape(len(sidx), Sp)[:, :S]
@@ -376,10 +375,14 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         b = jnp.argmin(jnp.where(jnp.isnan(ms), jnp.inf, ms))  # ties: the first (the searched signal)
         return ms[b], cands[b]
 
-    run = jax.jit(jax.vmap(optimise))
+    # one compiled program per problem and settings: in_batches units and repeated calls reuse it
+    settings = (K, float(dt), int(iterations), float(step_size), float(temperature), np.asarray(ebar).tobytes())
+    problem = (dynamics, controller, failure)
+    run = program("adversarial", problem, settings, lambda: jax.jit(jax.vmap(optimise)))
     key = jax.random.PRNGKey(seed)
-    starts_of = jax.jit(jax.vmap(lambda k, i: jax.random.uniform(jax.random.fold_in(k, i), (K, n), minval=-1.0,
-                                                                 maxval=1.0) * ebar, in_axes=(None, 0)))
+    starts_of = program("adversarial_starts", (), settings, lambda: jax.jit(jax.vmap(
+        lambda k, i: jax.random.uniform(jax.random.fold_in(k, i), (K, n), minval=-1.0, maxval=1.0) * ebar,
+        in_axes=(None, 0))))
     best_l = np.full(B, np.inf, np.float32)
     best_e = np.zeros((B, K, n), np.float32)
     if init_errors is not None:
@@ -392,11 +395,11 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         if stop_when_falsified:
             # a seed that already reaches failure is a witness as it is: no search from it
             # (the search keeps its start among the candidates, so the falsified set is the same)
-            hard = jax.jit(jax.vmap(lambda x0, e: simulate(dynamics, controller, failure, x0, e, dt)[0]))
+            hard = program("adversarial_seeds", problem, (float(dt),), lambda: jax.jit(jax.vmap(
+                lambda x0, e: simulate(dynamics, controller, failure, x0, e, dt)[0])))
             for c in range(0, B, batch):
                 ids = np.arange(c, min(c + batch, B))
-                pad = batch - len(ids)
-                full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+                full = _padded(ids, batch)
                 m = np.asarray(hard(states[full], jnp.asarray(init_errors[full])))[:len(ids)]
                 hit = ids[m <= 0]
                 best_l[hit], best_e[hit] = m[m <= 0], init_errors[hit]
@@ -408,8 +411,7 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         bar.update(B - len(active))
         for c in range(0, len(active), batch):
             idx = active[c:c + batch]
-            pad = batch - len(idx)
-            ids = np.concatenate([idx, np.repeat(idx[-1:], pad)]) if pad else idx
+            ids = _padded(idx, batch)
             k = jax.random.fold_in(key, max(s, 0))
             e0 = jnp.asarray(init_errors[ids]) if s < 0 else starts_of(k, jnp.asarray(ids + index_offset)) if s \
                 else jnp.zeros((len(ids), K, n))
@@ -477,8 +479,7 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     bar = _bar(len(chunks), progress, "value-guided falsifier")
     for c in chunks:
         ids = np.arange(c, min(c + batch, B))
-        pad = batch - len(ids)
-        full = np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
+        full = _padded(ids, batch)
         m, e = run(states[full], grads)
         min_l[ids] = np.asarray(m)[:len(ids)]
         if keep_errors:
@@ -593,6 +594,13 @@ class _NoBar:
 
     def close(self):
         pass
+
+
+def _padded(ids, batch: int):
+    """ids (at most ``batch``) with the last repeated up to length ``batch``: one compiled
+    shape for every chunk of a batched program (the caller drops the repeats)."""
+    pad = batch - len(ids)
+    return np.concatenate([ids, np.repeat(ids[-1:], pad)]) if pad else ids
 
 
 def _bar(total, enabled, desc):

@@ -67,7 +67,7 @@ class ControlSet:
     def pair_index(self, t):
         """k with slices k and k + 1 the pair around forward time(s) t (traceable; needs two
         or more slices)."""
-        return jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, self.times.shape[0] - 2)
+        return pair_index(self.times, t)
 
     def support(self, c, t=0.0):
         """min over u in U(x, t) of c . u at every node; c (*grid.shape, m)."""
@@ -85,6 +85,12 @@ class ControlSet:
         return {"method": self.method, "exact": self.exact, "n_times": int(self.lo.shape[0]),
                 "times": np.asarray(self.times).tolist() if self.lo.shape[0] <= 200 else "many",
                 "m": self.m}
+
+
+def pair_index(times, t):
+    """k with ``times[k]`` and ``times[k + 1]`` the pair of slice times around forward time(s)
+    t, clipped to the first and last pair (traceable; needs two or more times)."""
+    return jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, times.shape[0] - 2)
 
 
 def to_arrays(cs: ControlSet) -> dict:
