@@ -57,11 +57,10 @@ def run_hj(grid, cs, l0):
 
     # the peer is the oracle test's (tests/test_closed_loop_oracle.py): one definition of it
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from test_closed_loop_oracle import hj_table_loop
+    from test_closed_loop_oracle import hj_table_loop, hj_tube_settings
 
     dyn, hg = hj_table_loop(grid, cs, T)
-    settings = hj.SolverSettings.with_accuracy("very_high",
-                                               hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    settings = hj_tube_settings("very_high", l0)  # the same tube (the variational inequality)
     v, times = timed_twice(lambda: hj.step(settings, dyn, hg, 0.0, jnp.asarray(l0), -T, progress_bar=False))
     return np.asarray(v), times
 

@@ -35,6 +35,36 @@ def test_scalar_loop_first_order():
     assert fine[0] < 0.011 and fine[1] < 0.013 and fine[2] < 0.032, fine
 
 
+def growing_error_exact(x, T, c):
+    """x' = -(x + e), |e| <= c t (t forward from 0), l = 1 - |x|: the worst error pushes
+    outward, x(t) = |x0| e^-t + c (t - 1 + e^-t), which falls and then rises, so the
+    tube's value is 1 - max(|x0|, x(T))."""
+    a = np.abs(x)
+    return 1.0 - np.maximum(a, a * np.exp(-T) + c * (T - 1.0 + np.exp(-T)))
+
+
+def growing_error_errors(n, T=1.0, c=2.0):
+    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.eye(1), [-5.0], [5.0])
+    ctrl = rc.AnalyticController(lambda xh: -xh, monotone=True)
+    g = rc.Grid([-3], [3], [n])
+    x = g.axes[0]
+    ver = rc.verify(dyn, ctrl, rc.GrowingBoxError([c]), g, lambda s: 1.0 - jnp.abs(s[0]), T, progress=False)
+    v = np.asarray(ver.value.values[-1])
+    band = np.abs(x) <= 2.0
+    edge = float(x[(v <= 0) & (x > 0)].min())
+    return float(np.abs(v - growing_error_exact(x, T, c))[band].max()), edge
+
+
+def test_scalar_loop_under_growing_error_is_the_tube_not_a_waiting_tube():
+    """A time-varying Hamiltonian: the BRT is the variational inequality's. The min(H, 0)
+    form (V may not increase) would let the state wait for the larger error of later
+    times and reach from x > 0.62 here, not x > e - 2 = 0.718 (V off by 0.04)."""
+    coarse, edge_c = growing_error_errors(151)
+    fine, edge = growing_error_errors(601)
+    assert fine < 0.005 and fine < coarse, (coarse, fine)
+    assert np.e - 2 <= edge <= np.e - 2 + 0.01 + 1e-6, edge
+
+
 # ---------------------------------------------------------------- 1.2 Dubins wall
 def dubins_wall_exact(y, th, T, v=1.0, w=1.0):
     r = v / w

@@ -86,10 +86,21 @@ def hj_table_loop(grid, cs, horizon=T):
     return TableLoop(), hg
 
 
-def hj_solve(grid, cs, accuracy):
+def hj_tube_settings(accuracy, l0, form="vi"):
+    """hj_reachability settings of the BRT: "vi" the variational inequality
+    min{dV/dt + H, l - V} = 0 (V <- min(V, l) after every step), what verify() solves
+    under a time-varying error; "restricted" hj's own ``backwards_reachable_tube``
+    (min(H, 0)), the same tube only for a time-invariant Hamiltonian."""
+    if form == "vi":
+        l0 = jnp.asarray(l0)
+        return hj.SolverSettings.with_accuracy(accuracy, value_postprocessor=lambda t, v: jnp.minimum(v, l0))
+    return hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+
+
+def hj_solve(grid, cs, accuracy, form="vi"):
     dyn, hg = hj_table_loop(grid, cs)
     l0 = jax.vmap(failure)(hg.states.reshape(-1, 3)).reshape(grid.shape)
-    ss = hj.SolverSettings.with_accuracy(accuracy, hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    ss = hj_tube_settings(accuracy, l0, form)
     return np.asarray(hj.solve(ss, dyn, hg, jnp.array([0.0, -T]), l0, progress_bar=False)[-1])
 
 
@@ -105,7 +116,10 @@ def test_table_closed_loop_with_a_fixed_box_matches_hj_reachability():
     ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="very_high", progress=False)
     # hj_reachability reads the one slice at every time
     both = rc.ControlSet(jnp.stack([cs.lo[0]] * 2), jnp.stack([cs.hi[0]] * 2), jnp.asarray([0.0, T]), True, "copy")
-    q50, q99, worst, masks = _compare(np.asarray(ver.value.values[-1]), hj_solve(grid, both, "very_high"))
+    # a time-invariant Hamiltonian: verify() solves the min(H, 0) form, as hj does
+    assert ver.value.metadata["scheme"]["tube"].startswith("min(H, 0)")
+    q50, q99, worst, masks = _compare(np.asarray(ver.value.values[-1]),
+                                      hj_solve(grid, both, "very_high", form="restricted"))
     # same derivatives, flux and steps: float32 round-off over the ~150 steps
     assert q50 < 1e-4 and q99 < 1e-3 and worst < 5e-3
     assert masks <= 3
@@ -117,6 +131,7 @@ def test_table_closed_loop_under_growing_error_matches_hj_reachability(accuracy)
     # the table really switches inside the error boxes: some nodes get the full range
     assert float(np.mean((np.asarray(cs.lo[-1]) < -0.9) & (np.asarray(cs.hi[-1]) > 0.9))) > 0.02
     ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy=accuracy, progress=False)
+    assert ver.value.metadata["scheme"]["tube"].startswith("variational inequality")
     ours = np.asarray(ver.value.values[-1])
     q50, q99, worst, masks = _compare(ours, hj_solve(grid, cs, accuracy))
     # the boxes switch at the slice times and the two solvers place their steps differently
@@ -129,3 +144,15 @@ def test_table_closed_loop_under_growing_error_matches_hj_reachability(accuracy)
     # and the BRT is a real one: it grows well past the obstacle
     l_nodes = np.asarray(jax.vmap(failure)(jnp.asarray(grid.states(np.float32).reshape(-1, 3))))
     assert int((ours <= 0).sum()) > 1.5 * int((l_nodes <= 0).sum())
+
+
+def test_restricted_tube_is_larger_under_growing_error():
+    """hj's min(H, 0) tube lets the state wait for a larger error box: under growing error
+    it holds clearly more nodes than the variational inequality verify() solves (the
+    restricted form is the tube of the system allowed to stop, so it contains ours)."""
+    grid, ctrl, dyn, err, cs = problem()
+    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="low", progress=False)
+    ours = np.asarray(ver.value.values[-1]) <= 0
+    restricted = hj_solve(grid, cs, "low", form="restricted") <= 0
+    assert int((ours & ~restricted).sum()) <= 5
+    assert int(restricted.sum()) > int(ours.sum()) + 0.02 * int(ours.sum()), (restricted.sum(), ours.sum())

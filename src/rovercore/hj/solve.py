@@ -7,9 +7,16 @@ backward in time (the usual reachability setting, e.g. times = (0, -T)).
 Modes
 -----
 * ``"brs"``: the plain PDE (backward reachable *set*).
-* ``"brt"``: the update is restricted so that V never increases in the direction of
-  integration (min(H_num, 0) on the signed numerical Hamiltonian), which gives the
-  backward reachable *tube* min{dV/dt + H, l - V} = 0.
+* ``"brt"``: the backward reachable *tube*, min{dV/dt + H, l - V} = 0. For a
+  time-varying Hamiltonian it is solved as that variational inequality: V <- min(V, l)
+  after every step, l the initial values. For a time-invariant one the update is
+  instead restricted so that V never increases in the direction of integration
+  (min(H_num, 0) on the signed numerical Hamiltonian), the same tube there. The
+  restricted form is *not* the tube of a time-varying problem: it is the tube of the
+  system allowed to stop at any time (x' = 0 joins the inputs), so the state can wait
+  for a later, larger error box; on x' = -(x + e), |e| <= 2t, T = 1 s it reaches from
+  x > 0.62 instead of x > e - 2 = 0.718. (``hj_reachability``'s
+  ``backwards_reachable_tube`` is that restricted form.)
 * ``obstacle`` (either mode): after every step V <- max(V, obstacle), so states with
   obstacle > 0 can never be entered on the way (reach-avoid).
 
@@ -37,7 +44,7 @@ from . import boundary as bc
 from .hamiltonian import Hamiltonian, global_alpha, lax_friedrichs
 from .upwind import MIN_NODES, SCHEMES
 
-__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance"]
+__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form"]
 
 ACCURACY = {
     "low": ("first_order", 1),
@@ -143,8 +150,19 @@ class SolverSettings:
 
 
 # --------------------------------------------------------------------------- core
-def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha, values, direction):
-    """Time derivative of V from the numerical Hamiltonian (one Euler stage)."""
+def tube_form(settings: SolverSettings, time_invariant: bool) -> str | None:
+    """How a solve under these settings forms the BRT (see the module docstring)."""
+    if settings.mode != "brt":
+        return None
+    if time_invariant:
+        return "min(H, 0): V never increases (the tube, for a time-invariant Hamiltonian)"
+    return "variational inequality: V <- min(V, l) after every step (time-varying Hamiltonian)"
+
+
+def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha, values, direction,
+          restrict: bool):
+    """Time derivative of V from the numerical Hamiltonian (one Euler stage); ``restrict``:
+    the BRT's min(H, 0) form."""
     scheme = SCHEMES[settings.upwind]
     left, right = [], []
     for axis, (dx, pad) in enumerate(zip(grid.spacing, settings.boundaries(grid))):
@@ -155,7 +173,7 @@ def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha,
     # hnum is the LF flux of the signed Hamiltonian; direction * hnum is the rate of
     # change of V per unit of |t| integrated, whose sign the BRT restricts.
     rate = direction * hnum
-    if settings.mode == "brt":
+    if restrict:
         rate = jnp.minimum(rate, 0.0)
     return -rate
 
@@ -198,9 +216,11 @@ def neighbourhood_extrema(grid: Grid, v):
 
 
 def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t0, t1,
-            obstacle=None, fixed=None, progress: bool = False, span=None):
+            obstacle=None, fixed=None, progress: bool = False, span=None, target=None):
     """Integrate V from t0 to t1 (t1 < t0 integrates backward). Traceable.
 
+    ``target``: l of the BRT's variational inequality (V <- min(V, l) after every step),
+    given for time-varying Hamiltonians in "brt" mode; without it "brt" restricts the rate.
     ``fixed`` is (coeffs, alpha, max_step) precomputed for time-invariant
     Hamiltonians, or (None, None, None, pre) with the state-only precomputation; ``progress`` reports each step to the open progress bar.
     ``span``: the whole solve's |T| when [t0, t1] is one of its output intervals (sets the
@@ -220,9 +240,11 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
         alpha = _alpha(settings, ham, coeffs)
         return coeffs, alpha, _max_step(grid, alpha, settings.cfl)
 
+    restrict = settings.mode == "brt" and target is None
+
     def stage(t, v, h):
         coeffs, alpha, _ = terms(t)
-        return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction)
+        return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction, restrict)
 
     if settings.max_step is not None:
         cap = jnp.asarray(settings.max_step, values.dtype)
@@ -232,8 +254,10 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
         cap = jnp.asarray(jnp.inf, values.dtype)
 
     def settle(raw, lo, hi):
-        """The step's end values: the limiter and the obstacle applied to the RK result."""
+        """The step's end values: the limiter, the tube's target and the obstacle applied
+        to the RK result."""
         v = jnp.clip(raw, lo, hi) if settings.max_principle else raw
+        v = v if target is None else jnp.minimum(v, target)
         return v if obstacle is None else jnp.maximum(v, obstacle)
 
     # The limiter's neighbourhood extrema (concatenates along the axes) are computed from
@@ -300,11 +324,13 @@ def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial
     obst = None if obstacle is None else jnp.asarray(obstacle, dtype)
     if obst is not None:
         values = jnp.maximum(values, obst)
+    # the tube of a time-varying Hamiltonian: the variational inequality (module docstring)
+    target = values if settings.mode == "brt" and not ham.time_invariant else None
 
     def one_interval(carry, t_pair):
         v, steps = carry
         v, k = advance(settings, grid, ham, x, v, t_pair[0], t_pair[1], obst, fixed, progress,
-                       span=jnp.abs(times[-1] - times[0]))
+                       span=jnp.abs(times[-1] - times[0]), target=target)
         return (v, steps + k), v
 
     pairs = jnp.stack([times[:-1], times[1:]], axis=-1)
@@ -402,7 +428,8 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
     with progress_bar(float(t[0]), float(t[-1]), progress and not traced) as on:
         values, steps = solve_values(settings, grid, ham, v0, t, obst, progress=bool(on))
         values = jax.block_until_ready(values)
-    meta = {"grid": grid.describe(), "scheme": settings.describe(), "accuracy": _accuracy_name(settings), "hamiltonian": ham.name,
+    scheme = dict(settings.describe(), tube=tube_form(settings, bool(ham.time_invariant)))
+    meta = {"grid": grid.describe(), "scheme": scheme, "accuracy": _accuracy_name(settings), "hamiltonian": ham.name,
             "time_invariant_hamiltonian": bool(ham.time_invariant), "steps": int(steps) if not traced else None,
             "obstacle": obstacle is not None}
     return ValueFunction(values, t, grid, meta)
