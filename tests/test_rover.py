@@ -76,9 +76,16 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
                 assert np.all(d[:-1] > goal_radius) and e == len(x) - 1
             assert sum(sg["duration"] for sg in r["segments"]) == pytest.approx(r["mission_time_s"])
             assert r["lights_on_fraction"] == pytest.approx(r["lights_on_steps"] / e)
+            # collisions are judged on the mission; a contact after the goal is reported apart
+            l = np.asarray(jax.vmap(rover.failure)(jnp.asarray(x, jnp.float32)))
+            hit = np.where(np.isfinite(l), l <= 0, False)
+            assert r["collided"] == bool(hit[:e + 1].any())
+            assert r["collided_after_mission"] == bool(hit[e + 1:].any())
         assert L["lights_on_fraction"] == pytest.approx(sum(r["lights_on_steps"] for r in rs) /
                                                         sum(r["end_step"] for r in rs))
         assert sum(L["missions_ended"].values()) == len(rs)
+        assert L["collisions"] == sum(r["collided"] for r in rs)
+        assert L["collisions_after_mission"] == sum(r["collided_after_mission"] for r in rs)
 
 
 def check_saved(s: dict, run_dir: str) -> None:

@@ -561,8 +561,10 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     The mission of a run ends at the first state within ``goal_radius`` (m) of ``goal``, or
     at the first state off the value functions' grid (d(x) is undefined there and the
     lights stay on), else at ``duration``; ``lights_on_fraction`` and the segments count the
-    mission only (after the goal the rover drives on, lights on, which says nothing about
-    the policy). Collisions are judged on the whole simulated trajectory.
+    mission only (after the goal the rover drives on, which says nothing about the policy).
+    Collisions are judged on the mission too (``collided``); one later, when the rover
+    drives on past the goal under a controller with no task left, is reported apart
+    (``collided_after_mission``, with the lights' state at that first contact).
     """
     import jax
 
@@ -642,8 +644,13 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
                          "min_l": float(np.nanmin(ls[b, k:j])) if np.isfinite(ls[b, k:j]).any() else None})
             k = j
         on_steps = int((~off[b, :end]).sum()) + int(switch[b, :end].sum())
-        fin = np.isfinite(ls[b])
-        runs.append({"x0": list(x0), "collided": bool(fin.any() and np.nanmin(ls[b]) <= 0),
+        # ls[b, k] is l at X[k + 1]: the mission's states X[1 .. end]
+        hit = np.where(np.isfinite(ls[b]), ls[b] <= 0, False)
+        late = np.flatnonzero(hit[end:])
+        runs.append({"x0": list(x0), "collided": bool(hit[:end].any()),
+                     "collided_after_mission": bool(late.size),
+                     "lights_at_collision_after_mission": (None if not late.size else
+                                                           "off" if off[b, end + late[0]] else "on"),
                      "left_domain": bool(not np.all(np.isfinite(X))), "segments": segs, "x": X.tolist(),
                      "x_hat": xh[b].tolist(), "lights_on_points": on_pts.tolist(),
                      "end": why, "end_step": end, "mission_time_s": end * dt, "lights_on_steps": on_steps,
@@ -702,19 +709,28 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     runs = sim["runs"]
     collisions = sum(r["collided"] for r in runs)
     mission_steps = sum(r["end_step"] for r in runs)
-    always_on = [bool(rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
-                              policy="zero", dt=cfg.dt).collided) for x0 in STARTS]
+    always_on, always_on_late = [], []
+    for x0 in STARTS:  # the same mission rule: start to goal, later contacts apart
+        r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
+                    policy="zero", dt=cfg.dt)
+        k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
+        end = len(r.x) if k_goal is None else k_goal + 1
+        always_on.append(bool(np.nanmin(r.l[:end]) <= 0))
+        always_on_late.append(bool(end < len(r.l) and np.nanmin(r.l[end:]) <= 0))
     unstable = [u for tau, v in vers.items() for u in _unstable(v, controller=name, lights_off_tau=tau)]
     unstable += _unstable(on, controller=name, lights_on=True)
     ends = [r["end"] for r in runs]
     return {"unstable_solves": unstable, "collisions": collisions,
+            # after the goal (the rover drives on; not the policy's task): reported, not hidden
+            "collisions_after_mission": int(sum(r["collided_after_mission"] for r in runs)),
             # over the six missions' time together (start to goal, or to the grid's edge)
             "lights_on_fraction": sum(r["lights_on_steps"] for r in runs) / max(mission_steps, 1),
             "mission_time_s": mission_steps * cfg.dt,
             "missions_ended": {w: ends.count(w) for w in ("goal", "left_grid", "duration") if w in ends},
             "runs": runs,
             "collided": [bool(r["collided"]) for r in runs], "always_on_collided": always_on,
-            "always_on_collisions": int(sum(always_on)), "always_on_fraction": 1.0, "taus": taus,
+            "always_on_collisions": int(sum(always_on)),
+            "always_on_collisions_after_mission": int(sum(always_on_late)), "always_on_fraction": 1.0, "taus": taus,
             # grid arrays for the run directory (not the JSON summary)
             "maps": {"lights_off_duration": d_map, "lights_on_value": v_on},
             "rule": "d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "

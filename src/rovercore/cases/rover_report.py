@@ -161,7 +161,8 @@ def figure_lights(out, lights: dict, obstacles, goal, grid=None) -> str:
             e = r.get("end_step", len(x) - 1)
             c = plt.get_cmap("tab10")(k)
             ax.plot(x[:e + 1, 0], x[:e + 1, 1], color=c, lw=1.2,
-                    label=f"start {k + 1}" + (" (collides)" if r["collided"] else ""))
+                    label=f"start {k + 1}" + (" (collides)" if r["collided"] else "")
+                    + (" (collides after the goal)" if r.get("collided_after_mission") else ""))
             # after the mission (goal reached): faint, the policy is no longer in force
             ax.plot(x[e:, 0], x[e:, 1], color=c, lw=0.6, alpha=0.3)
             p = np.asarray(r["lights_on_points"]).reshape(-1, 3)
@@ -284,10 +285,12 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
                 f"(beyond the grid margin {d['margin']:.3f}; must be 0); {d['brt_not_falsified']} BRT states not "
                 "falsified")
 
-    lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs, "
+    lights = "".join(f"<li><b>{k.upper()}</b>: {v['collisions']} collisions in {len(summary['rollouts'][k])} runs "
+                     f"(start to goal; after the goal, driving on: {v.get('collisions_after_mission', 0)}), "
                      f"lights on {100 * v['lights_on_fraction']:.1f} % of the mission time ({v['mission_time_s']:.1f} s "
                      f"in all, start to end; missions ended at: {v['missions_ended']}); always on: "
-                     f"{v['always_on_collisions']} collisions</li>" for k, v in summary.get("lights", {}).items())
+                     f"{v['always_on_collisions']} collisions (after the goal: "
+                     f"{v.get('always_on_collisions_after_mission', 0)})</li>" for k, v in summary.get("lights", {}).items())
     bad = summary.get("unstable_solves", [])
     unstable = "" if not bad else (
         f'<p style="color:#b00"><b>{len(bad)} solve(s) look unstable</b> (V fell far below the range of l; '
