@@ -340,17 +340,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     cache.record(timings, "counterexamples", t0, cfg.progress)
     # the NN under perfect estimation: it should reach the goal around the obstacles
     t0 = time.perf_counter()
-    from ..errors import BoxError
-
     nominal = []
     for x0 in STARTS:
-        r = rollout(dyn, net, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.nominal_duration,
-                    policy="zero", dt=cfg.dt)
-        k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
-        reached = k_goal is not None
-        end = k_goal + 1 if reached else len(r.x)  # the run ends at the goal
-        nominal.append({"x0": list(x0), "collided": bool(np.nanmin(r.l[:end]) <= 0), "reached_goal": reached,
-                        "x": r.x[:end].tolist()})
+        r, end, reached, collided, _ = perfect_estimation_mission(dyn, net, x0, cfg.nominal_duration, cfg)
+        nominal.append({"x0": list(x0), "collided": collided, "reached_goal": reached, "x": r.x[:end].tolist()})
     cache.record(timings, "nn_nominal", t0, cfg.progress)
     lights = {}
     if cfg.lights:
@@ -541,6 +534,27 @@ def _first(mask):
     return int(np.argmax(mask)) if np.any(mask) else None
 
 
+def perfect_estimation_mission(dyn, ctrl, x0, duration: float, cfg: RoverConfig):
+    """A zero-error rollout from x0 split at its mission's end, the first state within the
+    goal radius (else the whole run): (rollout, end, reached the goal, collided in the
+    mission, collided after it)."""
+    from ..errors import BoxError
+    from ..rollout import rollout
+
+    r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), duration, policy="zero", dt=cfg.dt)
+    k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
+    end = len(r.x) if k_goal is None else k_goal + 1  # states 0 .. end - 1
+    hit = contacts(r.l)
+    return r, end, k_goal is not None, bool(hit[:end].any()), bool(hit[end:].any())
+
+
+def contacts(l):
+    """l <= 0 elementwise, NaN (off the controller's domain) counting as no contact, as in
+    ``Rollout.collided``."""
+    l = np.asarray(l)
+    return np.where(np.isfinite(l), l <= 0, False)
+
+
 def goal_step(xs, goal, radius: float):
     """Index of the first state of xs (K, n) within ``radius`` (m) of ``goal`` in (p_x, p_y),
     or None: where a run reaches the goal."""
@@ -645,7 +659,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
             k = j
         on_steps = int((~off[b, :end]).sum()) + int(switch[b, :end].sum())
         # ls[b, k] is l at X[k + 1]: the mission's states X[1 .. end]
-        hit = np.where(np.isfinite(ls[b]), ls[b] <= 0, False)
+        hit = contacts(ls[b])
         late = np.flatnonzero(hit[end:])
         runs.append({"x0": list(x0), "collided": bool(hit[:end].any()),
                      "collided_after_mission": bool(late.size),
@@ -671,7 +685,6 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     """
     import rovercore as rc
     from ..errors import BoxError
-    from ..rollout import rollout
 
     T_on = max(cfg.horizons)
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
@@ -711,12 +724,9 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     mission_steps = sum(r["end_step"] for r in runs)
     always_on, always_on_late = [], []
     for x0 in STARTS:  # the same mission rule: start to goal, later contacts apart
-        r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), cfg.lights_duration,
-                    policy="zero", dt=cfg.dt)
-        k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
-        end = len(r.x) if k_goal is None else k_goal + 1
-        always_on.append(bool(np.nanmin(r.l[:end]) <= 0))
-        always_on_late.append(bool(end < len(r.l) and np.nanmin(r.l[end:]) <= 0))
+        *_, collided, late = perfect_estimation_mission(dyn, ctrl, x0, cfg.lights_duration, cfg)
+        always_on.append(collided)
+        always_on_late.append(late)
     unstable = [u for tau, v in vers.items() for u in _unstable(v, controller=name, lights_off_tau=tau)]
     unstable += _unstable(on, controller=name, lights_on=True)
     ends = [r["end"] for r in runs]
