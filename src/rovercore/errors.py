@@ -8,6 +8,15 @@
 
 Every bound is evaluated with ``error_bound(error, t)`` and is validated: finite and
 non-negative.
+
+Over a time interval [t0, t1], ``error_sup`` gives a sound upper bound of
+sup_t ebar(t) and ``error_inf`` a sound lower bound of inf_t ebar(t) (componentwise):
+exact for ``BoxError`` and ``GrowingBoxError`` (constant, and nondecreasing in t); for a
+callable, the interval inclusion of the callable over [t0, t1] (``bounds.interval``), so
+a callable must be written in JAX with primitives that have interval rules (a clear
+error names the one that has none). Control sets between two sample times use the sup
+(the box must cover every instant of the interval); piecewise-constant error signals of
+the falsifiers use the inf (a piece must be admissible at every instant it is held).
 """
 
 from __future__ import annotations
@@ -20,7 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["BoxError", "GrowingBoxError", "ErrorSamples", "error_bound", "as_error", "describe_error"]
+__all__ = ["BoxError", "GrowingBoxError", "ErrorSamples", "error_bound", "error_sup", "error_inf", "as_error",
+           "describe_error"]
 
 
 def _vector(v, name: str) -> np.ndarray:
@@ -88,11 +98,13 @@ class GrowingBoxError:
                 "start": float(np.asarray(self.start))}
 
 
+@jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class CallableError:
-    """Wraps a user's ``bound(t) -> (n,)``."""
+    """Wraps a user's ``bound(t) -> (n,)`` (a pytree with the function static, so it can be
+    an argument of compiled programs like the other bounds)."""
 
-    fn: Callable
+    fn: Callable = field(metadata=dict(static=True))
 
     def __call__(self, t):
         return jnp.asarray(self.fn(t))
@@ -131,6 +143,63 @@ def error_bound(error, t, n: int | None = None) -> np.ndarray:
     if np.any(b < 0):
         raise ValueError(f"the error bound at t={t} is negative: {b.tolist()}; half-widths must be >= 0")
     return b
+
+
+def _interval_check(t0, t1) -> tuple[float, float]:
+    t0, t1 = float(t0), float(t1)
+    if not (np.isfinite(t0) and np.isfinite(t1)) or t1 < t0:
+        raise ValueError(f"need a finite time interval t0 <= t1, got [{t0}, {t1}]")
+    return t0, t1
+
+
+def _callable_enclosure(err, t0: float, t1: float, n: int | None):
+    """Interval inclusion (lo, hi) of a callable bound over t in [t0, t1], each (n,)."""
+    from .bounds.interval import UnsupportedPrimitive, interval_bounds
+
+    # 32 sub-intervals: the enclosure of each is tighter (the dependency problem shrinks
+    # with the width), and the max / min over them still covers every t in [t0, t1]
+    edges = np.linspace(t0, t1, 33)
+    fn = lambda tt: jnp.atleast_1d(jnp.asarray(err(tt[0]), jnp.float32))
+    try:
+        lo, hi = jax.vmap(lambda a, b: interval_bounds(fn, a, b))(jnp.asarray(edges[:-1, None], jnp.float32),
+                                                                 jnp.asarray(edges[1:, None], jnp.float32))
+    except UnsupportedPrimitive as exc:
+        raise ValueError(f"the callable error bound cannot be bounded over the time interval [{t0}, {t1}] s: {exc}. "
+                         "Write it in JAX with primitives that have interval rules, or give a BoxError / "
+                         "GrowingBoxError") from exc
+    lo, hi = np.asarray(lo, float).min(0), np.asarray(hi, float).max(0)
+    if n is not None and lo.shape != (n,):
+        raise ValueError(f"the error bound has shape {lo.shape}; the state has {n} components")
+    return lo, hi
+
+
+def error_sup(error, t0, t1, n: int | None = None) -> np.ndarray:
+    """A sound upper bound (n,) of sup over t in [t0, t1] of ebar(t), componentwise (exact for
+    BoxError and GrowingBoxError; the interval inclusion of a callable)."""
+    t0, t1 = _interval_check(t0, t1)
+    e = as_error(error)
+    end = error_bound(e, t1, n)  # validates shape, finiteness and sign
+    if isinstance(e, BoxError) or isinstance(e, GrowingBoxError):
+        return end  # constant or nondecreasing in t
+    if t1 == t0:
+        return end
+    _, hi = _callable_enclosure(e, t0, t1, n)
+    # the enclosure's upper end is >= every sample, the endpoints included
+    return np.maximum(np.maximum(hi, end), error_bound(e, t0, n))
+
+
+def error_inf(error, t0, t1, n: int | None = None) -> np.ndarray:
+    """A sound lower bound (n,) of inf over t in [t0, t1] of ebar(t), componentwise, >= 0: an
+    error held over [t0, t1] inside this box is admissible at every instant of it."""
+    t0, t1 = _interval_check(t0, t1)
+    e = as_error(error)
+    start = error_bound(e, t0, n)
+    if isinstance(e, BoxError) or isinstance(e, GrowingBoxError):
+        return start  # constant or nondecreasing in t
+    if t1 == t0:
+        return start
+    lo, _ = _callable_enclosure(e, t0, t1, n)
+    return np.clip(np.minimum(np.minimum(lo, start), error_bound(e, t1, n)), 0.0, None)
 
 
 def describe_error(error) -> dict:
