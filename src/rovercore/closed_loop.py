@@ -11,7 +11,9 @@ the exact minimum over errors, otherwise a sound lower bound (so the BRT errs
 towards "unsafe").
 
 Times: the solver integrates backward from s = 0 (terminal, V = l) to s = -T; the
-forward time since the start is t = T + s, at which the error bound is evaluated.
+forward time since the start is t = T + s. The error bound, the control set and the
+dynamics' f0(x, t), G(x, t), Gd(x, t) all see that forward time (``solve()`` on a bare
+Hamiltonian passes its own solver times; only this closed-loop Hamiltonian converts).
 """
 
 from __future__ import annotations
@@ -108,7 +110,8 @@ def _precompute(x, P: ClosedLoopParams):
 
 
 def _coefficients(t, x, P: ClosedLoopParams, pre):
-    fields = pre["fields"] if "fields" in pre else P.dynamics.fields(x, t)
+    # t is the solver time; the dynamics see the forward time, as the error bound does
+    fields = pre["fields"] if "fields" in pre else P.dynamics.fields(x, P.horizon + t)
     U = pre["U"] if "U" in pre else _control_box(t, x, P)
     return {"fields": fields, "U": U}
 
