@@ -1,32 +1,43 @@
 """Monte Carlo rollouts compiled for CPUs (numba): a table controller on the Dubins car among discs.
 
 Why hand-written: on a CPU, XLA runs ``falsify.monte_carlo``'s vmapped closed-loop step as
-a chain of whole-batch loops with scalar gathers for the table lookup, about 10^7 steps/s
-on 2 cores, so the paper's default Monte Carlo (100 x 100 states x 10^4 samples x 500
-steps) takes about an hour. No installable library runs a closed-loop Monte Carlo of a
-tabulated controller; numba compiles this one. Each block of ``LANES`` rollouts (samples
-of one state, close together in the table) advances in phases (errors, table lookup,
-step, discs), each a loop over the block that LLVM can vectorise. JAX remains the
-reference, the path for every other problem and the one on GPUs.
+a chain of whole-batch loops with scalar gathers for the table lookup, so the paper's
+default Monte Carlo (100 x 100 states x 10^4 samples x 500 pieces) takes hours there. No
+installable library runs a closed-loop Monte Carlo of a tabulated controller; numba
+compiles this one. Each block of ``LANES`` rollouts (samples of one state, close together
+in the table) advances in phases (errors, then per integrator stage the table lookup and
+the stage's slope, then the discs), each a loop over the block that LLVM can vectorise.
+JAX remains the reference, the path for every other problem and the one on GPUs.
 
-The model is ``falsify.monte_carlo``'s: the error of (state id, sample j, step k) comes from
-the same counter hash (seed, id, j, k), e_k = u * ebar_k with u uniform on [-1, 1);
-x_hat = x + e; w = clip(multilinear table interpolant at x_hat, u_lo, u_hi); the exact arc
-over dt; l = min over the discs. A rollout whose estimate leaves the table's domain on a
-non-periodic axis stops counting (the JAX path's NaN from there on). Differences, both
-small (about 1e-5 m in a rollout's minimum, more where the law switches): float64
-arithmetic on the float32 table (JAX's is float32 throughout), and the heading's cos/sin
-advanced by exact rotations. ``falsify.monte_carlo`` therefore replays each state's chosen
-sample through the shared float32 ``simulate`` and reports that value.
+The model is the loop ``verify()`` analyses, as ``falsify.monte_carlo`` simulates it:
 
-Speed bound (``speed_bound=True``): the Dubins car moves at v and l is 1-Lipschitz in the
-position (``failure_sets.Discs``), so a rollout with l > v * (time left) can no longer
-fail, and one with l <= 0 already has. Every ``_CHECK_EVERY`` steps a block drops the
-discs none of its live, unfailed rollouts can still reach, and stops when each rollout
-has failed, can no longer fail, or stopped counting. Whether a rollout fails is unchanged;
-its minimum is then taken up to the stop and over the discs it could still reach (>= the
-full rollout's; the chosen sample is replayed in full). About 40 % less work on the
-rover's theta = 0 slice.
+    x' = (v cos theta, v sin theta, w),  w = clip(table(x(t) + e_k), u_lo, u_hi)  on piece k,
+
+e_k constant over piece k (length dt_k; the last may be shorter so that the pieces end at
+the horizon), drawn from the counter hash (seed, state id, sample j, piece k) of
+``falsify._stream`` / ``falsify._uniform_pm1``: e_k = u * ebar_k, u uniform on [-1, 1),
+ebar_k the caller's admissible bound over the whole piece (``errors.error_inf``). One
+classical RK4 step per piece, w re-evaluated at each of its four stages (the control is
+not held over the piece); the Dubins car is time-invariant, so the stages' times do not
+enter. l = min over the discs at the piece ends t_0 .. t_K. The table interpolant is
+multilinear (blend x, then y, then theta, as ``Grid.interpolate_one``), periodic in theta.
+A rollout whose estimate leaves the table's domain on a non-periodic axis at any stage
+stops counting from that piece on (the JAX path's NaN from there on). Arithmetic is
+float64 on the float32 table (JAX's is float32 throughout), and each stage's cos / sin of
+theta is the previous one rotated by the stage's small angle (series exact to float64
+rounding for |w| dt <= 0.1, checked by ``unsupported_reason``); the difference from the
+JAX path is float32 rounding along a switching law, small. ``falsify.monte_carlo``
+therefore replays each state's chosen sample through its own simulation and reports that.
+
+Speed bound (``speed_bound=True``): every RK4 stage moves the position at speed |v| (its
+slope is v (cos, sin) of the stage's heading), and a step's displacement is a convex
+combination of those slopes times dt_k, so it is at most |v| dt_k; l is 1-Lipschitz in
+the position (``failure_sets.Discs``). So a rollout with l > |v| * (the pieces left, in s)
+can no longer fail, and one with l <= 0 already has. Every ``_CHECK_EVERY`` pieces a block
+drops the discs none of its live, unfailed rollouts can still reach, and stops when each
+rollout has failed, can no longer fail, or stopped counting. Whether a rollout fails is
+unchanged; its minimum is then taken up to the stop and over the discs it could still
+reach (>= the full rollout's; the chosen sample is replayed in full).
 """
 
 from __future__ import annotations
@@ -35,10 +46,11 @@ import threading
 
 import numpy as np
 
-__all__ = ["available", "unsupported_reason", "minima", "LANES"]
+__all__ = ["available", "unsupported_reason", "minima", "piece_lengths", "LANES"]
 
 LANES = 32  # rollouts advanced together (one vectorised inner loop)
-_CHECK_EVERY = 8  # steps between speed-bound checks (a block stops at the first check it passes)
+_CHECK_EVERY = 8  # pieces between speed-bound checks (a block stops at the first check it passes)
+_MAX_TURN = 0.1  # |w| dt (rad) up to which the kernel's rotation series are exact in float64
 
 
 def available() -> bool:
@@ -52,13 +64,20 @@ def available() -> bool:
     return jax.default_backend() == "cpu"
 
 
-def unsupported_reason(dynamics, controller, failure, dt: float) -> str | None:
-    """None when the kernel implements this problem with step dt (s), else why not (for errors)."""
+def _is_dubins(dynamics) -> bool:
     from . import systems
+
+    return (getattr(dynamics, "f0", None) is systems._dubins_f0 and getattr(dynamics, "G", None) is systems._dubins_G
+            and isinstance(getattr(dynamics, "params", None), dict) and "v" in dynamics.params)
+
+
+def unsupported_reason(dynamics, controller, failure, dt) -> str | None:
+    """None when the kernel implements this problem with pieces of length dt (s; a float or a
+    (K,) array of piece lengths), else why not (for errors)."""
     from .controllers.tabulated import TabulatedController
     from .failure_sets import Discs
 
-    if dynamics.exact_step is not systems._dubins_exact_step or dynamics.Gd is not None:
+    if not _is_dubins(dynamics) or dynamics.Gd is not None:
         return "the dynamics is not the Dubins car (rovercore.systems.dubins_car)"
     if not isinstance(controller, TabulatedController) or controller.m != 1 or controller.grid.ndim != 3:
         return "the controller is not a TabulatedController with one control on a 3-D grid"
@@ -67,10 +86,24 @@ def unsupported_reason(dynamics, controller, failure, dt: float) -> str | None:
     if not isinstance(failure, Discs):
         return "the failure function is not rovercore.failure_sets.Discs"
     w_max = float(np.max(np.abs(np.concatenate([np.ravel(dynamics.u_lo), np.ravel(dynamics.u_hi)]))))
-    if 0.5 * dt * w_max > 0.05:
-        # the arc's sinc and the rotation are series, exact in float64 for |w dt / 2| <= 0.05
-        return f"|w| dt / 2 = {0.5 * dt * w_max:.3g} > 0.05 (dt = {dt} s): a smaller dt"
+    h = float(np.max(np.asarray(dt, float)))
+    if h * w_max > _MAX_TURN:
+        # the stages' rotations are series, exact in float64 for |w| dt <= 0.1
+        return f"|w| dt = {h * w_max:.3g} > {_MAX_TURN} (dt = {h} s, |w| <= {w_max} rad/s): a smaller dt"
     return None
+
+
+def piece_lengths(dt, K: int) -> np.ndarray:
+    """The (K,) float64 piece lengths (s) of ``dt``: a float (every piece that long) or a (K,)
+    array; each finite and > 0."""
+    h = np.asarray(dt, np.float64)
+    if h.ndim == 0:
+        h = np.full(K, float(h))
+    if h.shape != (K,):
+        raise ValueError(f"dt must be a float or one length per piece, shape ({K},) like ebar, got shape {h.shape}")
+    if not np.all(np.isfinite(h)) or np.any(h <= 0):
+        raise ValueError(f"piece lengths dt must be finite and > 0, got min {np.min(h) if K else 'none'}")
+    return np.ascontiguousarray(h)
 
 
 _KERNEL = None
@@ -81,7 +114,6 @@ def _kernel():
     global _KERNEL
     if _KERNEL is not None:
         return _KERNEL
-    import numba
     from numba import njit, prange
 
     M = np.uint64(0xFFFFFFFF)
@@ -120,8 +152,42 @@ def _kernel():
         """l of disc i at the position (x, y) (Discs.__call__ for one disc)."""
         return np.sqrt((x - discs[i, 0]) ** 2 + (y - discs[i, 1]) ** 2) - discs[i, 2]
 
+    @njit(inline="always")
+    def cos_sin(z):
+        """(cos z, sin z) for |z| <= 0.1: the remainders (< z^10 / 10!, z^11 / 11! < 3e-17) are
+        below float64 rounding."""
+        z2 = z * z
+        cz = 1.0 - z2 * (1.0 / 2.0 - z2 * (1.0 / 24.0 - z2 * (1.0 / 720.0 - z2 * (1.0 / 40320.0))))
+        sz = z * (1.0 - z2 * (1.0 / 6.0 - z2 * (1.0 / 120.0 - z2 * (1.0 / 5040.0 - z2 * (1.0 / 362880.0)))))
+        return cz, sz
+
+    @njit(inline="always")
+    def control(xh, yh, th_h, flat, lo, hi, sp, shape, sy, sz_, sxy, u_lo, u_hi):
+        """(clip(table interpolant at the estimate), inside the table's x-y domain)."""
+        ix, fx, in_x = axis(xh, lo[0], hi[0], sp[0], shape[0])
+        iy, fy, in_y = axis(yh, lo[1], hi[1], sp[1], shape[1])
+        it, ft = periodic_axis(th_h, lo[2], sp[2], shape[2])
+        # flat offsets of the cell's 8 corners (one gather each)
+        o = (ix * sy + iy) * sz_ + it
+        t000 = np.float64(flat[o])
+        t001 = np.float64(flat[o + 1])
+        t010 = np.float64(flat[o + sz_])
+        t011 = np.float64(flat[o + sz_ + 1])
+        t100 = np.float64(flat[o + sxy])
+        t101 = np.float64(flat[o + sxy + 1])
+        t110 = np.float64(flat[o + sxy + sz_])
+        t111 = np.float64(flat[o + sxy + sz_ + 1])
+        # the JAX interpolant's order: blend x, then y, then theta
+        a00 = t000 + fx * (t100 - t000)
+        a01 = t001 + fx * (t101 - t001)
+        a10 = t010 + fx * (t110 - t010)
+        a11 = t011 + fx * (t111 - t011)
+        b0 = a00 + fy * (a10 - a00)
+        b1 = a01 + fy * (a11 - a01)
+        return min(max(b0 + ft * (b1 - b0), u_lo), u_hi), in_x & in_y
+
     @njit(parallel=True, fastmath=True, cache=True)
-    def run(states, sids, js, seed, ebar, table, lo, hi, sp, shape, u_lo, u_hi, discs, v, dt, speed_bound):
+    def run(states, sids, js, seed, ebar, table, lo, hi, sp, shape, u_lo, u_hi, discs, v, dts, speed_bound):
         R = states.shape[0]
         K = ebar.shape[0]
         L = LANES  # a global: a compile-time constant for numba
@@ -133,6 +199,11 @@ def _kernel():
         sy = table.shape[1]
         sz_ = table.shape[2]
         sxy = sy * sz_
+        # the time left after the start of each piece (s), for the speed bound
+        left = np.empty(K + 1)
+        left[K] = 0.0
+        for k in range(K - 1, -1, -1):
+            left[k] = left[k + 1] + dts[k]
         for b in prange(blocks):
             base = np.empty(L, np.uint64)
             x = np.empty(L)
@@ -148,7 +219,13 @@ def _kernel():
             ex = np.empty(L)
             ey = np.empty(L)
             et = np.empty(L)
-            wq = np.empty(L)
+            # the last stage's slope (its heading's cos / sin and w) and the RK4 sums of the slopes
+            kc = np.empty(L)
+            ks = np.empty(L)
+            kw = np.empty(L)
+            sc = np.empty(L)
+            ss = np.empty(L)
+            sw = np.empty(L)
             for q in range(L):
                 r = min(b * L + q, R - 1)  # a short last block repeats its last rollout
                 h = h32((seed_h + np.uint64(sids[r])) & M)
@@ -165,8 +242,9 @@ def _kernel():
                 lc[q] = ll
             for k in range(K):
                 if speed_bound and k % _CHECK_EVERY == 0:
-                    # chord <= arc = v dt per step; the slack covers float64 rounding
-                    reach = (K - k) * abs(v) * dt * (1.0 + 1e-9) + 1e-9
+                    # each piece moves the position by at most |v| dt_k (module docstring); the
+                    # slack covers float64 rounding
+                    reach = left[k] * abs(v) * (1.0 + 1e-9) + 1e-9
                     done = True
                     for q in range(L):
                         done = done and ((not alive[q]) or m[q] <= 0.0 or lc[q] > reach)
@@ -183,59 +261,59 @@ def _kernel():
                             rel[kept] = i
                             kept += 1
                     nrel = kept
+                dt = dts[k]
                 word = np.uint64(k * 3)
                 e0 = ebar[k, 0]
                 e1 = ebar[k, 1]
                 e2 = ebar[k, 2]
-                # phases over the block, each a loop LLVM can vectorise: errors, table, step, discs
+                # phases over the block, each a loop LLVM can vectorise: errors, the 4 stages, discs
                 for q in range(L):
                     w0 = base[q] + word
                     ex[q] = pm1(w0) * e0
                     ey[q] = pm1(w0 + np.uint64(1)) * e1
                     et[q] = pm1(w0 + np.uint64(2)) * e2
+                for stage in range(4):
+                    # RK4: the stage's state is x + a dt k_prev (a = 0, 1/2, 1/2, 1), its weight 1, 2, 2, 1
+                    a = 0.0 if stage == 0 else (1.0 if stage == 3 else 0.5)
+                    wt = 1.0 if (stage == 0 or stage == 3) else 2.0
+                    for q in range(L):
+                        if stage == 0:
+                            xs = x[q]
+                            ys = y[q]
+                            ths = th[q]
+                            cs = c[q]
+                            sn = s[q]
+                        else:
+                            xs = x[q] + a * dt * v * kc[q]
+                            ys = y[q] + a * dt * v * ks[q]
+                            z = a * dt * kw[q]
+                            ths = th[q] + z
+                            cz, sz = cos_sin(z)
+                            cs = c[q] * cz - s[q] * sz
+                            sn = s[q] * cz + c[q] * sz
+                        w, inside = control(xs + ex[q], ys + ey[q], ths + et[q], flat, lo, hi, sp, shape,
+                                            sy, sz_, sxy, u_lo, u_hi)
+                        alive[q] = alive[q] & inside
+                        kc[q] = cs
+                        ks[q] = sn
+                        kw[q] = w
+                        if stage == 0:
+                            sc[q] = cs
+                            ss[q] = sn
+                            sw[q] = w
+                        else:
+                            sc[q] += wt * cs
+                            ss[q] += wt * sn
+                            sw[q] += wt * w
                 for q in range(L):
-                    xh = x[q] + ex[q]
-                    yh = y[q] + ey[q]
-                    th_h = th[q] + et[q]
-                    ix, fx, in_x = axis(xh, lo[0], hi[0], sp[0], shape[0])
-                    iy, fy, in_y = axis(yh, lo[1], hi[1], sp[1], shape[1])
-                    it, ft = periodic_axis(th_h, lo[2], sp[2], shape[2])
-                    # flat offsets of the cell's 8 corners (one gather each)
-                    o = (ix * sy + iy) * sz_ + it
-                    t000 = np.float64(flat[o])
-                    t001 = np.float64(flat[o + 1])
-                    t010 = np.float64(flat[o + sz_])
-                    t011 = np.float64(flat[o + sz_ + 1])
-                    t100 = np.float64(flat[o + sxy])
-                    t101 = np.float64(flat[o + sxy + 1])
-                    t110 = np.float64(flat[o + sxy + sz_])
-                    t111 = np.float64(flat[o + sxy + sz_ + 1])
-                    # the JAX interpolant's order: blend x, then y, then theta
-                    a00 = t000 + fx * (t100 - t000)
-                    a01 = t001 + fx * (t101 - t001)
-                    a10 = t010 + fx * (t110 - t010)
-                    a11 = t011 + fx * (t111 - t011)
-                    b0 = a00 + fy * (a10 - a00)
-                    b1 = a01 + fy * (a11 - a01)
-                    wq[q] = min(max(b0 + ft * (b1 - b0), u_lo), u_hi)
-                    alive[q] = alive[q] & in_x & in_y
-                for q in range(L):
-                    z = 0.5 * dt * wq[q]
-                    z2 = z * z
-                    # |z| <= 0.05 (unsupported_reason): the remainders, < z^8 / 40320 < 1e-15, are float64 rounding
-                    sinc = 1.0 - z2 * (1.0 / 6.0) + z2 * z2 * (1.0 / 120.0) - z2 * z2 * z2 * (1.0 / 5040.0)
-                    cz = 1.0 - z2 * 0.5 + z2 * z2 * (1.0 / 24.0) - z2 * z2 * z2 * (1.0 / 720.0)
-                    sz = z * sinc
+                    x[q] = x[q] + dt / 6.0 * (v * sc[q])
+                    y[q] = y[q] + dt / 6.0 * (v * ss[q])
+                    z = dt / 6.0 * sw[q]
+                    th[q] = th[q] + z
+                    cz, sz = cos_sin(z)
                     cm = c[q] * cz - s[q] * sz
-                    sm = s[q] * cz + c[q] * sz
-                    step = v * dt * sinc
-                    xn = x[q] + step * cm
-                    yn = y[q] + step * sm
-                    x[q] = xn
-                    y[q] = yn
-                    c[q] = cm * cz - sm * sz
-                    s[q] = sm * cz + cm * sz
-                    th[q] = th[q] + 2.0 * z
+                    s[q] = s[q] * cz + c[q] * sz
+                    c[q] = cm
                     lc[q] = 1e30
                 # the discs outside the loop over rollouts: an inner loop there would keep LLVM
                 # from vectorising it
@@ -255,11 +333,15 @@ def _kernel():
     return run
 
 
-def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt: float,
+def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt,
            speed_bound: bool = True) -> np.ndarray:
-    """Per rollout, the lowest l of the rollout of states[r] (R, 3) with sample js[r] of state id
-    sids[r] (R,): (R,) float64. ``ebar`` (K, 3): the error bound per step. See the module
-    docstring for the model and the speed bound."""
+    """Per rollout, the lowest l at the piece ends of the rollout of states[r] (R, 3) with sample
+    js[r] of state id sids[r] (R,): (R,) float64.
+
+    ``ebar`` (K, 3): per piece, the admissible error half-widths over the whole piece (the
+    caller's ``errors.error_inf`` over [t_k, t_k+1]); ``dt``: the piece lengths (s), a float
+    or a (K,) array (the last may be shorter). See the module docstring for the model and
+    the speed bound."""
     why = unsupported_reason(dynamics, controller, failure, dt)
     if why is not None:
         raise ValueError(f"the CPU Monte Carlo kernel cannot run this problem: {why}; use backend='jax'")
@@ -273,6 +355,7 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt:
     ebar = np.ascontiguousarray(ebar, np.float64)
     if ebar.ndim != 2 or ebar.shape[1] != 3 or not np.all(np.isfinite(ebar)) or np.any(ebar < 0):
         raise ValueError(f"ebar must be (K, 3), finite and >= 0, got shape {ebar.shape}")
+    dts = piece_lengths(dt, ebar.shape[0])
     if not (len(sids) == len(js) == len(states)):
         raise ValueError(f"states, sids and js must have one row per rollout, got {len(states)}, {len(sids)}, {len(js)}")
     kernel = _kernel()
@@ -280,10 +363,10 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt:
     # worker with several threads): one call at a time per process, each on every core
     with _LOCK:
         return kernel(states, np.ascontiguousarray(sids, np.int64), np.ascontiguousarray(js, np.int64), int(seed),
-                     ebar, table, np.asarray(g.lo, float), np.asarray(g.hi, float), np.asarray(g.spacing, float),
-                     np.asarray(g.shape, np.int64),
-                     float(np.asarray(dynamics.u_lo).ravel()[0]), float(np.asarray(dynamics.u_hi).ravel()[0]),
-                     failure.array, float(dynamics.params["v"]), float(dt), bool(speed_bound))
+                      ebar, table, np.asarray(g.lo, float), np.asarray(g.hi, float), np.asarray(g.spacing, float),
+                      np.asarray(g.shape, np.int64),
+                      float(np.asarray(dynamics.u_lo).ravel()[0]), float(np.asarray(dynamics.u_hi).ravel()[0]),
+                      failure.array, float(dynamics.params["v"]), dts, bool(speed_bound))
 
 
 _LOCK = threading.Lock()
