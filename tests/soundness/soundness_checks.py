@@ -1,0 +1,204 @@
+"""The harness's three checks; each returns a list of violations (strings, empty = none).
+
+(a) ``control_set_violations``: boxes of ``rovercore.control_set`` (and the set verify()
+    used) at every grid node against clip(pi(x + e)) for e at the corners of ebar(t) and at
+    random points inside it, at the slice times and at random instants between them (the
+    box the solver reads at instant t is ``ControlSet.at(t)``; the error box is ebar(t)).
+(b) ``outside_brt_violations``: states falsified by every falsifier must have V <= margin
+    (``falsify.soundness_report``'s own margin rule).
+(c) ``replay_violations``: each falsified state's error (and disturbance) signal, replayed
+    by ``replay`` below (SciPy's DOP853 on the problem's float64 twin, e and d piecewise
+    constant, u = clip(pi(x(t) + e_k)) in the right-hand side), reaches l <= 0, and each
+    piece is admissible against ebar sampled densely inside it.
+
+The replay follows the contract's loop model: pieces t_k = k dt, K = ceil(T / dt) (1e-9
+relative slack), the last piece ending at T exactly.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from rovercore import falsify
+
+from soundness_problems import Problem, controls, twin_bound
+
+# float32 rounding: the library evaluates the law and the sets in float32
+U_TOL = 1e-5
+E_REL = 1e-6  # an error stored in float32 may exceed its float64 bound by an ulp
+RTOL, ATOL = 1e-10, 1e-12  # the replay's integration tolerances
+PIECE_SAMPLES = 9  # instants per piece at which admissibility is checked
+
+
+def contract_pieces(horizon: float, dt: float) -> int:
+    return int(math.ceil(horizon / dt * (1.0 - 1e-9)))
+
+
+# ------------------------------------------------------------------------- (a) control sets
+def control_set_violations(problem: Problem, cs, label: str, seed: int, random_instants: int = 4,
+                           random_points: int = 6) -> list[str]:
+    """clip(pi(x + e)) in cs.at(t) at every node x, for e in the box ebar(t)."""
+    rng = np.random.default_rng(seed)
+    T, n = problem.horizon, problem.n
+    X = np.asarray(problem.grid.states(np.float32), np.float32).reshape(-1, n)
+    times = np.asarray(cs.times, float)
+    if times.size > 1 and (abs(times[0]) > 1e-6 or abs(times[-1] - T) > 1e-6):
+        return [f"{label}: slice times {times.tolist()} do not start at 0 and reach the horizon {T} s "
+                "(contract 4: times must start at 0 and reach the horizon)"]
+    ts = np.unique(np.concatenate([np.clip(times, 0.0, T), rng.uniform(0.0, T, random_instants), [T]]))
+    corners = np.array(np.meshgrid(*[[-1.0, 1.0]] * n, indexing="ij")).reshape(n, -1).T  # (2^n, n)
+    out = []
+    for t in ts:
+        lo, hi = (np.asarray(a, float).reshape(-1, problem.u_lo.size) for a in cs.at(float(t)))
+        eb = twin_bound(problem, t)[0]
+        units = np.concatenate([np.broadcast_to(corners, (len(X),) + corners.shape),
+                                rng.uniform(-1.0, 1.0, (len(X), random_points, n))], axis=1)
+        E = (units * eb).astype(np.float32)  # (N, S, n)
+        u = controls(problem, X[:, None, :] + E)  # (N, S, m)
+        tol = U_TOL * np.maximum(1.0, np.abs(u))
+        excess = np.maximum(lo[:, None, :] - u, u - hi[:, None, :]) - tol  # > 0: outside the box
+        bad = excess > 0
+        if bad.any():
+            i, s, j = np.unravel_index(int(np.argmax(excess)), excess.shape)
+            out.append(f"{label}: at t = {t:.4f} s, {int(bad.any(axis=(1, 2)).sum())} of {len(X)} nodes have "
+                       f"controls outside their box; worst: node x = {X[i].tolist()}, e = {E[i, s].tolist()} "
+                       f"(ebar(t) = {eb.tolist()}), u_{j} = {u[i, s, j]:.6g} not in "
+                       f"[{lo[i, j]:.6g}, {hi[i, j]:.6g}] (exact label: {cs.exact})")
+    return out
+
+
+# ------------------------------------------------------------------------- (b) BRT
+def outside_brt_violations(problem: Problem, ver, runs: dict) -> list[str]:
+    out = []
+    for name, res in runs.items():
+        rep = falsify.soundness_report(ver, res)
+        if rep["falsified_outside_brt"] != 0:
+            v = np.asarray(ver.at(res.states, 0.0, out_of_bounds="nan"))
+            idx = np.flatnonzero(np.asarray(res.falsified) & (v > 0))
+            ex = ", ".join(f"x0 = {res.states[i].tolist()} (min l {float(res.min_l[i]):.4g}, V {v[i]:.4g})"
+                           for i in idx[:3])
+            out.append(f"{name}: {rep['falsified_outside_brt']} falsified states outside the BRT beyond the "
+                       f"margin (max margin {rep['margin']:.4g}, answer {ver.description.get('answer')}): {ex}")
+    return out
+
+
+# ------------------------------------------------------------------------- (c) replay
+def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int = 4):
+    """Replay one witness on the twin: returns (min l over piece ends and ``interior`` instants
+    inside every piece, the same over piece ends only, edges of the pieces).
+
+    errors (K, n), disturbances (K, k) or None (no disturbance acts).
+    """
+    T = problem.horizon
+    K = errors.shape[0]
+    edges = np.minimum(np.arange(K + 1) * dt, T)
+    edges[-1] = T if K == contract_pieces(T, dt) else edges[-1]
+    x = np.asarray(x0, float)
+    f, pi, l = problem.twin.f, problem.twin.pi, problem.twin.l
+    u_lo, u_hi = problem.u_lo, problem.u_hi
+    l_ends = [l(x)]
+    l_all = [l(x)]
+    for k in range(K):
+        t0, t1 = float(edges[k]), float(edges[k + 1])
+        if t1 <= t0:
+            break
+        e = np.asarray(errors[k], float)
+        d = None if disturbances is None else np.asarray(disturbances[k], float)
+        rhs = lambda t, y: f(y, t, np.clip(pi(y + e), u_lo, u_hi), d)
+        sol = solve_ivp(rhs, (t0, t1), x, method="DOP853", rtol=RTOL, atol=ATOL,
+                        t_eval=np.linspace(t0, t1, interior + 2))
+        if not sol.success or not np.all(np.isfinite(sol.y)):
+            return float("nan"), float("nan"), edges
+        x = sol.y[:, -1]
+        l_ends.append(l(x))
+        l_all.extend(l(y) for y in sol.y.T)
+    return float(min(l_all)), float(min(l_ends)), edges
+
+
+def _admissibility(problem: Problem, errors, disturbances, edges) -> list[str]:
+    """Each piece's e_k inside ebar at PIECE_SAMPLES instants of its piece; d_k in its box."""
+    out = []
+    worst = None
+    for k in range(len(edges) - 1):
+        t0, t1 = float(edges[k]), float(edges[k + 1])
+        eb = twin_bound(problem, np.linspace(t0, t1, PIECE_SAMPLES)).min(0)
+        excess = np.abs(np.asarray(errors[k], float)) - (eb * (1.0 + E_REL) + 1e-12)
+        if np.any(excess > 0) and (worst is None or excess.max() > worst[0]):
+            worst = (float(excess.max()), k, t0, t1, np.asarray(errors[k], float).tolist(), eb.tolist())
+    if worst is not None:
+        out.append(f"error piece {worst[1]} on [{worst[2]:.4f}, {worst[3]:.4f}] s is {worst[4]} but ebar's "
+                   f"minimum over the piece is {worst[5]} (excess {worst[0]:.3g}; contract 2: |e_k| <= "
+                   "error_inf over the piece)")
+    if disturbances is not None and problem.dynamics.Gd is not None:
+        dl, dh = np.asarray(problem.dynamics.d_lo, float), np.asarray(problem.dynamics.d_hi, float)
+        dd = np.asarray(disturbances, float)
+        if np.any(dd < dl - 1e-6 * np.abs(dl)) or np.any(dd > dh + 1e-6 * np.abs(dh)):
+            out.append(f"disturbance leaves [{dl.tolist()}, {dh.tolist()}]: range {dd.min()}..{dd.max()}")
+    return out
+
+
+def witnesses(res, max_replays: int, rng) -> np.ndarray:
+    """Which falsified states to replay: those with l(x0) > 0 (a start already in failure is
+    its own witness), the ones with the largest min_l (the closest calls) first, then random."""
+    fals = np.flatnonzero(np.asarray(res.falsified))
+    if fals.size <= max_replays:
+        return fals
+    order = fals[np.argsort(-np.asarray(res.min_l)[fals])]
+    close = order[:max_replays // 2]
+    rest = rng.choice(order[max_replays // 2:], max_replays - close.size, replace=False)
+    return np.concatenate([close, rest])
+
+
+def replay_violations(problem: Problem, runs: dict, max_replays: int = 6, seed: int = 0) -> tuple[list[str], int]:
+    """Violations of (c) and the number of witnesses replayed."""
+    rng = np.random.default_rng(seed)
+    out, replayed = [], 0
+    T = problem.horizon
+    for name, res in runs.items():
+        fals = np.flatnonzero(np.asarray(res.falsified))
+        if fals.size == 0:
+            continue
+        errors = np.asarray(res.errors)
+        if errors.ndim != 3 or errors.shape[0] != len(res.states):
+            out.append(f"{name}: {fals.size} falsified states but no error signals to replay "
+                       f"(errors shape {errors.shape})")
+            continue
+        K, Kc = errors.shape[1], contract_pieces(T, res.dt)
+        if K != Kc:
+            out.append(f"{name}: signals have {K} pieces of dt = {res.dt} s; the horizon {T} s needs "
+                       f"ceil(T / dt) = {Kc} (contract 2: the last piece ends at T)")
+        dist = getattr(res, "disturbances", None)
+        has_d = problem.dynamics.Gd is not None
+        if has_d and (dist is None or np.asarray(dist).ndim != 3):
+            # the library's rollouts without a disturbance signal drop Gd d, i.e. d = 0 (inside
+            # every generated box); noted so the coordinator knows what was replayed
+            dist = np.zeros((len(res.states), K, int(np.asarray(problem.dynamics.d_lo).size)))
+            out_note = f"{name}: no disturbance signals (contract 3: Falsification.disturbances); replayed with d = 0"
+        else:
+            out_note = None
+        confirmed = getattr(res, "confirmed", None)
+        for b in witnesses(res, max_replays, rng):
+            x0 = np.asarray(res.states[b], float)
+            e = errors[b]
+            d = np.asarray(dist)[b] if has_d else None
+            edges = np.minimum(np.arange(K + 1) * res.dt, T)
+            edges[-1] = T if K == Kc else edges[-1]
+            probs = _admissibility(problem, e, d, edges)
+            if problem.twin.l(x0) <= 0:
+                m_all = m_end = problem.twin.l(x0)
+            else:
+                m_all, m_end, _ = replay(problem, x0, e, d, res.dt)
+                replayed += 1
+            if not (m_all <= 0):
+                rl = getattr(res, "replay_min_l", None)
+                probs.append(f"replay min l = {m_all:.6g} > 0 (piece ends {m_end:.6g}); the falsifier "
+                             f"reported min l {float(res.min_l[b]):.6g}"
+                             + ("" if rl is None else f", its replay {float(np.asarray(rl)[b]):.6g}")
+                             + ("" if confirmed is None else f", confirmed {bool(np.asarray(confirmed)[b])}"))
+            if probs:
+                out.append(f"{name}: witness from x0 = {x0.tolist()}: " + "; ".join(probs)
+                           + (f" [{out_note}]" if out_note else ""))
+    return out, replayed

@@ -1,0 +1,353 @@
+"""Small random closed-loop problems for the soundness harness, each with a NumPy twin.
+
+``make_problem(seed, **kinds)`` draws one problem from ``np.random.default_rng(seed)``:
+the kinds (state dimension, controls, law, error bound, dynamics, disturbance, horizon)
+first, then every number. Any kind can be forced by keyword (the fast subset does); what
+was forced and what was drawn is in ``Problem.describe()``, which every failure message
+carries, so ``make_problem(**problem.kinds, seed=problem.seed)`` rebuilds it exactly.
+
+Every problem lives on [-2, 2]^n with the failure set outside a ball of radius r:
+l(x) = (r^2 - |x|^2) / (2 r) (about the distance to the sphere near it, in state units).
+The drift is linear and unstable (A has eigenvalues with positive real part), so the
+bounded control has to work against it and the error and disturbance can defeat it: the
+BRT is neither empty nor everything.
+
+The twin (``Problem.twin``) is the same problem written again in float64 NumPy (and
+SciPy for a table): the dynamics f(x, t, u, d), the law pi(x_hat), the bound ebar(t) and
+l(x). The witness replay integrates the twin, so it shares no code with the library's
+rollouts. ``test_twins_match_the_library`` checks twin against library on random inputs.
+
+The JAX functions are module-level and take their numbers as traced params, so problems
+of the same family reuse the library's compiled programs where the library allows it.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.interpolate import RegularGridInterpolator
+
+import rovercore as rc
+from rovercore.controllers.mlp import ACTIVATIONS
+
+DT = 0.01  # the falsifiers' default piece length (s)
+LAWS = ("monotone_linear", "monotone_tanh", "sin", "pwl", "lookup", "square", "table", "mlp")
+BOUNDS = ("box", "growing", "growing_start", "callable")
+HORIZONS = (0.3, 0.4, 0.5, 0.345)  # 0.345 s: not a multiple of dt, the last piece is 5 ms
+GRID_NODES = {1: (41,), 2: (31, 31)}
+LO, HI = -2.0, 2.0
+
+
+# ----------------------------------------------------------------------------- dynamics
+def f0_ti(x, t, p):
+    return p["A"] @ x + p["b"]
+
+
+def f0_tv(x, t, p):
+    # a drift that acts mostly early in the horizon (b e^{-c t}) and a gain that oscillates:
+    # reading t as solver time (t - T) or as 0 gives a different system
+    return (p["A"] @ x) * (1.0 + p["a1"] * jnp.cos(p["w"] * t)) + p["b"] * jnp.exp(-p["c"] * t)
+
+
+def G_ti(x, t, p):
+    return p["B"]
+
+
+def G_tv(x, t, p):
+    return p["B"] * (1.0 + p["g1"] * jnp.sin(p["w"] * t))
+
+
+def Gd_fn(x, t, p):
+    return p["D"]
+
+
+def _twin_dynamics(p, tv: bool):
+    A, b, B = (np.asarray(p[k], float) for k in ("A", "b", "B"))
+    D = np.asarray(p["D"], float) if "D" in p else None
+    if tv:
+        a1, w, c, g1 = (float(p[k]) for k in ("a1", "w", "c", "g1"))
+
+    def f(x, t, u, d):
+        if tv:
+            out = (A @ x) * (1.0 + a1 * np.cos(w * t)) + b * np.exp(-c * t) + (B * (1.0 + g1 * np.sin(w * t))) @ u
+        else:
+            out = A @ x + b + B @ u
+        if D is not None and d is not None:
+            out = out + D @ d
+        return out
+
+    return f
+
+
+# ----------------------------------------------------------------------------- laws
+def law_linear(xh, p):
+    return -p["K"] @ xh + p["k0"]
+
+
+def law_tanh(xh, p):
+    return p["s"] * jnp.tanh(-p["K"] @ xh)
+
+
+def law_sin(xh, p):
+    return -p["K"] @ xh + p["c"] * jnp.sin(p["w"] * xh[0])
+
+
+def law_pwl(xh, p):
+    # continuous, piecewise linear, through a comparison that feeds a select
+    z = xh[0] - p["th"]
+    return -p["K"] @ xh + p["c"] * jnp.where(z > 0, z, -p["r"] * z)
+
+
+def law_lookup(xh, p):
+    # an input-dependent table lookup (searchsorted + gather inside jnp.interp)
+    return -p["K"] @ xh + p["c"] * jnp.interp(xh[0], p["nodes"], p["vals"])
+
+
+def law_square(xh, p):
+    return -p["K"] @ xh + p["c"] * xh[0] * xh[0]
+
+
+_LAW_FN = {"monotone_linear": law_linear, "monotone_tanh": law_tanh, "sin": law_sin, "pwl": law_pwl,
+           "lookup": law_lookup, "square": law_square}
+
+
+def _twin_law(kind, p):
+    q = {k: np.asarray(v, float) for k, v in p.items()}
+    K = q["K"]
+    if kind == "monotone_linear":
+        return lambda xh: -K @ xh + q["k0"]
+    if kind == "monotone_tanh":
+        return lambda xh: q["s"] * np.tanh(-K @ xh)
+    if kind == "sin":
+        return lambda xh: -K @ xh + q["c"] * np.sin(q["w"] * xh[0])
+    if kind == "pwl":
+        return lambda xh: -K @ xh + q["c"] * ((xh[0] - q["th"]) if xh[0] - q["th"] > 0
+                                              else -q["r"] * (xh[0] - q["th"]))
+    if kind == "lookup":
+        return lambda xh: -K @ xh + q["c"] * np.interp(xh[0], q["nodes"], q["vals"])
+    if kind == "square":
+        return lambda xh: -K @ xh + q["c"] * xh[0] * xh[0]
+    raise ValueError(kind)
+
+
+def _twin_mlp(weights, act, slope=0.01):
+    ws = [(np.asarray(W, float), np.asarray(b, float)) for W, b in weights]
+    acts = {"relu": lambda z: np.maximum(z, 0.0), "leaky_relu": lambda z: np.where(z >= 0, z, slope * z),
+            "tanh": np.tanh, "sigmoid": lambda z: 1.0 / (1.0 + np.exp(-z)), "identity": lambda z: z}
+    names = (act, "identity")
+
+    def pi(xh):
+        z = np.asarray(xh, float)
+        for (W, b), a in zip(ws, names):
+            z = acts[a](W @ z + b)
+        return z
+
+    return pi
+
+
+# ----------------------------------------------------------------------------- bounds
+def _bump(b0, b1, T):
+    b0j, b1j = jnp.asarray(b0, jnp.float32), jnp.asarray(b1, jnp.float32)
+
+    def bound(t):  # largest at T / 2, smallest at both ends
+        return b0j + b1j * (4.0 * t * (T - t) / (T * T))
+
+    bound.__name__ = f"bump(b0={np.round(b0, 4).tolist()}, b1={np.round(b1, 4).tolist()}, T={T})"
+    return bound
+
+
+# ----------------------------------------------------------------------------- problem
+@dataclass(frozen=True)
+class Twin:
+    """Float64 NumPy versions: f(x (n,), t, u (m,), d (k,) or None) -> (n,), pi(x_hat (n,)) ->
+    (m,) before the actuator clip, ebar(t) -> (n,), l(x) -> float."""
+
+    f: Callable
+    pi: Callable
+    ebar: Callable
+    l: Callable
+
+
+@dataclass(frozen=True)
+class Problem:
+    seed: int
+    kinds: dict
+    forced: tuple
+    numbers: dict
+    grid: rc.Grid
+    dynamics: rc.ControlAffineDynamics
+    controller: Any
+    error: Any
+    failure: Callable
+    horizon: float
+    states: np.ndarray  # (B, n) falsifier starts, spread over the grid
+    control_set_times: np.ndarray | None  # verify's control-set times (time-varying bounds)
+    twin: Twin = field(repr=False)
+
+    @property
+    def n(self) -> int:
+        return self.grid.ndim
+
+    @property
+    def u_lo(self) -> np.ndarray:
+        return np.asarray(self.dynamics.u_lo, float)
+
+    @property
+    def u_hi(self) -> np.ndarray:
+        return np.asarray(self.dynamics.u_hi, float)
+
+    def describe(self) -> str:
+        """One line that rebuilds the problem, then its numbers."""
+        forced = {k: self.kinds[k] for k in self.forced}
+        call = f"make_problem(seed={self.seed}" + "".join(f", {k}={v!r}" for k, v in forced.items()) + ")"
+        return (f"problem {call}: kinds {json.dumps(self.kinds)}; numbers "
+                f"{json.dumps(self.numbers, default=lambda a: np.round(np.asarray(a, float), 5).tolist())}")
+
+
+def draw_kinds(rng) -> dict:
+    n = int(rng.choice([1, 2]))
+    law = str(rng.choice(LAWS))
+    return {"n": n, "m": int(rng.choice([1, 2])), "law": law,
+            "activation": str(rng.choice(ACTIVATIONS)) if law == "mlp" else None,
+            "bound": str(rng.choice(BOUNDS)), "dynamics": str(rng.choice(["ti", "tv"])),
+            "disturbance": bool(rng.random() < 0.5), "horizon": float(rng.choice(HORIZONS))}
+
+
+def make_problem(seed: int, **forced) -> Problem:
+    rng = np.random.default_rng(seed)
+    kinds = draw_kinds(rng)
+    unknown = set(forced) - set(kinds)
+    if unknown:
+        raise ValueError(f"unknown kinds {sorted(unknown)}; the kinds are {sorted(kinds)}")
+    kinds.update(forced)
+    if kinds["law"] == "mlp" and kinds["activation"] is None:
+        kinds["activation"] = str(rng.choice(ACTIVATIONS))
+    if kinds["law"] != "mlp":
+        kinds["activation"] = None
+    n, m, T = kinds["n"], kinds["m"], kinds["horizon"]
+    f32 = lambda a: jnp.asarray(np.asarray(a, float), jnp.float32)
+
+    # dynamics: x' = A x (+ b) + B u (+ D d), A unstable
+    if n == 1:
+        A = np.array([[rng.uniform(0.3, 1.2)]])
+    else:
+        a1, a2, w = rng.uniform(0.2, 1.0), rng.uniform(0.2, 1.0), rng.uniform(-1.0, 1.0)
+        A = np.array([[a1, w], [-w, a2]])
+    B = rng.uniform(0.6, 1.2, (n, m)) * rng.choice([-1.0, 1.0], (n, m))
+    if n == 2 and m == 1:
+        B = np.abs(B)
+    p = {"A": A, "b": rng.uniform(-0.2, 0.2, n), "B": B}
+    tv = kinds["dynamics"] == "tv"
+    if tv:
+        p.update(a1=rng.uniform(0.2, 0.6), w=rng.uniform(4.0, 12.0), c=rng.uniform(3.0, 10.0),
+                 g1=rng.uniform(0.2, 0.5))
+        p["b"] = rng.uniform(0.5, 1.5, n) * rng.choice([-1.0, 1.0], n)  # strong, but only early
+    umax = rng.uniform(0.8, 1.5, m)
+    dyn_kw = {}
+    if kinds["disturbance"]:
+        p["D"] = rng.uniform(0.2, 0.6, (n, 1)) * rng.choice([-1.0, 1.0], (n, 1))
+        d_lo, d_hi = -rng.uniform(0.05, 0.3, 1), rng.uniform(0.05, 0.3, 1)
+        dyn_kw = dict(Gd=Gd_fn, d_lo=d_lo, d_hi=d_hi)
+        p["d_lo"], p["d_hi"] = d_lo, d_hi
+    params = {k: f32(v) for k, v in p.items() if k not in ("d_lo", "d_hi")}
+    dynamics = rc.ControlAffineDynamics(f0_tv if tv else f0_ti, G_tv if tv else G_ti, -umax, umax,
+                                        params=params, **dyn_kw)
+    numbers = dict(p, umax=umax)
+
+    # the law: a stabilising linear part (the control opposes the drift) and a kind-specific term
+    sgn = np.sign(B.T)  # (m, n)
+    K = sgn * rng.uniform(0.5, 2.0, (m, n))
+    law = kinds["law"]
+    if law in _LAW_FN:
+        q = {"K": K}
+        if law == "monotone_linear":
+            q["k0"] = rng.uniform(-0.1, 0.1, m)
+        elif law == "monotone_tanh":
+            q["s"] = rng.uniform(0.8, 2.0, m)
+        elif law == "sin":
+            q.update(c=rng.uniform(0.3, 1.0, m), w=rng.uniform(2.0, 6.0))
+        elif law == "pwl":
+            q.update(c=rng.uniform(0.5, 1.5, m), th=rng.uniform(-0.5, 0.5), r=rng.uniform(0.3, 1.5))
+        elif law == "lookup":
+            q.update(c=rng.uniform(0.3, 1.0, m), nodes=np.linspace(-3.0, 3.0, 7), vals=rng.normal(0.0, 1.0, 7))
+        elif law == "square":
+            q["c"] = rng.uniform(-0.8, 0.8, m)
+        controller = rc.AnalyticController(_LAW_FN[law], monotone=law.startswith("monotone"),
+                                           params={k: f32(v) for k, v in q.items()}, name=law)
+        pi = _twin_law(law, q)
+        numbers.update({f"law_{k}": v for k, v in q.items()})
+    elif law == "table":
+        tg = rc.Grid([-4.0] * n, [4.0] * n, [33] if n == 1 else [17, 17])
+        X = np.asarray(tg.states(np.float64)).reshape(-1, n)
+        vals = (-(X @ K.T) + rng.normal(0.0, 0.3, (X.shape[0], m))).reshape(tg.shape + (m,))
+        controller = rc.TabulatedController(tg, vals.astype(np.float32), name="random table")
+        table = np.asarray(controller.table, float)
+        interp = RegularGridInterpolator(tuple(np.asarray(a, float) for a in tg.axes), table, method="linear",
+                                         bounds_error=False, fill_value=np.nan)
+        pi = lambda xh: interp(np.asarray(xh, float)[None])[0]
+        numbers.update(table_K=K, table_grid=tg.describe())
+    else:
+        h = 8
+        W1, b1 = rng.normal(0.0, 1.0, (h, n)), rng.normal(0.0, 0.5, h)
+        W2, b2 = rng.normal(0.0, 0.5, (m, h)), rng.normal(0.0, 0.1, m)
+        weights = [(W1.astype(np.float32), b1.astype(np.float32)), (W2.astype(np.float32), b2.astype(np.float32))]
+        controller = rc.MLPController(weights, (kinds["activation"], "identity"), n, name=f"mlp-{kinds['activation']}")
+        pi = _twin_mlp(weights, kinds["activation"])
+        numbers.update(W1=W1, b1=b1, W2=W2, b2=b2)
+
+    # the error bound
+    bound = kinds["bound"]
+    if bound == "box":
+        eb = rng.uniform(0.05, 0.3, n)
+        if n == 2 and rng.random() < 0.25:
+            eb[int(rng.integers(2))] = 0.0  # a component perceived exactly
+        error = rc.BoxError(eb)
+        ebar = lambda t, eb=eb: eb.copy()
+        numbers["ebar"] = eb
+    elif bound in ("growing", "growing_start"):
+        rate = rng.uniform(0.1, 0.6, n)
+        start = float(rng.uniform(-0.3 * T, 0.6 * T)) if bound == "growing_start" else 0.0
+        error = rc.GrowingBoxError(rate, start) if bound == "growing_start" else rc.GrowingBoxError(rate)
+        ebar = lambda t, rate=rate, start=start: rate * max(float(t) - start, 0.0)
+        numbers.update(rate=rate, start=start)
+    else:
+        b0, b1 = rng.uniform(0.02, 0.1, n), rng.uniform(0.05, 0.25, n)
+        error = _bump(b0, b1, T)
+        ebar = lambda t, b0=b0, b1=b1: b0 + b1 * (4.0 * float(t) * (T - float(t)) / (T * T))
+        numbers.update(bump_b0=b0, bump_b1=b1)
+
+    r = float(rng.uniform(1.2, 1.6))
+    numbers["r"] = r
+
+    def failure(x):
+        return (r * r - jnp.sum(x * x)) / (2.0 * r)
+
+    l_np = lambda x: float((r * r - np.dot(x, x)) / (2.0 * r))
+    grid = rc.Grid([LO] * n, [HI] * n, GRID_NODES[n])
+    B_states = 16
+    if n == 1:
+        states = (np.linspace(-1.9, 1.9, B_states) + rng.uniform(-0.05, 0.05, B_states))[:, None]
+    else:
+        states = rng.uniform(-1.9, 1.9, (B_states, 2))
+    cs_times = None if bound == "box" else np.linspace(0.0, T, 11)
+    twin = Twin(_twin_dynamics(p, tv), pi, ebar, l_np)
+    return Problem(int(seed), kinds, tuple(sorted(forced)), numbers, grid, dynamics, controller, error, failure,
+                   float(T), states.astype(np.float32), cs_times, twin)
+
+
+def twin_bound(problem: Problem, ts) -> np.ndarray:
+    """ebar at forward times ts (k,) -> (k, n), from the twin."""
+    return np.stack([np.asarray(problem.twin.ebar(t), float) for t in np.atleast_1d(ts)])
+
+
+def controls(problem: Problem, xhat) -> np.ndarray:
+    """The library's clip(pi(x_hat)) for estimates (..., n) -> (..., m), float32 as the library
+    evaluates it (the reference the control sets must contain)."""
+    xh = jnp.asarray(np.asarray(xhat, np.float32))
+    u = np.asarray(problem.controller(xh), float)
+    return np.clip(u, problem.u_lo, problem.u_hi)

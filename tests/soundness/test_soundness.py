@@ -1,0 +1,185 @@
+"""Soundness harness: random small problems, each checked three ways (see soundness_checks.py).
+
+Default suite: the problems of FAST (chosen to cover the kinds in a few seconds each).
+``-m slow``: seeds 0 .. SLOW_PROBLEMS - 1, every kind drawn from the seed.
+A failure message starts with the problem's description, whose first words rebuild it:
+``make_problem(seed=..., ...)`` from tests/soundness/soundness_problems.py.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import traceback
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import rovercore as rc
+from rovercore import falsify
+
+from soundness_checks import control_set_violations, outside_brt_violations, replay, replay_violations
+from soundness_problems import ACTIVATIONS, BOUNDS, LAWS, Problem, make_problem, twin_bound
+
+CHECKS = ("control_sets", "outside_brt", "replay")
+SLOW_PROBLEMS = 200
+
+# the fast subset: a few problems that between them cover 1-D / 2-D, one / two controls,
+# every bound, both kinds of dynamics, a disturbance, a table, an MLP and a non-monotone law
+FAST = [
+    dict(seed=101, n=1, m=1, law="monotone_linear", bound="box", dynamics="ti", disturbance=False, horizon=0.3),
+    dict(seed=102, n=1, m=2, law="sin", bound="growing_start", dynamics="tv", disturbance=True, horizon=0.345),
+    dict(seed=103, n=2, m=1, law="table", bound="growing", dynamics="ti", disturbance=True, horizon=0.3),
+    dict(seed=104, n=2, m=2, law="mlp", activation="tanh", bound="callable", dynamics="tv", disturbance=False,
+         horizon=0.3),
+]
+
+FALSIFIER_OPTIONS = {"monte_carlo": dict(samples=20), "adversarial": dict(starts=2, iterations=20)}
+
+
+@dataclasses.dataclass
+class Case:
+    problem: Problem
+
+    @functools.cached_property
+    def verification(self):
+        P = self.problem
+        return rc.verify(P.dynamics, P.controller, P.error, P.grid, P.failure, P.horizon,
+                         control_set_times=P.control_set_times, progress=False)
+
+    @functools.cached_property
+    def runs(self) -> dict:
+        P = self.problem
+        args = (P.dynamics, P.controller, P.error, P.failure, P.states, P.horizon)
+        return {
+            "monte_carlo": falsify.monte_carlo(*args, progress=False, **FALSIFIER_OPTIONS["monte_carlo"]),
+            "adversarial": falsify.adversarial(*args, progress=False, **FALSIFIER_OPTIONS["adversarial"]),
+            "value_guided": falsify.value_guided(P.dynamics, P.controller, P.error, P.failure, P.states,
+                                                 self.verification, keep_errors=True, progress=False),
+        }
+
+
+@functools.lru_cache(maxsize=2)  # the three checks of one problem run one after the other
+def case(spec: tuple) -> Case:
+    return Case(make_problem(**dict(spec)))
+
+
+def run_check(spec: dict, check: str) -> None:
+    c = case(tuple(sorted(spec.items())))
+    P = c.problem
+    try:
+        if check == "control_sets":
+            times = None if P.kinds["bound"] == "box" else np.linspace(0.0, P.horizon, 6)
+            cs = rc.control_set(P.controller, P.error, P.grid, times, dynamics=P.dynamics, progress=False)
+            found = control_set_violations(P, cs, "control_set()", P.seed)
+            if c.verification.control_set is not None:
+                found += control_set_violations(P, c.verification.control_set, "verify's control set", P.seed + 1)
+        elif check == "outside_brt":
+            found = outside_brt_violations(P, c.verification, c.runs)
+        else:
+            found, _ = replay_violations(P, c.runs, seed=P.seed)
+    except Exception as exc:  # the library refused or crashed on a problem the API accepts
+        pytest.fail(f"{P.describe()}\n{check}: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}",
+                    pytrace=False)
+    assert not found, f"{P.describe()}\n{check}: {len(found)} violation(s):\n  " + "\n  ".join(found)
+
+
+def _id(spec: dict) -> str:
+    return "-".join(str(spec[k]) for k in ("seed", "n", "m", "law", "bound", "dynamics") if k in spec)
+
+
+def _params(specs):
+    return [pytest.param(s, check, id=f"{_id(s)}-{check}") for s in specs for check in CHECKS]
+
+
+@pytest.mark.parametrize("spec, check", _params(FAST))
+def test_fast_subset(spec, check):
+    run_check(spec, check)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec, check", _params([{"seed": s} for s in range(SLOW_PROBLEMS)]))
+def test_random_problem(spec, check):
+    run_check(spec, check)
+
+
+# ----------------------------------------------------------------------------- the harness itself
+def test_fast_subset_covers_the_kinds():
+    kinds = [make_problem(**s).kinds for s in FAST]
+    assert {k["n"] for k in kinds} == {1, 2} and {k["m"] for k in kinds} == {1, 2}
+    assert set(BOUNDS) <= {k["bound"] for k in kinds}
+    assert {k["dynamics"] for k in kinds} == {"ti", "tv"} and {k["disturbance"] for k in kinds} == {True, False}
+    laws = {k["law"] for k in kinds}
+    assert {"table", "mlp"} <= laws and laws & {"sin", "pwl", "lookup", "square"} and laws & {"monotone_linear",
+                                                                                                "monotone_tanh"}
+
+
+def test_slow_seeds_cover_every_kind():
+    kinds = [make_problem(s).kinds for s in range(SLOW_PROBLEMS)]
+    assert set(LAWS) == {k["law"] for k in kinds}
+    assert set(ACTIVATIONS) == {k["activation"] for k in kinds if k["law"] == "mlp"}
+    assert set(BOUNDS) == {k["bound"] for k in kinds}
+    for key, values in (("n", {1, 2}), ("m", {1, 2}), ("dynamics", {"ti", "tv"}), ("disturbance", {True, False})):
+        assert {k[key] for k in kinds} == values
+
+
+def test_problem_is_rebuilt_from_its_description():
+    P = make_problem(7, law="lookup")
+    Q = make_problem(7, law="lookup")
+    assert P.describe() == Q.describe() and P.describe().startswith("problem make_problem(seed=7, law='lookup')")
+    assert np.array_equal(P.states, Q.states)
+
+
+@pytest.mark.parametrize("seed", [11, 12, 13, 14, 15, 16, 17, 18])
+def test_twins_match_the_library(seed):
+    """The replay integrates the twin: it must be the same problem as the library's."""
+    for law in LAWS:
+        P = make_problem(seed, law=law, bound=BOUNDS[seed % 4], dynamics="tv" if seed % 2 else "ti",
+                         disturbance=True)
+        rng = np.random.default_rng(seed)
+        for _ in range(5):
+            x = rng.uniform(-1.9, 1.9, P.n)
+            t = float(rng.uniform(0.0, P.horizon))
+            u = rng.uniform(P.u_lo, P.u_hi)
+            d = rng.uniform(np.asarray(P.dynamics.d_lo), np.asarray(P.dynamics.d_hi))
+            lib = np.asarray(P.dynamics(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32), t,
+                                        jnp.asarray(d, jnp.float32)), float)
+            np.testing.assert_allclose(P.twin.f(x, t, u, d), lib, rtol=1e-5, atol=1e-5, err_msg=P.describe())
+            np.testing.assert_allclose(P.twin.pi(x), np.asarray(P.controller.one(jnp.asarray(x, jnp.float32)), float),
+                                       rtol=1e-5, atol=1e-5, err_msg=P.describe())
+            np.testing.assert_allclose(twin_bound(P, t)[0], rc.errors.error_bound(P.error, t, P.n), rtol=1e-6,
+                                       atol=1e-7, err_msg=P.describe())
+            assert P.twin.l(x) == pytest.approx(float(P.failure(jnp.asarray(x, jnp.float32))), abs=1e-5)
+
+
+def test_control_set_check_catches_a_shrunk_set():
+    P = make_problem(5, n=1, law="monotone_linear", bound="box")
+    cs = rc.control_set(P.controller, P.error, P.grid, None, dynamics=P.dynamics, progress=False)
+    assert control_set_violations(P, cs, "computed", 0) == []
+    mid = 0.5 * (cs.lo + cs.hi)
+    shrunk = dataclasses.replace(cs, lo=mid - 0.45 * (cs.hi - cs.lo), hi=mid + 0.45 * (cs.hi - cs.lo))
+    assert control_set_violations(P, shrunk, "shrunk", 0)
+
+
+def test_replay_check_catches_a_false_witness_and_an_inadmissible_piece():
+    """A safe start with zero error 'reported' falsified, and a piece larger than ebar, are caught."""
+    P = make_problem(3, n=1, m=1, law="monotone_linear", bound="growing", dynamics="ti", disturbance=False,
+                     horizon=0.3)
+    K = 30
+    x0 = np.array([0.0])  # l(0) = r / 2 > 0; with no error the law holds it near 0
+    m_all, m_end, edges = replay(P, x0, np.zeros((K, 1)), None, 0.01)
+    assert m_all > 0 and edges[-1] == pytest.approx(0.3)
+
+    class Fake:
+        states = x0[None].astype(np.float32)
+        min_l = np.array([-1.0])
+        falsified = np.array([True])
+        dt = 0.01
+        errors = np.zeros((1, K, 1))
+
+    found, replayed = replay_violations(P, {"fake": Fake()})
+    assert replayed == 1 and len(found) == 1 and "replay min l" in found[0]
+    Fake.errors = np.full((1, K, 1), 1e-3)  # at t = 0 the growing bound is 0: inadmissible
+    found, _ = replay_violations(P, {"fake": Fake()})
+    assert "error piece 0" in found[0]
