@@ -144,10 +144,10 @@ def test_dubins_exact_step_matches_fine_rk4():
         np.testing.assert_allclose(np.asarray(exact), y, atol=2e-5 * max(1.0, dt))
 
 
-def test_rollouts_follow_the_same_exact_arc_as_the_falsifiers():
+def test_rollouts_follow_the_same_loop_as_the_falsifiers():
     """A rollout's signal replayed through falsify.trajectories gives its trajectory: the
     compiled scan (value-guided, "random"/"zero"/"worst") and the Python loop (user policies)
-    step the Dubins car by its exact arc, not RK4 (at dt = 0.5 s they differ by ~1e-4)."""
+    step the same loop (dynamics.loop_step: the control re-evaluated at every RK4 stage)."""
     from rovercore.rollout import rollout
     from rovercore.systems import dubins_car
 
@@ -159,7 +159,7 @@ def test_rollouts_follow_the_same_exact_arc_as_the_falsifiers():
     for policy in ("random", lambda t, x: np.array([0.1, -0.2, 0.05]) * np.cos(t)):
         r = rollout(dyn, law, err, fail, x0, 5.0, policy=policy, dt=0.5)
         xs = falsify.trajectories(dyn, law, x0[None], 5.0, 0.5, errors=r.e[None])[0]
-        assert np.abs(np.diff(r.u[:, 0])).max() > 0.1  # the turn rate varies: RK4 would not be exact
+        assert np.abs(np.diff(r.u[:, 0])).max() > 0.1  # the turn rate varies along the run
         np.testing.assert_allclose(r.x, xs, atol=2e-6)
 
 
@@ -210,7 +210,9 @@ def test_trajectories_follow_the_dubins_arc_and_check_shapes():
 def test_soundness_report_reads_nan_margins_as_none_and_counts_off_grid_states():
     dyn, ctrl, fail, ver = scalar_problem()
     states = np.array([[-2.9], [-0.5], [0.0], [0.7], [2.0], [5.0]])  # the last is off the grid [-3, 3]
-    f = falsify.Falsification(states, np.full(len(states), -1.0), np.empty((0,)), "test", {}, 0.01)
+    f = falsify.Falsification(states, np.full(len(states), -1.0), np.empty((0,)), "test", {}, 0.01,
+                              confirmed=np.ones(len(states), bool))
+    assert not falsify.Falsification(states, f.min_l, f.errors, "unreplayed").falsified.any()
     nan = falsify.soundness_report(ver, f, margin=np.full(len(states), np.nan))
     zero = falsify.soundness_report(ver, f, margin=0.0)
     # with no margin, "outside beyond the margin" is "outside", less the off-grid state (V is NaN there)

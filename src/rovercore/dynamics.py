@@ -10,6 +10,11 @@ recompiles the solver nor stops ``jax.vmap``.
 ``control="max"`` means the control maximises the value (it tries to stay out of the
 target, as in a BRT for safety); ``disturbance="min"`` means the disturbance
 minimises it. Both can be flipped.
+
+The closed loop every rollout and falsifier simulates (docs/concepts/closed_loop.md) is
+built here: ``piece_schedule`` (the pieces of the horizon), ``admissible_bounds`` (the
+error bound admissible over every instant of each piece) and ``loop_step`` (one RK4 step
+per piece with the control re-evaluated at every stage, the dynamics at forward time).
 """
 
 from __future__ import annotations
@@ -23,7 +28,8 @@ import numpy as np
 
 from .hj.hamiltonian import Hamiltonian
 
-__all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4"]
+__all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4", "PieceSchedule", "piece_schedule",
+           "admissible_bounds", "loop_step"]
 
 
 def rk4(f, x, dt):
@@ -33,6 +39,83 @@ def rk4(f, x, dt):
     k3 = f(x + 0.5 * dt * k2)
     k4 = f(x + dt * k3)
     return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+@dataclass(frozen=True)
+class PieceSchedule:
+    """The pieces of a horizon [0, T] (s) over which e and d are held.
+
+    ``starts`` (K,) and ``lengths`` (K,) in s, float64: t_k = k dt, and every piece is dt
+    long except the last, which ends at T exactly (it may be shorter than dt).
+    """
+
+    horizon: float
+    dt: float
+    starts: np.ndarray
+    lengths: np.ndarray
+
+    @property
+    def K(self) -> int:
+        return len(self.starts)
+
+    @property
+    def ends(self) -> np.ndarray:
+        """t_{k+1} (K,), the last exactly the horizon."""
+        return np.append(self.starts[1:], self.horizon)
+
+    @property
+    def times(self) -> np.ndarray:
+        """t_0 .. t_K (K + 1,): the instants where l is checked."""
+        return np.append(self.starts, self.horizon)
+
+
+def piece_schedule(horizon: float, dt: float) -> PieceSchedule:
+    """K = ceil(T / dt) pieces of [0, T] (a relative slack of 1e-9, so T = 5, dt = 0.01 is
+    500 pieces, not 501), starting at k dt; the last ends at T."""
+    T, dt = float(horizon), float(dt)
+    if not (np.isfinite(T) and np.isfinite(dt)) or T <= 0 or dt <= 0:
+        raise ValueError(f"the horizon and dt must be finite and > 0, got {horizon} and {dt}")
+    K = max(1, int(np.ceil(T / dt * (1.0 - 1e-9))))
+    starts = np.arange(K) * dt
+    lengths = np.append(np.diff(starts), T - starts[-1])
+    return PieceSchedule(T, dt, starts, lengths)
+
+
+def admissible_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
+    """The half-widths (K, n), float32, an error held over piece k may use:
+    ``errors.error_inf`` over [t_k, t_{k+1}] rounded down to float32, so |e_k| <= this box
+    is admissible at every instant of the piece (float32 signals included)."""
+    from .errors import as_error, error_bound, error_inf
+
+    err = as_error(error)
+    if err.time_invariant:
+        b = np.broadcast_to(error_bound(err, 0.0, n), (schedule.K, n))
+    else:
+        b = np.stack([error_inf(err, t0, t1, n) for t0, t1 in zip(schedule.starts, schedule.ends)])
+    b32 = b.astype(np.float32)
+    # round toward 0 where float32 rounding went up: the signal must stay inside the float64 bound
+    return np.where(b32.astype(np.float64) > b, np.nextafter(b32, np.float32(0)), b32)
+
+
+def loop_step(dynamics: "ControlAffineDynamics", control: Callable, x, t, h, e, d=None):
+    """x(t + h) from x (n,) over one piece: classical RK4 of
+    x' = f0(x, s) + G(x, s) control(x + e) + Gd(x, s) d with e (n,) and d (k,) held and the
+    control re-evaluated at every stage (not held: that would be a zero-order hold), the
+    dynamics at the stages' forward times s = t, t + h/2, t + h/2, t + h (s). ``control``:
+    x_hat (n,) -> u (m,), already clipped to the control box. Traceable."""
+    args = dynamics._args()
+
+    def f(y, s):
+        out = dynamics.f0(y, s, *args) + dynamics.G(y, s, *args) @ control(y + e)
+        if d is not None and dynamics.Gd is not None:
+            out = out + dynamics.Gd(y, s, *args) @ d
+        return out
+
+    k1 = f(x, t)
+    k2 = f(x + 0.5 * h * k1, t + 0.5 * h)
+    k3 = f(x + 0.5 * h * k2, t + 0.5 * h)
+    k4 = f(x + h * k3, t + h)
+    return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
 def depends_on_time(fn: Callable, n: int, params=None) -> bool:
@@ -81,8 +164,8 @@ class ControlAffineDynamics:
         disturbance: "min" or "max".
         params: optional pytree of arrays passed as a third argument to f0, G, Gd.
         exact_step: optional closed-form flow under a control held over a step,
-            (x (n,), u (m,), dt, *params) -> x(t + dt); ``step`` (the falsifiers and
-            rollouts) uses it instead of RK4 (exact and about 3x cheaper for the Dubins car).
+            (x (n,), u (m,), dt, *params) -> x(t + dt), used by ``step`` (a held control:
+            not the closed loop of the falsifiers and rollouts, see ``loop_step``).
     """
 
     f0: Callable = field(metadata=dict(static=True))
@@ -131,8 +214,10 @@ class ControlAffineDynamics:
         return out
 
     def step(self, x, u, dt, d=None):
-        """x(t + dt) from x (n,) with u (m,) and d held over the step (time-invariant
-        dynamics): the exact flow when there is one and no disturbance acts, else RK4."""
+        """x(t + dt) from x (n,) with u (m,) and d held over the step, read at t = 0
+        (time-invariant dynamics): the exact flow when there is one and no disturbance acts,
+        else RK4. A held control is not the closed loop verify() analyses (the falsifiers and
+        rollouts use ``loop_step``)."""
         if self.exact_step is not None and d is None:
             return self.exact_step(x, u, dt, *self._args())
         return rk4(lambda y: self(y, u, 0.0, d), x, dt)

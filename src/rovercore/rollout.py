@@ -1,32 +1,36 @@
 """Closed-loop simulation of the true and the perceived state under an error policy.
 
-    x' = f0(x) + G(x) u + Gd(x) d,   u = clip(pi(x + e)),   |e| <= ebar(t)
+    x' = f0(x, t) + G(x, t) clip(pi(x + e_k)) + Gd(x, t) d_k,   t in [t_k, t_{k+1})
 
-A fixed step dt (default 0.01 s); e and d are held over each step (zero-order hold, as
-a perception system updates its estimate). The step is the dynamics' exact flow when it
-has one and no disturbance acts (the Dubins car: the same arc as ``falsify.simulate``,
-so a rollout's collision is the one the falsifiers report), else RK4. Error policies:
+The loop verify() analyses and the falsifiers simulate (docs/concepts/closed_loop.md):
+the horizon is cut into pieces of dt (default 0.01 s; the last ends at the horizon
+exactly), e_k and d_k are held over a piece, |e_k| within the piece's admissible bound
+(``dynamics.admissible_bounds``: ebar at every instant of the piece), and the control is
+re-evaluated at every RK4 stage with the dynamics at the stages' forward times
+(``dynamics.loop_step``, float32). Error policies:
 
-* ``"worst"``: from the value function: e* minimising grad V . G u over the error box
-  (the active corner for monotone laws), and d* minimising grad V . Gd d;
-* ``"random"``: uniform in the box at every step (seeded);
-* ``"zero"``: perfect perception;
-* a callable ``policy(t, x) -> e`` (user-given).
+* ``"worst"``: from the value function at the piece start: e* minimising grad V . G u over
+  the error box (the active corner for monotone laws), and d* minimising grad V . Gd d;
+* ``"random"``: e (and d) uniform in their boxes on every piece (seeded);
+* ``"zero"``: perfect perception (d = 0 clipped into its box);
+* a callable ``policy(t, x) -> e`` (user-given; d as for "zero").
 
-Rollouts return times (K+1,), x (K+1, n), x_hat (K, n), u (K, m), e (K, n), l (K+1,).
+Rollouts return times t_0 .. t_K (K+1,), x (K+1, n) at those times, and per piece x_hat
+= x_k + e_k (K, n), u (K, m) the control at the piece start (u varies inside the piece),
+e (K, n), d (K, k) (shape (0,) without Gd) and l (K+1,).
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import rk4 as _rk4
+from .dynamics import admissible_bounds, loop_step, piece_schedule
 from .errors import as_error
 from .programs import program
 
@@ -35,7 +39,9 @@ __all__ = ["Rollout", "rollout", "counterexample"]
 
 @dataclass(frozen=True)
 class Rollout:
-    """A simulated trajectory (see module docstring for shapes); ``collided`` is min l <= 0."""
+    """A simulated trajectory (see module docstring for shapes); ``collided`` is min l <= 0.
+    ``confirmed``/``replay_min_l``: the independent replay's verdict, where one was run
+    (``counterexample``), else None / NaN."""
 
     times: np.ndarray
     x: np.ndarray
@@ -44,6 +50,9 @@ class Rollout:
     e: np.ndarray
     l: np.ndarray
     policy: str
+    d: np.ndarray = field(default_factory=lambda: np.empty((0,)))
+    confirmed: bool | None = None
+    replay_min_l: float = float("nan")
 
     @property
     def collided(self) -> bool:
@@ -60,8 +69,9 @@ class Rollout:
         return bool(np.any(~np.isfinite(self.x)))
 
     def to_dict(self) -> dict:
-        return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "l")} | {
-            "policy": self.policy, "collided": self.collided}
+        return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "d", "l")} | {
+            "policy": self.policy, "collided": self.collided, "confirmed": self.confirmed,
+            "replay_min_l": self.replay_min_l}
 
 
 def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
@@ -72,39 +82,49 @@ def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
                        for t in np.asarray(ts, float)], np.int64)
 
 
+def _zero_disturbance(dynamics):
+    """d = 0 clipped into its box (k,), or None without Gd."""
+    if dynamics.Gd is None:
+        return None
+    return jnp.clip(jnp.zeros_like(jnp.asarray(dynamics.d_lo, jnp.float32)), dynamics.d_lo, dynamics.d_hi)
+
+
 def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):
     """The same simulation as a compiled lax.scan (worst-case corners [+ search], random or zero)."""
     x0 = jnp.asarray(x0, jnp.float32)
     n = x0.shape[0]
-    K = int(round(horizon / dt))
-    ts = np.arange(K + 1) * dt
-    ebar = jnp.asarray(np.stack([np.asarray(err(t), float) for t in ts[:-1]]), jnp.float32)  # (K, n)
+    sched = piece_schedule(horizon, dt)
+    K = sched.K
+    ebar = jnp.asarray(admissible_bounds(err, sched, n))  # (K, n)
+    ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     grid = None
     if policy == "worst":
         vf = verification.value
         grid = vf.grid
         grads = vf.gradients
-        idx = jnp.asarray(saved_slice_indices(vf.times, ts[:-1], verification.horizon), jnp.int32)
+        idx = jnp.asarray(saved_slice_indices(vf.times, sched.starts, verification.horizon), jnp.int32)
     else:
         grads = jnp.zeros((1,) + (1,) * n + (n,), jnp.float32)
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
     search = not getattr(controller, "monotone", False)
-    # one compiled program per (system, controller, failure, policy, dt, grid)
-    run = program("rollout", (dynamics, controller, failure), (policy, float(dt), grid, n),
-                  lambda: _make_scan(dynamics, controller, failure, policy, dt, grid, n, search))
-    xs, xh, us, es, ls = run(x0, ebar, idx, keys, grads)
+    # one compiled program per (system, controller, failure, policy, grid)
+    run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
+                  lambda: _make_scan(dynamics, controller, failure, policy, grid, n, search))
+    xs, xh, us, es, ds, ls = run(x0, ebar, ts, hs, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
     label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
-    return Rollout(ts, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label)
+    D = np.asarray(ds, float) if dynamics.Gd is not None else np.empty((0,))
+    return Rollout(sched.times, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label, D)
 
 
-def worst_error(dynamics, pi, p, x, eb, signs, search: bool):
-    """The error in the box |e| <= eb minimising p . G(x) pi(x + e) (traceable): the best
+def worst_error(dynamics, pi, p, x, eb, signs, search: bool, t=0.0):
+    """The error in the box |e| <= eb minimising p . G(x, t) pi(x + e) (traceable): the best
     corner, then for non-monotone laws (networks, tables) a short projected-gradient
-    search inside the box from it, kept only if it improves. p: grad V at x (n,)."""
-    Gx = dynamics.G(x, 0.0, *dynamics._args())
+    search inside the box from it, kept only if it improves. p: grad V at x (n,); t: the
+    forward time (s)."""
+    Gx = dynamics.G(x, t, *dynamics._args())
     cands = signs * eb
     score = lambda e: p @ Gx @ pi(x + e)
     e = cands[jnp.argmin(jax.vmap(score)(cands))]
@@ -117,12 +137,12 @@ def worst_error(dynamics, pi, p, x, eb, signs, search: bool):
     return e
 
 
-def worst_disturbance(dynamics, p, x):
+def worst_disturbance(dynamics, p, x, t=0.0):
     """The disturbance end of its box that moves V the way ``dynamics.disturbance`` says,
-    given grad V = p at x (traceable); None for a system without disturbance."""
+    given grad V = p at x and forward time t (s) (traceable); None without disturbance."""
     if dynamics.Gd is None:
         return None
-    c = p @ dynamics.Gd(x, 0.0, *dynamics._args())
+    c = p @ dynamics.Gd(x, t, *dynamics._args())
     lo_d, hi_d = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
     return jnp.where(c >= 0, lo_d, hi_d) if dynamics.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
 
@@ -131,10 +151,12 @@ def corner_signs(n: int):
     return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
 
 
-def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_max=None):
-    """The compiled rollout. ``ebar_max`` (n,): for a table controller, the worst case is the
-    exact minimiser over the box's candidates (``bounds.table.box_argmin``, boxes up to
-    ebar_max) instead of corners + search."""
+def _make_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=None):
+    """The compiled rollout ``run(x0, ebar (K, n), ts (K,), hs (K,), idx (K,), keys, grads)``
+    -> per piece (x_{k+1}, x_k + e_k, u at the piece start, e_k, d_k, l(x_{k+1})).
+    ``ebar_max`` (n,): for a table controller, the worst case is the exact minimiser over
+    the box's candidates (``bounds.table.box_argmin``, boxes up to ebar_max) instead of
+    corners + search."""
     from .bounds import table as table_bounds
     from .controllers.tabulated import TabulatedController
 
@@ -142,7 +164,7 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
     signs = corner_signs(n)
-    has_d = dynamics.Gd is not None and policy == "worst"
+    kd = 0 if dynamics.Gd is None else int(np.asarray(dynamics.d_lo).shape[0])
     # the state lives on the grid's state space: periodic components stay in [lo, hi), so a
     # controller that is not periodic in them sees x + e exactly as the control set bounded it
     wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
@@ -152,29 +174,33 @@ def _make_scan(dynamics, controller, failure, policy, dt, grid, n, search, ebar_
         table2 = table_bounds.padded_table(controller)
 
     @jax.jit
-    def run(x0, ebar, idx, keys, grads):
+    def run(x0, ebar, ts, hs, idx, keys, grads):
         def step(x, inp):
-            eb, k, key = inp
-            d = None
+            eb, t, h, k, key = inp
+            d = _zero_disturbance(dynamics)
             if policy == "worst":
                 p = grid.interpolate(grads[k], x, out_of_bounds="nan")
                 p = jnp.where(jnp.isfinite(p), p, 0.0)
                 if exact_table:
-                    c = p @ dynamics.G(x, 0.0, *args)
+                    c = p @ dynamics.G(x, t, *args)
                     e = table_bounds.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
                 else:
-                    e = worst_error(dynamics, pi, p, x, eb, signs, search)
-                if has_d:
-                    d = worst_disturbance(dynamics, p, x)
+                    e = worst_error(dynamics, pi, p, x, eb, signs, search, t)
+                if kd:
+                    d = worst_disturbance(dynamics, p, x, t)
             elif policy == "random":
-                e = jax.random.uniform(key, (n,), minval=-1.0, maxval=1.0) * eb
+                ke, kdk = jax.random.split(key)
+                e = jax.random.uniform(ke, (n,), minval=-1.0, maxval=1.0) * eb
+                if kd:
+                    lo, hi = jnp.asarray(dynamics.d_lo), jnp.asarray(dynamics.d_hi)
+                    d = jnp.clip(lo + jax.random.uniform(kdk, (kd,)) * (hi - lo), lo, hi)
             else:
                 e = jnp.zeros(n, jnp.float32)
-            u = pi(x + e)
-            x_new = wrap(dynamics.step(x, u, dt, d))
-            return x_new, (x_new, x + e, u, e, failure(x_new))
+            x_new = wrap(loop_step(dynamics, pi, x, t, h, e, d))
+            dd = d if kd else jnp.zeros((0,), jnp.float32)
+            return x_new, (x_new, x + e, pi(x + e), e, dd, failure(x_new))
 
-        return jax.lax.scan(step, x0, (ebar, idx, keys))[1]
+        return jax.lax.scan(step, x0, (ebar, ts, hs, idx, keys))[1]
 
     return run
 
@@ -184,7 +210,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     """Simulate from x0 for ``horizon`` s; see the module docstring for the policies.
 
     For tables the worst case also tries the extreme table nodes (a Python loop);
-    ``fast=True`` uses the compiled corners + gradient search instead.
+    ``fast=True`` uses the compiled corners + gradient search instead. Both step the
+    loop with ``dynamics.loop_step``, as the falsifiers do.
     """
     from .controllers.tabulated import TabulatedController
 
@@ -194,97 +221,80 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if not callable(failure):
         raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
                          "cannot be evaluated along a trajectory)")
-    if int(round(horizon / dt)) <= 0:
-        raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
+    sched = piece_schedule(horizon, dt)
     if isinstance(policy, str) and policy in ("worst", "random", "zero") and not (
             policy == "worst" and isinstance(controller, TabulatedController) and not fast):
         return _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed)
-    x = np.asarray(x0, float).copy()
-    n = x.size
-    steps = int(round(horizon / dt))
-    if steps <= 0:
-        raise ValueError(f"horizon ({horizon} s) must be at least one step dt = {dt} s")
-    rng = np.random.default_rng(seed)
-    pi = jax.jit(lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi))
-    f0 = jax.jit(lambda s: dynamics.f0(s, 0.0, *dynamics._args()))
-    G = jax.jit(lambda s: dynamics.G(s, 0.0, *dynamics._args()))
-    Gd = None if dynamics.Gd is None else jax.jit(lambda s: dynamics.Gd(s, 0.0, *dynamics._args()))
-    exact = None if dynamics.exact_step is None else jax.jit(lambda s, u: dynamics.step(s, u, dt))
-    lf = failure if callable(failure) else None
-    if lf is None:
-        raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
-                         "cannot be evaluated along a trajectory)")
-    ts = np.arange(steps + 1) * dt
-    ebars = np.stack([np.asarray(err(t), float) for t in ts[:-1]])
+    if isinstance(policy, str) and policy != "worst":
+        raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
+    x = jnp.asarray(x0, jnp.float32)
+    n = x.shape[0]
+    pi = lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi)
+    grid = verification.value.grid if verification is not None else None
+    wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
+    kd = 0 if dynamics.Gd is None else int(np.asarray(dynamics.d_lo).shape[0])
+    # one compiled piece (the scan's loop_step): the same signal gives the same trajectory on every path
+    step = jax.jit(lambda y, t, h, e, d: wrap(loop_step(dynamics, pi, y, t, h, e, d if kd else None)))
+    pi_j = jax.jit(pi)
+    G = jax.jit(lambda s, t: dynamics.G(s, t, *dynamics._args()))
+    Gd = None if not kd else jax.jit(lambda s, t: dynamics.Gd(s, t, *dynamics._args()))
+    ebars = admissible_bounds(err, sched, n).astype(float)
     grads = None
     if policy == "worst":
-        if verification is None:
-            raise ValueError("policy='worst' needs the Verification whose value function defines it")
         vf = verification.value
         grads = vf.gradients
         # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
         # the slice picked inside the program: indexed in Python, each step would copy a slice
         grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
-        # per step, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
-        slice_of = saved_slice_indices(vf.times, ts[:-1], verification.horizon)
+        # per piece, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
+        slice_of = saved_slice_indices(vf.times, sched.starts, verification.horizon)
     widths = None
     if policy == "worst" and isinstance(controller, TabulatedController):
         from .bounds.table import box_widths
 
         widths = box_widths(controller.grid, ebars.max(0))  # one compiled search for the whole rollout
-    xs, xhs, us, es, ls = [x.copy()], [], [], [], [float(lf(jnp.asarray(x)))]
-    for k in range(steps):
-        t = ts[k]
+    d0 = np.zeros(0) if not kd else np.asarray(_zero_disturbance(dynamics), float)
+    xs, xhs, us, es, ds, ls = [np.asarray(x, float)], [], [], [], [], [float(failure(x))]
+    for k in range(sched.K):
+        t, h = float(sched.starts[k]), float(sched.lengths[k])
         ebar = ebars[k]
-        d = None
+        d = d0
+        xf = np.asarray(x, float)
         if policy == "worst":
-            p = np.asarray(grad_at(grads, int(slice_of[k]), jnp.asarray(x, jnp.float32)), float)
+            p = np.asarray(grad_at(grads, int(slice_of[k]), x), float)
             if not np.all(np.isfinite(p)):
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
-            Gx = np.asarray(G(jnp.asarray(x)))
+            Gx = np.asarray(G(x, t), float)
             best, e = np.inf, np.zeros(n)
-            for cand in _candidate_errors(controller, x, ebar, widths):
-                val = float(p @ Gx @ np.asarray(pi(jnp.asarray(x + cand))))
+            for cand in _candidate_errors(controller, xf, ebar, widths):
+                val = float(p @ Gx @ np.asarray(pi_j(jnp.asarray(xf + cand, jnp.float32))))
                 if val < best - 1e-12:
                     best, e = val, cand
-            if Gd is not None:
-                c = p @ np.asarray(Gd(jnp.asarray(x)))
+            if kd:
+                c = p @ np.asarray(Gd(x, t), float)
                 d_lo, d_hi = np.asarray(dynamics.d_lo, float), np.asarray(dynamics.d_hi, float)
                 d = np.where(c >= 0, d_lo, d_hi) if dynamics.disturbance == "min" else np.where(c >= 0, d_hi, d_lo)
-        elif policy == "random":
-            e = rng.uniform(-1.0, 1.0, n) * ebar
-        elif policy == "zero":
-            e = np.zeros(n)
-        elif callable(policy):
-            e = np.asarray(policy(t, x), float)
-            if np.any(np.abs(e) > ebar + 1e-9):
-                raise ValueError(f"the error policy returned {e.tolist()} at t={t}, outside the bound "
-                                 f"{ebar.tolist()}")
         else:
-            raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
-        x_hat = x + e
-        u = np.asarray(pi(jnp.asarray(x_hat)), float)
+            e = np.asarray(policy(t, xf), float)
+            if e.shape != (n,) or not np.all(np.isfinite(e)):
+                raise ValueError(f"the error policy returned {e.tolist()} at t={t}; it must give {n} finite values")
+        e32 = np.asarray(e, np.float32)
+        if np.any(np.abs(e32) > ebar):
+            raise ValueError(f"the error {e32.tolist()} on the piece [{t}, {t + h}] s lies outside the bound "
+                             f"admissible over the whole piece, {ebar.tolist()}")
+        u = np.asarray(pi_j(x + e32), float)
         if not np.all(np.isfinite(u)):
-            raise ValueError(f"the controller returned {u.tolist()} at the estimate {x_hat.tolist()} (t = {t:.3f} s): "
-                             "the estimate left the table's domain; tabulate it on a larger grid")
-
-        def f(s, u=u, d=d):
-            out = np.asarray(f0(jnp.asarray(s))) + np.asarray(G(jnp.asarray(s))) @ u
-            if d is not None:
-                out = out + np.asarray(Gd(jnp.asarray(s))) @ d
-            return out
-
-        # the exact flow in float32, as in the compiled scan and falsify.simulate: the same
-        # signal gives the same trajectory on every path
-        x = np.asarray(exact(jnp.asarray(x, jnp.float32), jnp.asarray(u, jnp.float32)), float) \
-            if exact is not None and d is None else _rk4(f, x, dt)
-        xhs.append(x_hat)
+            raise ValueError(f"the controller returned {u.tolist()} at the estimate {(xf + e32).tolist()} "
+                             f"(t = {t:.3f} s): the estimate left the table's domain; tabulate it on a larger grid")
+        x = step(x, jnp.float32(t), jnp.float32(h), jnp.asarray(e32), jnp.asarray(d, jnp.float32))
+        xhs.append(xf + e32)
         us.append(u)
-        es.append(e)
-        xs.append(x.copy())
-        ls.append(float(lf(jnp.asarray(x))))
-    return Rollout(ts, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls),
-                   policy if isinstance(policy, str) else "user")
+        es.append(e32.astype(float))
+        ds.append(np.asarray(d, float))
+        xs.append(np.asarray(x, float))
+        ls.append(float(failure(x)))
+    return Rollout(sched.times, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls),
+                   policy if isinstance(policy, str) else "user", np.array(ds) if kd else np.empty((0,)))
 
 
 def _candidate_errors(controller, x, ebar, widths=None):
@@ -303,12 +313,34 @@ def _candidate_errors(controller, x, ebar, widths=None):
     return cands
 
 
-def counterexample(verification, x0, dt: float = 0.01):
-    """The worst-case rollout from x0 if it really enters the failure set, else None."""
-    prob = verification.problem
-    if not prob:
-        raise ValueError("this Verification was loaded from disk; counterexamples need the live problem "
-                         "(dynamics, controller, failure function): rerun verify()")
+def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, controller=None, error=None,
+                   failure=None, margin: float | None = None):
+    """The worst-case rollout from x0 if it enters the failure set and the independent
+    replay (``falsify.replay``) confirms it, else None. The returned rollout carries the
+    replay's verdict (``confirmed``, ``replay_min_l``).
+
+    A verification loaded from disk (``rovercore.load``) has no live problem: pass it back
+    as ``dynamics=``, ``controller=``, ``error=``, ``failure=`` (the ones it was computed
+    with; given ones override the live problem's)."""
+    from . import falsify
+
+    given = {"dynamics": dynamics, "controller": controller, "error": error, "failure": failure}
+    prob = {**(verification.problem or {}), **{k: v for k, v in given.items() if v is not None}}
+    missing = [k for k in given if prob.get(k) is None]
+    if missing:
+        raise ValueError(f"counterexample needs the problem's {', '.join(missing)}: this Verification has no live "
+                         "problem (it was loaded from disk); pass them, e.g. counterexample(ver, x0, dynamics=dyn, "
+                         "controller=ctrl, error=err, failure=l), or rerun verify()")
     r = rollout(prob["dynamics"], prob["controller"], prob["error"], prob["failure"], x0,
                 verification.horizon, policy="worst", verification=verification, dt=dt)
-    return r if r.collided else None
+    if not r.collided:
+        return None
+    rep = falsify.replay(prob["dynamics"], prob["controller"], prob["error"], prob["failure"],
+                         np.asarray(r.x[0])[None], r.e[None], dt=dt, horizon=verification.horizon,
+                         disturbances=r.d[None] if r.d.size else None,
+                         margin=falsify.REPLAY_MARGIN if margin is None else margin)
+    if not rep.confirmed[0]:
+        return None
+    from dataclasses import replace
+
+    return replace(r, confirmed=True, replay_min_l=float(rep.min_l[0]))
