@@ -4,7 +4,9 @@ x' = u on a line, failure {x <= 0}: with U = [-1, 0.5] the inclusion's best traj
 runs down at speed 1, so its lowest l from x0 > 0 is x0 - T, which is also V(x0)
 (closed form); a V lowered by hand is caught as "not reached by the solver's model";
 where the box's lower end flips from -1 to +1 across one cell, the interpolated model stops
-halfway through the cell and the cell hull runs through it (cell_hull).
+halfway through the cell and the cell hull runs through it (cell_hull). The loop model: pieces
+ending at the horizon, the box read at every RK4 stage (U = [-x, 2] gives x0 e^-T, which a held
+box misses), the dynamics at forward time (a drift -t / 2, closed form).
 """
 
 from dataclasses import replace
@@ -53,6 +55,41 @@ def test_inclusion_reaches_the_closed_form_minimum():
     np.testing.assert_allclose(np.asarray(ver.at(x0)), x0[:, 0] - T, atol=0.03)
 
 
+@pytest.mark.parametrize("dt", [0.01, 0.03])
+def test_the_pieces_end_at_the_horizon(dt):
+    # dt = 0.03 cuts T = 2 into 66 pieces of 0.03 and a last one of 0.02: the minimum is x0 - T,
+    # not x0 - 67 dt = x0 - 2.01
+    grid, ver = _verify(lambda x: np.full_like(x, -1.0), lambda x: np.full_like(x, 0.5))
+    x0 = np.linspace(0.3, 2.3, 5)[:, None]
+    np.testing.assert_allclose(consistency.inclusion_reach(ver, x0, dt=dt, progress=False), x0[:, 0] - T, atol=2e-4)
+    p = consistency.inclusion_path(ver, x0[2], dt=dt)
+    assert p["times"][-1] == T and len(p["times"]) == int(np.ceil(T / dt - 1e-9)) + 1
+    np.testing.assert_allclose(p["states"][:, 0], x0[2, 0] - p["times"], atol=2e-4)
+
+
+def test_the_box_is_read_at_every_stage():
+    # U(x) = [-x, 2] on x > 0: the inclusion's lowest path is x' = -x, x(T) = x0 e^-T. Read once
+    # per piece and held (a zero-order hold), it would be x0 (1 - dt)^(T / dt), 1 % lower.
+    grid, ver = _verify(lambda x: -x, lambda x: np.maximum(2.0, -x + 1.0))
+    x0 = np.array([[0.5], [1.5], [3.0]])
+    m = consistency.inclusion_reach(ver, x0, progress=False)
+    np.testing.assert_allclose(m, x0[:, 0] * np.exp(-T), rtol=2e-5)
+    assert np.all(np.abs(m / (x0[:, 0] * 0.99 ** 200) - 1) > 5e-3)
+
+
+def test_the_dynamics_see_the_forward_time():
+    # x' = u - t / 2 (forward time t in s), U = [-1, 0.5]: the lowest path is x0 - T - T^2 / 4.
+    # Read at t = 0 it would be x0 - T; read at the solver's time t - T, x0 - T + T^2 / 4.
+    grid = rc.Grid([-2.5], [4.0], [261])
+    dyn = rc.ControlAffineDynamics(lambda x, t: jnp.full(1, -0.5 * t, x.dtype), _G, [-1.0], [1.0])
+    n = grid.shape[0]
+    cs = ControlSet(jnp.full((1, n, 1), -1.0), jnp.full((1, n, 1), 0.5), jnp.zeros(1), exact=True, method="given")
+    ver = rc.verify(dyn, None, rc.BoxError([0.0]), grid, _failure, T, control_set=cs, progress=False)
+    x0 = np.array([[1.2], [2.0], [3.5]])
+    m = consistency.inclusion_reach(ver, x0, progress=False)
+    np.testing.assert_allclose(m, x0[:, 0] - T - T ** 2 / 4, atol=1e-4)
+
+
 def test_a_box_that_forbids_descending_stops_the_inclusion():
     # above x = 1.5 the box is [0, 1]: nothing can move down, so l stays at x0 there
     grid, ver = _verify(lambda x: np.where(x < 1.5, -1.0, 0.0), lambda x: np.ones_like(x))
@@ -79,8 +116,9 @@ def test_a_value_lower_than_its_model_is_attributed_to_the_solution():
 def test_the_cell_hull_runs_through_a_cell_the_interpolated_boxes_stop_in():
     # U = [-1, 1] at the nodes x >= 0.5 and [1, 1] below (h = 0.025): interpolated, the lower
     # end is 0 at the cell's midpoint 0.4875, where descending stops; the hull of the cell
-    # [0.475, 0.5] is [-1, 1] all through it, so the hull model reaches its lower node (and
-    # chatters there, within one step dt = 0.01 of it)
+    # [0.475, 0.5] is [-1, 1] all through it, so the hull model reaches its lower node 0.475
+    # (below it, U = [1, 1] pushes back: RK4 with the box read at every stage chatters
+    # there, within one piece dt = 0.01 of it) and so enters the failure set x <= 0.48
     grid, ver = _verify(lambda x: np.where(x >= 0.5 - 1e-9, -1.0, 1.0), lambda x: np.ones_like(x))
     h = float(grid.spacing[0])
     assert abs(h - 0.025) < 1e-9
@@ -89,7 +127,7 @@ def test_the_cell_hull_runs_through_a_cell_the_interpolated_boxes_stop_in():
     interp = consistency.inclusion_reach(ver, x0, failure=fail, progress=False)
     hull = consistency.inclusion_reach(ver, x0, failure=fail, box="cell_hull", progress=False)
     np.testing.assert_allclose(interp, 0.4875 - 0.48, atol=1e-3)
-    assert np.all(hull <= 0.475 - 0.48 + 1e-4) and np.all(hull >= 0.475 - 0.01 - 0.48 - 1e-4)
+    assert np.all(hull < 0) and np.all(np.abs(hull - (0.475 - 0.48)) <= 0.01)
     # attribution: both states lie in the BRT of V lowered by hand, neither is falsified
     vf = ver.value
     low = replace(ver, value=ValueFunction(np.asarray(vf.values) - 5.0, vf.times, vf.grid, vf.metadata))
@@ -106,7 +144,9 @@ def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
     # closed loop x' = pi(x) stops where the interpolant is 0 (x = 0.4875). Its control set at
     # the nodes is the node value, so the cell-hull model descends through the cell with u = -1
     # where the real control is pi(x) = 1 - 80 (x - 0.475) in (-1, 1]: from 1.0 in steps of 0.01 it
-    # uses u = -1 at x = 0.49 and 0.48 (outside by 0.8 and 1.6), then x = 0.47 is its lowest point.
+    # uses u = -1 at x = 0.49 and 0.48 (outside by 0.8 and 1.6); from 0.48 its RK4 stages sit at
+    # 0.48, 0.475, 0.475 (the cell above: u = -1) and 0.47 (the cell below, whose hull is [1, 1]:
+    # u = +1), so its lowest point is 0.48 + dt / 6 (-1 - 2 - 2 + 1) = 0.48 - 0.02 / 3.
     # The interpolated boxes are pi itself (same grid, zero error): that path is realisable.
     from rovercore.controllers.tabulated import TabulatedController
 
@@ -126,7 +166,7 @@ def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
     in_cell = (x > 0.475) & (x < 0.5)
     np.testing.assert_allclose(hull["range_lo"][in_cell, 0], 1 - 80 * (x[in_cell] - 0.475), atol=1e-3)
     assert hull["max_excess"] == pytest.approx(1.6, abs=1e-3)
-    assert hull["steps_to_min"] == 53 and hull["min_l"] == pytest.approx(0.47 - 0.48, abs=1e-4)
+    assert hull["steps_to_min"] == 53 and hull["min_l"] == pytest.approx(-0.02 / 3, abs=1e-4)
     np.testing.assert_allclose(hull["range_lo"], hull["range_hi"])  # zero error: a single control
     assert interp["outside_steps"] == 0 and interp["max_excess"] < 1e-3
     assert hull["states"].shape == (201, 1) and hull["u"].shape == (200, 1) and hull["l"].shape == (201,)

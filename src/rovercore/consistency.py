@@ -2,14 +2,18 @@
 
 The solve treats the closed loop as the differential inclusion
 
-    x' in f0(x) + G(x) U(x, t) + Gd(x) D,   U(x, t) the control set's box,
+    x' in f0(x, t) + G(x, t) U(x, t) + Gd(x, t) D,   U(x, t) the control set's box,
 
-and V(x0) <= 0 claims that some trajectory of it enters {l <= 0} before the horizon.
-``inclusion_reach`` follows V's own worst-case feedback in that inclusion (per control
-component the end of the box minimising grad V . G u, as the Hamiltonian does; in time
-the union of the two slices around t, as the solve reads it) and returns the lowest l on
-each trajectory. Between the nodes, where the solve itself has no box, the box is read
-two ways:
+t the forward time (0 at the start of the horizon), and V(x0) <= 0 claims that some
+trajectory of it enters {l <= 0} before the horizon. ``inclusion_reach`` follows V's own
+worst-case feedback in that inclusion (per control component the end of the box
+minimising grad V . G u, as the Hamiltonian does, and the disturbance's worst end; in time
+the slice of the control set whose interval holds t, as the solve reads it) and returns
+the lowest l on each trajectory. It is integrated like the closed loop the falsifiers
+simulate: pieces of dt (the last ending at the horizon exactly), one classical RK4 step per
+piece, the dynamics at the stages' forward times, and the feedback chosen anew at every
+stage (holding it over a piece would be another, sampled system); l is read at the piece
+ends. Between the nodes, where the solve itself has no box, the box is read two ways:
 
 * ``box="interpolated"``: multilinear interpolation of the node boxes (the model at its
   finest: where a box end changes sign across a cell, so does the interpolated one);
@@ -51,11 +55,15 @@ __all__ = ["inclusion_reach", "inclusion_path", "gap_attribution"]
 
 
 def _model(verification, failure, dt: float, box: str, caller: str):
-    """What the V-steered inclusion needs: (dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step).
+    """What the V-steered inclusion needs: (dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece).
 
-    ``step`` is the scan body over (slice index, control-set pair index): carry (x, alive),
-    output (l(x_new) while inside, else inf; x_new; u)."""
-    from .rollout import saved_slice_indices, worst_disturbance
+    ``sched``: the pieces of the horizon (``dynamics.piece_schedule``); ``idx`` and ``k_cs``
+    (K, 3): V's saved slice and the control set's slice at each piece's start, midpoint and
+    end (the RK4 stages' forward times). ``piece`` is the scan body over (idx row, k_cs row,
+    t_k, h_k): carry (x, alive), output (l(x_new) while inside, else inf; x_new; u at the
+    piece's start)."""
+    from .dynamics import piece_schedule
+    from .rollout import saved_slice_indices
 
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
@@ -73,22 +81,21 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     vf = verification.value
     grid = vf.grid
     n = grid.ndim
-    if not dyn.time_invariant(n):
-        raise ValueError(f"{caller} supports time-invariant dynamics only")
     T = float(verification.horizon)
-    K = int(round(T / dt))
-    if K <= 0:
-        raise ValueError(f"the horizon ({T} s) must be at least one step dt = {dt} s")
-    ts = np.arange(K) * dt
+    if not (np.isfinite(dt) and dt > 0) or dt > T * (1 + 1e-9):
+        raise ValueError(f"dt must be > 0 and at most the horizon ({T} s), got {dt}")
+    sched = piece_schedule(T, dt)
+    K = sched.K
+    # the stages' forward times: t_k, t_k + h/2 (stages 2 and 3), t_k+1
+    stage_t = np.stack([sched.starts, sched.starts + 0.5 * sched.lengths, sched.ends], 1)
     grads = vf.gradients
-    idx = jnp.asarray(saved_slice_indices(vf.times, ts, T), jnp.int32)
+    idx = jnp.asarray(saved_slice_indices(vf.times, stage_t.ravel(), T).reshape(K, 3), jnp.int32)
+    lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
     if cs.lo.shape[0] == 1:
-        k_cs = jnp.zeros(K, jnp.int32)
-        lo, hi = jnp.concatenate([cs.lo, cs.lo]), jnp.concatenate([cs.hi, cs.hi])
+        k_cs = jnp.zeros((K, 3), jnp.int32)
     else:
-        # the slice pair around t, as ControlSet.at reads it
-        k_cs = jnp.asarray(cs.pair_index(jnp.asarray(ts, jnp.float32)), jnp.int32)
-        lo, hi = jnp.asarray(cs.lo), jnp.asarray(cs.hi)
+        # the slice of the interval holding t, as ControlSet.at (and the solve) reads it
+        k_cs = jnp.asarray(cs.pair_index(jnp.asarray(stage_t, jnp.float32)), jnp.int32)
     if box == "cell_hull":  # the layout Grid.cell_corners reads
         lo, hi = jax.vmap(grid.pad_periodic)(lo), jax.vmap(grid.pad_periodic)(hi)
 
@@ -100,6 +107,9 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     def clamp(x):  # inside the grid here; clamped only so that the gather stays finite
         return jnp.where(jnp.asarray(per), x, jnp.clip(x, glo, ghi))
 
+    def inside(x):
+        return jnp.all(per | ((x >= glo) & (x <= ghi)))
+
     def at(values, x):
         return grid.interpolate(values, clamp(x), out_of_bounds="nan")
 
@@ -110,21 +120,36 @@ def _model(verification, failure, dt: float, box: str, caller: str):
         return (grid.cell_corners(lo_k, clamp(x)).reshape(-1, m).min(0),
                 grid.cell_corners(hi_k, clamp(x)).reshape(-1, m).max(0))
 
-    def step(grads, lo, hi, carry, inp):
+    def slope(grads, lo, hi, y, i, k, s):
+        """x' of the V-steered inclusion at state y, forward time s: per control component the
+        end of the box at y minimising grad V . G u (the error adversary), and the
+        disturbance's worst end, both chosen at this state (every stage chooses anew)."""
+        p = at(grads[i], y)
+        u_lo, u_hi = bounds(lo[k], hi[k], y)
+        G = dyn.G(y, s, *args)
+        u = jnp.where(p @ G > 0, u_lo, u_hi)
+        out = dyn.f0(y, s, *args) + G @ u
+        if dyn.Gd is not None:
+            Gd = dyn.Gd(y, s, *args)
+            c = p @ Gd
+            lo_d, hi_d = jnp.asarray(dyn.d_lo), jnp.asarray(dyn.d_hi)
+            d = jnp.where(c >= 0, lo_d, hi_d) if dyn.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
+            out = out + Gd @ d
+        return out, u, inside(y)
+
+    def piece(grads, lo, hi, carry, inp):
         x, alive = carry
-        i, k = inp
-        p = at(grads[i], x)
-        (lo0, hi0), (lo1, hi1) = bounds(lo[k], hi[k], x), bounds(lo[k + 1], hi[k + 1], x)
-        u_lo, u_hi = jnp.minimum(lo0, lo1), jnp.maximum(hi0, hi1)
-        c = p @ dyn.G(x, 0.0, *args)
-        u = jnp.where(c > 0, u_lo, u_hi)  # the error adversary minimises grad V . G u
-        d = worst_disturbance(dyn, p, x)
-        x_new = wrap(dyn.step(x, u, dt, d))  # stepped like the true loop (exact arc when there is one)
-        inside = jnp.all(per | ((x_new >= glo) & (x_new <= ghi)))
-        alive = alive & inside
+        i, k, t, h = inp
+        # classical RK4 over the piece, the dynamics at the stages' forward times
+        k1, u, in1 = slope(grads, lo, hi, x, i[0], k[0], t)
+        k2, _, in2 = slope(grads, lo, hi, x + 0.5 * h * k1, i[1], k[1], t + 0.5 * h)
+        k3, _, in3 = slope(grads, lo, hi, x + 0.5 * h * k2, i[1], k[1], t + 0.5 * h)
+        k4, _, in4 = slope(grads, lo, hi, x + h * k3, i[2], k[2], t + h)
+        x_new = wrap(x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4))
+        alive = alive & in1 & in2 & in3 & in4 & inside(x_new)
         return (x_new, alive), (jnp.where(alive, failure(x_new), jnp.inf), x_new, u)
 
-    return dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step
+    return dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece
 
 
 def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box: str = "interpolated",
@@ -133,10 +158,11 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
 
     Args:
         verification: a Verification that holds its ControlSet (``verify(control_set=...)``
-            or one computed by verify) for a time-invariant control-affine system.
+            or one computed by verify) for a control-affine system.
         states: (B, n) start states at forward time 0.
         failure: l(x) as a JAX function of one state (default: the verification's own).
-        dt: step (s); the box and the steering are held over each RK4 step.
+        dt: piece length (s): one RK4 step per piece, the last piece ending at the horizon;
+            the box and the steering are read anew at every stage (module docstring).
         box: "interpolated" or "cell_hull", how the box is read between nodes (module docstring).
 
     A trajectory that leaves the grid on a non-periodic axis stops counting there (the
@@ -144,28 +170,30 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     """
     from .falsify import _bar, _padded
 
-    dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step = _model(verification, failure, dt, box,
-                                                                     "inclusion_reach")
+    dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece = _model(verification, failure, dt, box,
+                                                                          "inclusion_reach")
+    ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     n = grid.ndim
     states = jnp.asarray(states, jnp.float32)
     if states.ndim != 2 or states.shape[1] != n:
         raise ValueError(f"states must have shape (B, {n}), got {tuple(states.shape)}")
 
     def build():
-        def one(x0, grads, lo, hi, idx, k_cs):
-            _, (ls, _, _) = jax.lax.scan(lambda c, i: step(grads, lo, hi, c, i), (x0, jnp.bool_(True)), (idx, k_cs))
+        def one(x0, grads, lo, hi, idx, k_cs, ts, hs):
+            _, (ls, _, _) = jax.lax.scan(lambda c, i: piece(grads, lo, hi, c, i), (x0, jnp.bool_(True)),
+                                         (idx, k_cs, ts, hs))
             return jnp.minimum(failure(x0), jnp.min(ls))
 
-        return jax.jit(jax.vmap(one, in_axes=(0, None, None, None, None, None)))
+        return jax.jit(jax.vmap(one, in_axes=(0,) + (None,) * 7))
 
-    run = program("inclusion", (dyn, failure), (float(dt), grid, K, box), build)
+    run = program("inclusion", (dyn, failure), (float(dt), sched.horizon, grid, sched.K, box), build)
     out = np.empty(states.shape[0], np.float32)
     chunks = range(0, states.shape[0], batch)
     bar = _bar(len(chunks), progress, "solver-model rollouts")
     for c in chunks:
         ids = np.arange(c, min(c + batch, states.shape[0]))
         full = _padded(ids, batch)
-        out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs))[:len(ids)]
+        out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs, ts, hs))[:len(ids)]
         bar.update(1)
     bar.close()
     return out
@@ -181,14 +209,15 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
         controller, error: a TabulatedController and its error bound: then the controller's
             range over the error box at each state of the path is computed exactly
             (``bounds.table.box_argmin`` per control component: clipping is monotone, so
-            each end is exact) and compared with the control the model used there. The box
-            is the one the control set holds at that time (of a time-varying bound, the
-            later of the two slices the solve reads around t), so the comparison isolates
-            how the boxes are read between the nodes.
+            each end is exact) and compared with the control the model used at the piece's
+            start. The box is the one the control set's slice at that time was computed
+            for (of a time-varying bound, ``errors.error_sup`` over the slice's interval),
+            so the comparison isolates how the boxes are read between the nodes.
         tol: a control counts as outside the range when it is further than this from it.
 
-    Returns a dict: ``times`` (K + 1,) s, ``states`` (K + 1, n), ``u`` (K, m) the model's
-    controls, ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``steps_to_min``
+    Returns a dict: ``times`` (K + 1,) s (the piece ends, the last the horizon), ``states``
+    (K + 1, n) there, ``u`` (K, m) the model's controls at the pieces' starts (every RK4
+    stage chooses anew), ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``steps_to_min``
     (the index of the lowest l: the steps taken to get there) and, with a controller,
     ``range_lo`` / ``range_hi`` (K, m), ``outside`` (K,) bool, ``outside_steps`` and
     ``max_excess`` over the steps to the minimum (what the path to its lowest l used that the
@@ -196,39 +225,40 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
     """
     from .bounds import table as tb
     from .controllers.tabulated import TabulatedController
-    from .errors import error_bound
+    from .errors import error_bound, error_sup
 
     if controller is not None and not isinstance(controller, TabulatedController):
         raise ValueError("inclusion_path checks a path against the controller's exact range only for a "
                          f"TabulatedController (enumeration of its interpolant), got {type(controller).__name__}")
     if (controller is None) != (error is None):
         raise ValueError("give both the controller and its error bound, or neither")
-    dyn, grid, failure, K, grads, idx, k_cs, lo, hi, step = _model(verification, failure, dt, box,
-                                                                     "inclusion_path")
+    dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece = _model(verification, failure, dt, box,
+                                                                          "inclusion_path")
+    ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     x0 = jnp.asarray(x0, jnp.float32)
     if x0.shape != (grid.ndim,):
         raise ValueError(f"x0 must have shape ({grid.ndim},), got {tuple(x0.shape)}")
-    run = program("inclusion_path", (dyn, failure), (float(dt), grid, K, box),
-                  lambda: jax.jit(lambda x0, g, lo, hi, idx, k: jax.lax.scan(
-                      lambda c, i: step(g, lo, hi, c, i), (x0, jnp.bool_(True)), (idx, k))[1]))
-    ls, xs, us = (np.asarray(a) for a in run(x0, grads, lo, hi, idx, k_cs))
+    run = program("inclusion_path", (dyn, failure), (float(dt), sched.horizon, grid, sched.K, box),
+                  lambda: jax.jit(lambda x0, g, lo, hi, idx, k, ts, hs: jax.lax.scan(
+                      lambda c, i: piece(g, lo, hi, c, i), (x0, jnp.bool_(True)), (idx, k, ts, hs))[1]))
+    ls, xs, us = (np.asarray(a) for a in run(x0, grads, lo, hi, idx, k_cs, ts, hs))
     L = np.concatenate([[float(failure(x0))], ls]).astype(float)
     X = np.concatenate([np.asarray(x0)[None], xs]).astype(float)
     k_min = int(np.argmin(L))
-    out = {"times": np.arange(K + 1) * dt, "states": X, "u": us.astype(float), "l": L, "min_l": float(L[k_min]),
+    out = {"times": sched.times, "states": X, "u": us.astype(float), "l": L, "min_l": float(L[k_min]),
            "steps_to_min": k_min, "box": box}
     if controller is None:
         return out
     cs = verification.control_set
     if cs.lo.shape[0] == 1:
-        ebar = np.stack([error_bound(error, t, grid.ndim) for t in out["times"][:-1]])
+        ebar = np.stack([error_bound(error, t, grid.ndim) for t in sched.starts])
     else:
-        # the error box of the later slice of the pair the solve reads at t (its box holds
-        # both): the range is compared with what the control set was computed for at that
-        # time, so what lies outside it is the reading between the nodes alone
-        eb = np.stack([error_bound(error, t, grid.ndim) for t in np.asarray(cs.times, float)])
-        k = np.asarray(k_cs)
-        ebar = np.maximum(eb[k], eb[k + 1])
+        # the error box slice k was computed on (the sup of ebar over its interval): the range
+        # is compared with what the control set was computed for at that time, so what lies
+        # outside it is the reading between the nodes alone
+        times = np.asarray(cs.times, float)
+        eb = np.stack([error_sup(error, times[k], times[k + 1], grid.ndim) for k in range(len(times) - 1)])
+        ebar = eb[np.asarray(k_cs)[:, 0]]
     ebar = ebar.astype(np.float32)  # what the search sees; its widths must hold these boxes
     widths = tb.box_widths(controller.grid, ebar.max(0))
 
@@ -248,7 +278,7 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
 
     # one compiled range search per (table, system, box widths): the paths of both readings share it
     ranges = program("inclusion_path_range", (controller, dyn), (widths,), build)
-    # the states the controls were used at: x_k for step k
+    # the states the controls were used at: x_k for piece k
     r_lo, r_hi = (np.asarray(a, float) for a in ranges(tb.padded_table(controller), jnp.asarray(X[:-1], jnp.float32),
                                                         jnp.asarray(ebar)))
     excess = np.maximum(r_lo - out["u"], out["u"] - r_hi).max(-1)
