@@ -55,14 +55,13 @@ class SolverBoxes:
                    jnp.asarray(cs.times))
 
     def at(self, t):
-        """(lo, hi), tuples of m arrays (*grid.shape) at forward time t: the union of the two
-        slices around t, as ``ControlSet.at``."""
+        """(lo, hi), tuples of m arrays (*grid.shape) at forward time t: the slice of the
+        interval [t_k, t_{k+1}] holding t, as ``ControlSet.at``."""
         if self.lo[0].shape[0] == 1:
             return tuple(a[0] for a in self.lo), tuple(a[0] for a in self.hi)
         k = pair_index(self.times, t)
         at = lambda a, i: jax.lax.dynamic_index_in_dim(a, i, axis=0, keepdims=False)
-        return (tuple(jnp.minimum(at(a, k), at(a, k + 1)) for a in self.lo),
-                tuple(jnp.maximum(at(a, k), at(a, k + 1)) for a in self.hi))
+        return tuple(at(a, k) for a in self.lo), tuple(at(a, k) for a in self.hi)
 
 
 @jax.tree_util.register_dataclass

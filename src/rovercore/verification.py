@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .bounds.control_set import ControlSet
+from .bounds.control_set import check_controller, check_provenance
 from .bounds.control_set import control_set as compute_control_set
 from .closed_loop import closed_loop_hamiltonian
 from .errors import as_error, describe_error, error_bound
@@ -148,19 +149,50 @@ def load(path) -> Verification:
                         meta["description"])
 
 
+def _check_cs_times(cs_times, T):
+    """Control-set times as given: they must start at 0 and reach the horizon."""
+    if cs_times is None:
+        return None
+    t = np.atleast_1d(np.asarray(cs_times, dtype=float))
+    if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)):
+        raise ValueError(f"control_set_times must be two or more finite forward times from 0 to the horizon {T} s, "
+                         f"got {np.asarray(cs_times).tolist()}")
+    if abs(t[0]) > 1e-9 or t[-1] < T - 1e-9:
+        raise ValueError(f"control_set_times span [{t[0]}, {t[-1]}] s; they must start at 0 and reach the horizon "
+                         f"{T} s (a set is not extrapolated past its last time)")
+    return t
+
+
+def _monotone_boxes(err, T, n):
+    """Error boxes at which a monotone law's corners are checked: the bound at a few times."""
+    return np.stack([error_bound(err, t, n) for t in np.linspace(0.0, T, 5)])
+
+
 def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
+    import dataclasses
+
+    from .bounds.control_set import MONOTONE_NOTE, _refuted_warning, refute_monotone
+    from .bounds.control_set import _limits
     from .controllers.analytic import AnalyticController
 
     err = as_error(error)
     if method not in ("auto", "corners", "control_set"):
         raise ValueError(f"method must be 'auto', 'corners' or 'control_set', got {method!r}")
+    cs_times = _check_cs_times(cs_times, T)
     in_solve = isinstance(controller, AnalyticController) and controller.monotone and method in ("auto", "corners")
     if method == "corners" and not in_solve:
         raise ValueError("method='corners' needs an AnalyticController declared monotone")
     if in_solve:
+        u_lo, u_hi = _limits(dynamics, controller, grid)
+        found = refute_monotone(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi)
+        if found is not None:
+            warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=3)
+            controller = dataclasses.replace(controller, monotone=False)
+            in_solve = False
+    if in_solve:
         ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err, n=grid.ndim)
         m = int(np.asarray(controller(jnp.zeros((1, grid.ndim), jnp.float32))).shape[-1])
-        return ham, None, m == 1, "corners of the error box, in the solve (monotone law)"
+        return ham, None, m == 1, f"corners of the error box at each time, in the solve ({MONOTONE_NOTE})"
     if cs_times is None and not err.time_invariant:
         cs_times = np.linspace(0.0, T, 101)
     cs = compute_control_set(controller, err, grid, cs_times, dynamics=dynamics)
@@ -197,10 +229,10 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     error_bound(error, T, grid.ndim)
     l = failure_on_grid(failure, grid)
     log.info("verify: grid %s, horizon %.3g s, error %s", grid.shape, T, describe_error(error))
+    if controller is not None:
+        check_controller(controller, grid, dynamics)
     if control_set is not None:
-        if float(np.asarray(control_set.times)[-1]) < T - 1e-6 and control_set.lo.shape[0] > 1:
-            raise ValueError(f"the given control set covers forward times up to {float(control_set.times[-1])} s, "
-                             f"less than the horizon {T} s")
+        check_provenance(control_set, error, grid, controller, dynamics, T)
         cs, exact, how = control_set, control_set.exact, control_set.method
         ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
     else:
@@ -215,7 +247,8 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
              time.perf_counter() - t0)
     stability = check_stable(vf.values, l, accuracy)
     desc = {
-        "answer": "exact" if exact else "conservative (sound over-approximation of the BRT)",
+        "answer": ("exact (up to the grid's numerical error)" if exact
+                   else "conservative (sound over-approximation of the BRT)"),
         "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
         "error": describe_error(error), "controller": getattr(controller, "describe", lambda: str(controller))(),
         "method": how, "horizon_s": T, "forward_times_s": fwd.tolist(),

@@ -1,15 +1,21 @@
 """ControlSet: boxes U(x, t) = [lo, hi] ⊇ {pi(x + e) : |e| <= ebar(t)} on a grid.
 
 Shapes: ``lo``, ``hi`` are (n_times, *grid.shape, m) at the forward sample times
-``times`` (s, from 0 at the start of the horizon). Between two samples the set is
-the union of the two adjacent slices, which is sound when ebar(t) between the
-samples is no larger than the larger of the two endpoint boxes (true for constant
-and growing bounds; checked at build time on midpoints).
+``times`` (s, from 0 at the start of the horizon). With two or more times, slice k
+(k < n_times - 1) stands for the whole interval [t_k, t_{k+1}]: it is computed on the
+box ``errors.error_sup(error, t_k, t_{k+1})`` (the sup of ebar over the interval: exact
+for constant and growing bounds, an interval inclusion for a callable), so it contains
+the controller's range at every instant of the interval; ``at(t)`` returns that slice
+alone. The last slice repeats the last interval's (it is read at t = t_N only). One time:
+the set at that instant (a constant bound: at every instant).
 
-``exact`` is True when each box is exactly the range of the (clamped) controller
-over the error box and the control is scalar (then the Hamiltonian's minimum over
-U is the true minimum over errors); otherwise the set is a sound over-approximation
-("conservative").
+``exact`` is True only when each box is exactly the range of the (clamped) controller
+over the error box, the control is scalar (then the Hamiltonian's minimum over U is the
+true minimum over errors) and the bound is time-invariant (under a time-varying bound a
+slice covers a whole interval's largest box: conservative). Otherwise the set is a sound
+over-approximation ("conservative"). ``built_for`` (JSON) records what the set was
+computed for (the error bound's boxes, the grid, the controller's fingerprint, the
+control limits); ``verify(control_set=...)`` refuses a set built for something else.
 """
 
 from __future__ import annotations
@@ -23,11 +29,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import as_error, error_bound
+from ..errors import as_error, describe_error, error_bound, error_sup
 from ..grid import Grid
 from .window import axis_windows, window_extreme_1d
 
-__all__ = ["ControlSet", "control_set", "corner_range", "box_min", "to_arrays", "from_arrays"]
+__all__ = ["ControlSet", "control_set", "corner_range", "box_min", "to_arrays", "from_arrays", "slice_boxes",
+           "controller_fingerprint", "check_provenance", "refute_monotone", "StaleControlSet", "FORMAT"]
+
+# stored sets carry this marker: slice k stands for [t_k, t_{k+1}] (computed on the sup box).
+# Files without it were written under the old reading (the union of two neighbouring
+# slices, computed on the end boxes) and are refused.
+FORMAT = "rovercore.ControlSet/intervals-1"
+
+
+class StaleControlSet(ValueError):
+    """A stored control set of another (older) format: recompute it."""
 
 
 @jax.tree_util.register_dataclass
@@ -38,9 +54,12 @@ class ControlSet:
     Attributes:
         lo, hi: (n_times, *grid.shape, m) bounds (control units).
         times: (n_times,) forward sample times (s).
-        exact: True for an exact range with a scalar control (see module docstring).
+        exact: True for an exact range with a scalar control under a time-invariant
+            bound (see module docstring).
         method: how it was computed ("corners", ...).
         provenance: optional pytree telling which estimate produced each extreme.
+        built_for: JSON text of what the set was computed for (``check_provenance``);
+            empty for a hand-made set.
     """
 
     lo: Any
@@ -49,24 +68,23 @@ class ControlSet:
     exact: bool = field(default=False, metadata=dict(static=True))
     method: str = field(default="", metadata=dict(static=True))
     provenance: Any = None
+    built_for: str = field(default="", metadata=dict(static=True))
 
     @property
     def m(self) -> int:
         return self.lo.shape[-1]
 
     def at(self, t):
-        """(lo, hi) of shape (*grid.shape, m) at forward time t (traceable): the union of
-        the two slices around t (a single slice when there is one)."""
+        """(lo, hi) of shape (*grid.shape, m) at forward time t (traceable): slice k of the
+        interval [t_k, t_{k+1}] holding t (a single slice when there is one)."""
         if self.lo.shape[0] == 1:
             return self.lo[0], self.hi[0]
         k = self.pair_index(t)
-        lo = jnp.minimum(self.lo[k], self.lo[k + 1])
-        hi = jnp.maximum(self.hi[k], self.hi[k + 1])
-        return lo, hi
+        return self.lo[k], self.hi[k]
 
     def pair_index(self, t):
-        """k with slices k and k + 1 the pair around forward time(s) t (traceable; needs two
-        or more slices)."""
+        """k with [times[k], times[k + 1]] the interval holding forward time(s) t, i.e. the
+        slice ``at(t)`` reads (traceable; needs two or more slices)."""
         return pair_index(self.times, t)
 
     def support(self, c, t=0.0):
@@ -88,8 +106,9 @@ class ControlSet:
 
 
 def pair_index(times, t):
-    """k with ``times[k]`` and ``times[k + 1]`` the pair of slice times around forward time(s)
-    t, clipped to the first and last pair (traceable; needs two or more times)."""
+    """k with [``times[k]``, ``times[k + 1]``] the interval holding forward time(s) t, clipped
+    to the first and last interval (traceable; needs two or more times). Slice k of a
+    ControlSet covers that whole interval."""
     return jnp.clip(jnp.searchsorted(times, t, side="right") - 1, 0, times.shape[0] - 2)
 
 
@@ -103,7 +122,8 @@ def to_arrays(cs: ControlSet) -> dict:
     if prov is not None and not isinstance(prov, dict):
         raise TypeError(f"only JSON provenance can be stored, not {type(prov).__name__}; "
                         "recompute table control sets (they are cheap) instead of storing them")
-    meta = {"exact": bool(cs.exact), "method": cs.method, "provenance": prov}
+    meta = {"format": FORMAT, "exact": bool(cs.exact), "method": cs.method, "provenance": prov,
+            "built_for": cs.built_for}
     return {"lo": np.asarray(cs.lo), "hi": np.asarray(cs.hi), "times": np.asarray(cs.times),
             "meta": np.asarray(json.dumps(meta, default=lambda o: o.item() if hasattr(o, "item") else str(o)))}
 
@@ -114,13 +134,18 @@ def from_arrays(arrays) -> ControlSet:
 
     lo, hi, times = (np.asarray(arrays[k]) for k in ("lo", "hi", "times"))
     meta = json.loads(str(np.asarray(arrays["meta"])))
+    if meta.get("format") != FORMAT:
+        raise StaleControlSet(
+            f"stored control set has format {meta.get('format')!r}, not {FORMAT!r}: it was written when a "
+            "slice was read as the union of two neighbouring slices computed on the end boxes, which misses "
+            "error bounds larger between samples; delete the file and recompute")
     if lo.shape != hi.shape or lo.ndim < 2 or lo.shape[0] != times.shape[0]:
         raise ValueError(f"stored control set has inconsistent shapes lo {lo.shape}, hi {hi.shape}, "
                          f"times {times.shape}")
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
         raise ValueError("stored control set has non-finite bounds or lo > hi; delete the file and recompute")
     return ControlSet(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(times), exact=bool(meta["exact"]),
-                      method=meta["method"], provenance=meta["provenance"])
+                      method=meta["method"], provenance=meta["provenance"], built_for=meta.get("built_for", ""))
 
 
 def box_min(c, lo, hi):
@@ -167,17 +192,194 @@ def interval_range(fn, grid: Grid, ebar, u_lo, u_hi):
     return lo, hi
 
 
-def _check_between_samples(error, times, n) -> None:
-    """Soundness of the union rule: ebar at midpoints must not exceed the larger endpoint."""
-    for t0, t1 in zip(times[:-1], times[1:]):
-        b0, b1 = error_bound(error, t0, n), error_bound(error, t1, n)
-        for s in (0.25, 0.5, 0.75):
-            bm = error_bound(error, t0 + s * (t1 - t0), n)
-            if np.any(bm > np.maximum(b0, b1) + 1e-9):
-                raise ValueError(
-                    f"the error bound is larger between the samples {t0} and {t1} s than at both ends "
-                    f"({bm.tolist()} vs {b0.tolist()}, {b1.tolist()}): the control set would be unsound "
-                    "there; pass finer control-set times")
+def slice_boxes(error, times, n: int) -> np.ndarray:
+    """The error boxes (n_times, n) the slices are computed on: slice k < n_times - 1 on the
+    sup of ebar over [t_k, t_{k+1}] (``errors.error_sup``), the last slice on the last
+    interval's box again; one time: ebar at that instant."""
+    times = np.asarray(times, float)
+    if len(times) == 1:
+        return error_bound(error, float(times[0]), n)[None]
+    boxes = [error_sup(error, float(a), float(b), n) for a, b in zip(times[:-1], times[1:])]
+    return np.stack(boxes + [boxes[-1]])
+
+
+def _digest(*arrays) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a, np.float64))
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def _function_digest(fn) -> str:
+    """Module, qualified name, byte code and simple closure values of a Python function."""
+    import hashlib
+
+    code = getattr(fn, "__code__", None)
+    parts = [getattr(fn, "__module__", ""), getattr(fn, "__qualname__", repr(type(fn)))]
+    if code is not None:
+        parts += [code.co_code.hex(), repr(code.co_consts), repr(code.co_names)]
+    for cell in getattr(fn, "__closure__", None) or ():
+        try:
+            v = cell.cell_contents
+        except ValueError:
+            continue
+        if isinstance(v, (int, float, complex, str, bool)) or hasattr(v, "shape"):
+            parts.append(repr(np.asarray(v).tolist()))
+        elif callable(v):
+            parts.append(_function_digest(v))
+        else:
+            parts.append(type(v).__name__)
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
+
+
+def controller_fingerprint(controller) -> dict:
+    """What identifies a control law (not its monotonicity declaration): a table's or a
+    network's numbers by digest, an analytic law's function (module, qualified name, byte
+    code, simple closure values) and its parameters by digest."""
+    from ..controllers.analytic import AnalyticController
+    from ..controllers.mlp import MLPController
+    from ..controllers.tabulated import TabulatedController
+
+    if isinstance(controller, AnalyticController):
+        leaves = jax.tree_util.tree_leaves(controller.params)
+        return {"type": "AnalyticController", "fn": getattr(controller.fn, "__qualname__", repr(controller.fn)),
+                "fn_digest": _function_digest(controller.fn), "params_digest": _digest(*leaves)}
+    if isinstance(controller, TabulatedController):
+        return {"type": "TabulatedController", "grid": controller.grid.describe(),
+                "table_digest": _digest(controller.table)}
+    if isinstance(controller, MLPController):
+        arrays = [a for W, b in controller.weights for a in (W, b)]
+        return {"type": "MLPController", "describe": controller.describe(), "weights_digest": _digest(*arrays),
+                "scaling_digest": _digest(controller.in_min, controller.in_max)}
+    desc = getattr(controller, "describe", None)
+    return {"type": type(controller).__name__, "describe": desc() if callable(desc) else repr(controller)}
+
+
+def _built_for(err, times, boxes, grid: Grid, controller, u_lo, u_hi) -> str:
+    import json
+
+    rec = {"error": describe_error(err), "time_invariant_error": bool(err.time_invariant),
+           "times": np.asarray(times, float).tolist(), "boxes": np.asarray(boxes, float).tolist(),
+           "grid": {"lo": list(map(float, grid.lo)), "hi": list(map(float, grid.hi)), "shape": list(grid.shape),
+                    "periodic_dims": list(grid.periodic_dims)},
+           "controller": controller_fingerprint(controller),
+           "u_lo": np.asarray(u_lo, float).tolist(), "u_hi": np.asarray(u_hi, float).tolist()}
+    return json.dumps(rec, sort_keys=True, default=str)
+
+
+def check_provenance(cs: ControlSet, error, grid: Grid, controller, dynamics, horizon: float) -> None:
+    """Refuse a given ControlSet built for another error bound, grid, controller or control
+    limits, or one whose times do not start at 0 and reach the horizon (ValueError naming
+    the field). A hand-made set (empty ``built_for``) is accepted only with controller None
+    (the set is then the model), with a warning."""
+    import json
+    import warnings
+
+    err = as_error(error)
+    times = np.asarray(cs.times, float)
+    n = grid.ndim
+    if np.asarray(cs.lo).shape[1:-1] != tuple(grid.shape):
+        raise ValueError(f"control_set: its boxes have grid shape {np.asarray(cs.lo).shape[1:-1]}, the grid "
+                         f"{tuple(grid.shape)}")
+    if len(times) > 1:
+        if abs(times[0]) > 1e-6 or times[-1] < horizon - 1e-6:
+            raise ValueError(f"control_set times: they span [{times[0]}, {times[-1]}] s; a control set must cover "
+                             f"the forward times [0, horizon] = [0, {horizon}] s (start at 0, reach the horizon)")
+    elif not err.time_invariant:
+        raise ValueError("control_set times: a single-slice set holds for one instant, but the error bound is "
+                         "time-varying; compute it with times from 0 to the horizon")
+    if not cs.built_for:
+        if controller is not None:
+            raise ValueError("control_set: this set records no provenance (built_for is empty: a hand-made set), so "
+                             "it cannot be checked against the controller, error bound and grid; compute it with "
+                             "control_set(), or pass controller=None to use it as the model itself")
+        warnings.warn("verify(): the given control set records no provenance; it is used as the model as it is "
+                      "(nothing checks it against an error bound or a grid)", UserWarning, stacklevel=3)
+        return
+    rec = json.loads(cs.built_for)
+    if not np.allclose(times, rec["times"], rtol=0, atol=1e-6):
+        raise ValueError("control_set times: the set's times differ from those it was computed for")
+    want = describe_error(err)
+    if rec["error"].get("type") != want.get("type"):
+        raise ValueError(f"control_set error: built for a {rec['error'].get('type')} bound, verifying with a "
+                         f"{want.get('type')} bound")
+    boxes = slice_boxes(err, times, n)
+    got = np.asarray(rec["boxes"], float)
+    if got.shape != boxes.shape or not np.allclose(got, boxes, rtol=1e-6, atol=1e-7):
+        raise ValueError(f"control_set error: built for the error boxes {got.tolist()[:3]}..., the given bound gives "
+                         f"{boxes.tolist()[:3]}... at its times ({rec['error']} vs {want})")
+    g = rec["grid"]
+    for name, mine, theirs in (("lo", grid.lo, g["lo"]), ("hi", grid.hi, g["hi"])):
+        if not np.allclose(np.asarray(mine, float), np.asarray(theirs, float), rtol=0, atol=1e-9):
+            raise ValueError(f"control_set grid {name}: built for {theirs}, verifying on {list(mine)}")
+    if list(grid.shape) != list(g["shape"]):
+        raise ValueError(f"control_set grid shape: built for {g['shape']}, verifying on {list(grid.shape)}")
+    if list(grid.periodic_dims) != list(g["periodic_dims"]):
+        raise ValueError(f"control_set grid periodic_dims: built for {g['periodic_dims']}, verifying on "
+                         f"{list(grid.periodic_dims)}")
+    if controller is not None and controller_fingerprint(controller) != rec["controller"]:
+        raise ValueError(f"control_set controller: built for {rec['controller']}, verifying "
+                         f"{controller_fingerprint(controller)}")
+    if dynamics is not None:
+        for name, mine, theirs in (("u_lo", dynamics.u_lo, rec["u_lo"]), ("u_hi", dynamics.u_hi, rec["u_hi"])):
+            theirs = np.asarray(theirs, float)
+            if np.all(np.isinf(theirs)):
+                continue  # computed unclamped: a superset of the clamped range
+            if theirs.shape != np.shape(mine) or not np.allclose(theirs, np.asarray(mine, float), atol=1e-7):
+                raise ValueError(f"control_set control limits {name}: built for {theirs.tolist()}, the dynamics have "
+                                 f"{np.asarray(mine).tolist()}")
+
+
+def refute_monotone(controller, grid: Grid, ebars, u_lo, u_hi, *, max_nodes: int = 2048, samples: int = 8,
+                    seed: int = 0):
+    """Search for a sample of the clamped law outside its corner range over an error box.
+
+    Checks the boxes x +- ebar (ebars (K, n); at most 4 distinct ones, the largest always)
+    at all grid nodes or ``max_nodes`` random ones, with the box's centre and ``samples``
+    random points per box. Sampling can refute monotonicity, never prove it. Returns None
+    when nothing is refuted, else a dict (node, ebar, sample, value, corner range).
+    """
+    ebars = np.unique(np.atleast_2d(np.asarray(ebars, float)), axis=0)
+    if len(ebars) > 4:
+        order = np.argsort(ebars.sum(1))
+        ebars = ebars[order[np.linspace(0, len(order) - 1, 4).round().astype(int)]]
+    states = grid.states(np.float32).reshape(-1, grid.ndim)
+    rng = np.random.default_rng(seed)
+    if len(states) > max_nodes:
+        states = states[rng.choice(len(states), max_nodes, replace=False)]
+    law = jax.jit(jax.vmap(lambda s: jnp.clip(jnp.atleast_1d(controller.one(s)), u_lo, u_hi)))
+    x = tuple(jnp.asarray(states[:, k]) for k in range(grid.ndim))
+    for e in ebars:
+        if not np.any(e > 0):
+            continue
+        lo, hi, _, _ = corner_range(controller.one, x, jnp.asarray(e, jnp.float32), u_lo, u_hi)
+        lo, hi = np.asarray(lo), np.asarray(hi)
+        offs = np.concatenate([np.zeros((1, grid.ndim)), rng.uniform(-1, 1, (samples, grid.ndim))]) * e
+        for o in offs:
+            pts = (states + o).astype(np.float32)
+            u = np.asarray(law(jnp.asarray(pts)))
+            tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+            bad = (u < lo - tol) | (u > hi + tol)
+            if np.any(bad):
+                i, j = np.argwhere(bad)[0]
+                return {"node": states[i].tolist(), "ebar": e.tolist(), "sample": pts[i].tolist(),
+                        "value": float(u[i, j]), "corner_range": [float(lo[i, j]), float(hi[i, j])],
+                        "component": int(j)}
+    return None
+
+
+def _refuted_warning(controller, found) -> str:
+    return (f"controller {controller.name!r} is declared monotone, but at the node {found['node']} with error "
+            f"half-widths {found['ebar']} the estimate {found['sample']} gives u[{found['component']}] = "
+            f"{found['value']:.6g} outside the corner range {found['corner_range']}: the corners would be unsound. "
+            "Falling back to the conservative interval inclusion of the law; declare monotone=False to silence this.")
+
+
+MONOTONE_NOTE = "exact for a monotone law; monotonicity checked by sampling the grid's error boxes, not proven"
 
 
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_method: str = "cells",
@@ -215,20 +417,91 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, nn_
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
     """
+    import dataclasses
+    import warnings
+
     from ..controllers.analytic import AnalyticController
 
     err = as_error(error)
     if times is None:
         if not err.time_invariant:
-            raise ValueError("a time-varying error bound needs control-set times (forward, in s)")
+            raise ValueError("a time-varying error bound needs control-set times (forward, in s, from 0 to "
+                             "the horizon)")
         times = np.zeros(1)
     times = np.atleast_1d(np.asarray(times, dtype=float))
     if times.ndim != 1 or not np.all(np.isfinite(times)) or np.any(np.diff(times) <= 0):
         raise ValueError(f"control-set times must be finite and strictly increasing, got {times.tolist()}")
-    if len(times) > 1:
-        _check_between_samples(err, times, grid.ndim)
-    ebars = np.stack([error_bound(err, t, grid.ndim) for t in times])
+    if np.any(times < 0):
+        raise ValueError(f"control-set times are forward times (>= 0 s), got {times.tolist()}")
+    check_controller(controller, grid, dynamics)
+    ebars = slice_boxes(err, times, grid.ndim)
     u_lo, u_hi = _limits(dynamics, controller, grid)
+    note = ""
+    if isinstance(controller, AnalyticController) and controller.monotone:
+        found = refute_monotone(controller, grid, ebars, u_lo, u_hi)
+        if found is not None:
+            warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=2)
+            controller = dataclasses.replace(controller, monotone=False)
+            note = "; declared monotone, refuted by sampling"
+        else:
+            note = f" ({MONOTONE_NOTE})"
+    raw = _slices(controller, err, grid, times, ebars, u_lo, u_hi, nn_method, nn_bound, progress, parallel,
+                  cell_subdivision, table_bound)
+    exact = bool(raw.exact) and bool(err.time_invariant)
+    how = raw.method + note
+    if len(times) > 1 and not err.time_invariant:
+        how += "; each slice on the sup of the bound over its interval [t_k, t_k+1] (conservative)"
+    return dataclasses.replace(raw, exact=exact, method=how,
+                               built_for=_built_for(err, times, ebars, grid, controller, u_lo, u_hi))
+
+
+def check_controller(controller, grid: Grid, dynamics=None) -> int:
+    """The controller's number of outputs m, after refusing one whose output count differs
+    from the dynamics' controls or which reads a state component the grid lacks (an
+    out-of-bounds index: JAX would clamp it silently)."""
+    from jax.experimental import checkify
+
+    from ..controllers.analytic import AnalyticController
+
+    n = grid.ndim
+    if isinstance(controller, AnalyticController):
+        x0 = jnp.asarray(0.5 * (np.asarray(grid.lo) + np.asarray(grid.hi)), jnp.float32)
+        try:
+            err, out = checkify.checkify(controller.one, errors=checkify.index_checks)(x0)
+        except (TypeError, ValueError, IndexError) as exc:
+            raise ValueError(f"the controller {controller.name!r} fails on a state of the grid's {n} components: "
+                             f"{exc}") from exc
+        msg = err.get()
+        if msg:
+            raise ValueError(f"the controller {controller.name!r} indexes outside an array on a state of the grid's "
+                             f"{n} components ({msg.strip()}): does it read a state component the grid lacks? "
+                             "Give a grid axis for every component it reads")
+        if out.ndim != 1:
+            raise ValueError(f"the controller {controller.name!r} returns shape {out.shape}; give a scalar or (m,)")
+        m = int(out.shape[0])
+    elif hasattr(controller, "n_inputs"):
+        if controller.n_inputs != n:
+            raise ValueError(f"the network takes {controller.n_inputs} inputs, the grid has {n} axes")
+        m = int(controller.m)
+    elif hasattr(controller, "grid") and hasattr(controller, "m"):
+        if controller.grid.ndim != n:
+            raise ValueError(f"the table has {controller.grid.ndim} axes, the verification grid {n}")
+        m = int(controller.m)
+    else:
+        return -1
+    if dynamics is not None:
+        m_dyn = int(np.asarray(dynamics.u_lo).shape[0])
+        if m != m_dyn:
+            raise ValueError(f"the controller gives {m} control(s), the dynamics take {m_dyn} (G is (n, {m_dyn})); "
+                             "match the controller's outputs to the dynamics' controls")
+    return m
+
+
+def _slices(controller, err, grid, times, ebars, u_lo, u_hi, nn_method, nn_bound, progress, parallel,
+            cell_subdivision, table_bound) -> ControlSet:
+    """The set on the boxes ebars, ``exact`` meaning: each box the exact range, scalar control."""
+    from ..controllers.analytic import AnalyticController
+
     if isinstance(controller, AnalyticController) and not controller.monotone:
         slices = [interval_range(controller.one, grid, e, u_lo, u_hi) for e in ebars]
         return ControlSet(jnp.stack([s[0] for s in slices]), jnp.stack([s[1] for s in slices]),

@@ -41,13 +41,20 @@ def key(*parts) -> str:
 
 
 def cached(cache_dir: str | None, name: str, k: str, compute, save, load):
-    """(object, hit): load ``<cache_dir>/<name>-<k>.npz`` if present, else compute and save it."""
+    """(object, hit): load ``<cache_dir>/<name>-<k>.npz`` if present, else compute and save it.
+    A file that ``load`` refuses as stale (``StaleControlSet``: written in an older format) is
+    recomputed and overwritten, never reused."""
+    from ..bounds.control_set import StaleControlSet
+
     if cache_dir is None:
         return compute(), False
     os.makedirs(cache_dir, exist_ok=True)
     path = os.path.join(cache_dir, f"{name}-{k}.npz")
     if os.path.exists(path):
-        return load(path), True
+        try:
+            return load(path), True
+        except StaleControlSet:
+            pass
     obj = compute()
     save(obj, path)
     return obj, False
