@@ -48,8 +48,8 @@ def problem():
 
 def hj_table_loop(grid, cs, horizon=T):
     """(hj_reachability Dynamics, hj Grid) of the Dubins closed loop whose turn rate is anywhere
-    in the node's box of ``cs`` at forward time horizon + t (the union of the two slices
-    around it, as verify() reads them). Also the peer of benchmarks/closed_loop_table_brt.py."""
+    in the node's box of ``cs`` at forward time horizon + t (slice k of the interval
+    [t_k, t_k+1] holding it, as verify() reads them). Also the peer of benchmarks/closed_loop_table_brt.py."""
     lo_c, hi_c = jnp.asarray(cs.lo)[..., 0], jnp.asarray(cs.hi)[..., 0]
     times = jnp.asarray(cs.times, jnp.float32)
     g_lo, h = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.spacing, jnp.float32)
@@ -61,11 +61,11 @@ def hj_table_loop(grid, cs, horizon=T):
             super().__init__("min", "max", box, hj.sets.Box(jnp.zeros(1), jnp.zeros(1)))
 
         def box(self, state, time):
-            # the node's box at forward time horizon + time: the union of the two slices around it
+            # the node's box at forward time horizon + time: the slice of the interval holding it
             i = jnp.round((state - g_lo) / h).astype(jnp.int32)
             i = (i[0], i[1], jnp.mod(i[2], n_th))
             k = jnp.clip(jnp.searchsorted(times, horizon + time, side="right") - 1, 0, times.shape[0] - 2)
-            return (jnp.minimum(lo_c[k][i], lo_c[k + 1][i]), jnp.maximum(hi_c[k][i], hi_c[k + 1][i]))
+            return lo_c[k][i], hi_c[k][i]
 
         def __call__(self, state, control, disturbance, time):
             return jnp.array([jnp.cos(state[2]), jnp.sin(state[2]), control[0]])
