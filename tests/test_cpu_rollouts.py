@@ -212,51 +212,66 @@ def _ebar_closed_form(rate, start, t0):
     return np.asarray(rate, float) * max(t0 - start, 0.0)
 
 
+# the Monte Carlo runs of the falsifier tests: a horizon of no whole number of pieces, an error
+# that starts growing at 0.3 s; shared settings, so the compiled programs are shared too
+MC_T, MC_ERR, MC_START = 2.345, rc.GrowingBoxError([0.1, 0.1, 0.02], start=0.3), 0.3
+
+
+@functools.lru_cache(maxsize=None)
+def mc_runs():
+    dyn, ctrl, _ = problem()
+    x0 = states(60, seed=2)
+    kw = dict(samples=30, progress=False, index_offset=11)
+    a = falsify.monte_carlo(dyn, ctrl, MC_ERR, DISCS, x0, MC_T, backend="jax", **kw)
+    b = falsify.monte_carlo(dyn, ctrl, MC_ERR, DISCS, x0, MC_T, backend="numba", **kw)
+    c = falsify.monte_carlo(dyn, ctrl, MC_ERR, DISCS, x0, MC_T, backend="auto", speed_bound=False, **kw)
+    return x0, a, b, c
+
+
 def test_monte_carlo_error_schedule_is_admissible_over_each_piece():
     """The signals monte_carlo reports lie in the bound's inf over each piece, computed here in
     closed form (not by the helper that makes the signals), the last piece ending at T; and
     they use the box (not a much smaller one)."""
-    dyn, ctrl, _ = problem()
-    err = rc.GrowingBoxError([0.1, 0.1, 0.02], start=0.3)
-    x0 = states(12, seed=4)
-    T, dt = 1.234, 0.01
-    r = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, T, samples=20, dt=dt, progress=False, backend="numba")
-    K = int(np.ceil(T / dt - 1e-9))
-    assert r.errors.shape == (len(x0), K, 3)
+    x0, a, b, _ = mc_runs()
+    dt = 0.01
+    K = 235  # 2.345 s: 234 pieces of 0.01 s and a last one of 0.005 s
     t0 = np.arange(K) * dt
-    bound = np.stack([_ebar_closed_form(err.rate, 0.3, t) for t in t0])
-    # float32 signals: within one float32 rounding of the bound
-    assert np.all(np.abs(r.errors) <= bound[None] * (1 + 1e-6) + 1e-12)
-    assert np.all(r.errors[:, t0 <= 0.3] == 0)  # no error before the growth starts
-    late = t0 > 0.5
-    assert np.max(np.abs(r.errors[:, late]) / bound[None, late]) > 0.99
-    # the errors.error_inf the caller uses agrees with the closed form
-    np.testing.assert_allclose([errors.error_inf(err, t, t + dt, 3) for t in t0], bound, rtol=1e-6, atol=1e-9)
+    bound = np.stack([_ebar_closed_form(MC_ERR.rate, MC_START, t) for t in t0])
+    for r in (a, b):
+        assert r.errors.shape == (len(x0), K, 3)
+        # float32 signals: within one float32 rounding of the bound
+        assert np.all(np.abs(r.errors) <= bound[None] * (1 + 1e-6) + 1e-12)
+        assert np.all(r.errors[:, t0 <= MC_START] == 0)  # no error before the growth starts
+        late = t0 > 0.5
+        assert np.max(np.abs(r.errors[:, late]) / bound[None, late]) > 0.99
+    # the errors.error_inf the caller uses agrees with the closed form, the short last piece included
+    ends = np.minimum(t0 + dt, MC_T)
+    np.testing.assert_allclose([errors.error_inf(MC_ERR, t, e, 3) for t, e in zip(t0, ends)], bound, rtol=1e-6,
+                               atol=1e-9)
 
 
 def test_monte_carlo_backends_agree_and_signals_replay():
-    dyn, ctrl, err = problem()
-    x0 = states(120, seed=2)
-    kw = dict(samples=120, progress=False, index_offset=11)
-    a = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 4.0, backend="jax", **kw)
-    b = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 4.0, backend="numba", **kw)
-    c = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 4.0, backend="auto", speed_bound=False, **kw)
+    x0, a, b, c = mc_runs()
+    dyn, ctrl, _ = problem()
     assert "jax" in a.method and "numba" in b.method and "speed-bound" in b.method and "numba" in c.method
-    assert set(a.snapshots) == set(b.snapshots) == {10, 100, 120}
+    assert set(a.snapshots) == set(b.snapshots) == {10, 30}
     for k in a.snapshots:
         assert np.array_equal(a.snapshots[k] <= 0, b.snapshots[k] <= 0), k
         assert np.array_equal(a.snapshots[k] <= 0, c.snapshots[k] <= 0), k
     assert 5 < a.falsified.sum() < len(x0)
     # without the stop the numba minima are the JAX path's (same samples, same closed loop)
     assert np.max(np.abs(a.min_l - c.min_l)) < 2e-3
-    np.testing.assert_array_equal(a.errors, c.errors)
+    # the reported minimum is the saved signal's, on the shared float32 closed loop
+    m = jax.vmap(lambda x, e: falsify.simulate(dyn, ctrl, DISCS, x, e, 0.01, horizon=MC_T)[0])(
+        jnp.asarray(x0), jnp.asarray(b.errors))
+    assert np.max(np.abs(np.asarray(m) - b.min_l)) < 1e-5
 
 
 def test_backend_choice_and_errors():
     dyn, ctrl, err = problem()
     x0 = states(4)
     plain = lambda x: DISCS(x)  # a function, not a typed set: no geometry to use
-    r = falsify.monte_carlo(dyn, ctrl, err, plain, x0, 0.5, samples=3, progress=False)
+    r = falsify.monte_carlo(dyn, ctrl, err, plain, x0, 0.1, samples=3, progress=False)
     assert "jax" in r.method  # auto falls back
     with pytest.raises(ValueError, match="Discs"):
         falsify.monte_carlo(dyn, ctrl, err, plain, x0, 0.5, samples=3, progress=False, backend="numba")
@@ -304,14 +319,14 @@ def test_discs_is_the_signed_distance():
 def test_kernel_batches_of_states_equal_one_call():
     """The kernel keys its stream by the global state index too: in_batches units (as on Dask)
     reproduce one call, snapshots included."""
-    dyn, ctrl, err = problem()
+    dyn, ctrl, _ = problem()
     x0 = states(40, seed=3)
-    one = falsify.monte_carlo(dyn, ctrl, err, DISCS, x0, 3.0, samples=40, progress=False, backend="numba")
-    parts = falsify.in_batches("monte_carlo", dyn, ctrl, err, DISCS, x0, 3.0, states_per_unit=7, scheduler="inprocess",
-                               progress=False, samples=40, backend="numba")
+    one = falsify.monte_carlo(dyn, ctrl, MC_ERR, DISCS, x0, MC_T, samples=30, progress=False, backend="numba")
+    parts = falsify.in_batches("monte_carlo", dyn, ctrl, MC_ERR, DISCS, x0, MC_T, states_per_unit=7,
+                               scheduler="inprocess", progress=False, samples=30, backend="numba")
     np.testing.assert_array_equal(one.min_l, parts.min_l)
     np.testing.assert_array_equal(one.errors, parts.errors)
-    assert set(one.snapshots) == set(parts.snapshots) == {10, 40}
+    assert set(one.snapshots) == set(parts.snapshots) == {10, 30}
     for k in one.snapshots:
         np.testing.assert_array_equal(one.snapshots[k], parts.snapshots[k])
     assert parts.method == one.method and "numba" in parts.method

@@ -186,7 +186,10 @@ def _kernel():
         b1 = a01 + fy * (a11 - a01)
         return min(max(b0 + ft * (b1 - b0), u_lo), u_hi), in_x & in_y
 
-    @njit(parallel=True, fastmath=True, cache=True)
+    # no on-disk cache: the helpers are closure cells of this function, which numba keys by
+    # their per-process identity, so a cached kernel would never be found again (a new file
+    # per process)
+    @njit(parallel=True, fastmath=True)
     def run(states, sids, js, seed, ebar, table, lo, hi, sp, shape, u_lo, u_hi, discs, v, dts, speed_bound):
         R = states.shape[0]
         K = ebar.shape[0]
