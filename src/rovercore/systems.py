@@ -52,7 +52,11 @@ def _dubins_G(x, t, p):
 
 
 def _dubins_exact_step(x, u, dt, p):
-    """The Dubins flow with w held for dt: an arc, p += v dt sinc(w dt / 2) (cos, sin)(theta + w dt / 2)."""
+    """The Dubins flow with w held for dt: an arc, p += v dt sinc(w dt / 2) (cos, sin)(theta + w dt / 2).
+
+    ``ControlAffineDynamics.step``'s closed form for a held control (a zero-order hold). The
+    falsifiers and rollouts do not use it: their loop re-evaluates the control at every RK4
+    stage (``dynamics.loop_step``), and so does the CPU kernel of ``cpu_rollouts``."""
     z = 0.5 * dt * u[0]
     # sin(z) / z; its series to z^4 is exact in float32 for |z| < 0.05 (remainder < z^6 / 5040)
     series = 1.0 - z * z / 6.0 + z ** 4 / 120.0
@@ -63,6 +67,8 @@ def _dubins_exact_step(x, u, dt, p):
 
 
 def dubins_car(v: float = 1.0, w_max: float = 1.0) -> ControlAffineDynamics:
-    """Dubins car: (p_x [m], p_y [m], theta [rad]); p_x' = v cos, p_y' = v sin, theta' = w, |w| <= w_max."""
+    """Dubins car: (p_x [m], p_y [m], theta [rad]); p_x' = v cos, p_y' = v sin, theta' = w, |w| <= w_max
+    (v in m/s, w in rad/s). ``exact_step`` is the arc of a held w (for ``step``); the Monte Carlo
+    kernel of ``cpu_rollouts`` recognises this system by its f0 and G."""
     return ControlAffineDynamics(_dubins_f0, _dubins_G, [-w_max], [w_max], params={"v": jnp.float32(v)},
                                  exact_step=_dubins_exact_step)
