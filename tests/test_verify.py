@@ -177,7 +177,7 @@ def test_interval_inclusion_is_sound_for_non_monotone_laws():
             ys = np.asarray(jax.vmap(f)(jnp.asarray(c + w * rng.uniform(-1, 1, (400, 2)), jnp.float32)))
             assert ys.min() >= float(lo) and ys.max() <= float(hi)
     with pytest.raises(ValueError, match="no interval rule"):
-        interval_bounds(lambda x: jnp.argmax(x).astype(jnp.float32), jnp.zeros(2), jnp.ones(2))
+        interval_bounds(lambda x: jax.lax.top_k(x, 1)[0][0], jnp.zeros(2), jnp.ones(2))
 
 
 def test_non_monotone_analytic_law_is_verified_conservatively():
