@@ -40,6 +40,7 @@ LAWS = ("monotone_linear", "monotone_tanh", "sin", "pwl", "lookup", "square", "t
 BOUNDS = ("box", "growing", "growing_start", "callable")
 HORIZONS = (0.3, 0.4, 0.5, 0.345)  # 0.345 s: not a multiple of dt, the last piece is 5 ms
 GRID_NODES = {1: (41,), 2: (31, 31)}
+LOOKUP_LO, LOOKUP_H, LOOKUP_N = -3.0, 1.0, 7  # the lookup law's entries at -3, -2, ..., 3
 LO, HI = -2.0, 2.0
 
 
@@ -104,8 +105,12 @@ def law_pwl(xh, p):
 
 
 def law_lookup(xh, p):
-    # an input-dependent table lookup (searchsorted + gather inside jnp.interp)
-    return -p["K"] @ xh + p["c"] * jnp.interp(xh[0], p["nodes"], p["vals"])
+    # a lookup-table law: a float -> int index (floor, convert) feeding an input-dependent
+    # gather, linearly interpolated between the entries (continuous in x_hat)
+    z = (xh[0] - LOOKUP_LO) / LOOKUP_H
+    i = jnp.clip(jnp.floor(z), 0, LOOKUP_N - 2).astype(jnp.int32)
+    w = z - i.astype(z.dtype)
+    return -p["K"] @ xh + p["c"] * (p["vals"][i] * (1.0 - w) + p["vals"][i + 1] * w)
 
 
 def law_square(xh, p):
@@ -129,7 +134,12 @@ def _twin_law(kind, p):
         return lambda xh: -K @ xh + q["c"] * ((xh[0] - q["th"]) if xh[0] - q["th"] > 0
                                               else -q["r"] * (xh[0] - q["th"]))
     if kind == "lookup":
-        return lambda xh: -K @ xh + q["c"] * np.interp(xh[0], q["nodes"], q["vals"])
+        def lookup(xh):
+            z = (xh[0] - LOOKUP_LO) / LOOKUP_H
+            i = int(min(max(np.floor(z), 0), LOOKUP_N - 2))
+            return -K @ xh + q["c"] * (q["vals"][i] * (1.0 - (z - i)) + q["vals"][i + 1] * (z - i))
+
+        return lookup
     if kind == "square":
         return lambda xh: -K @ xh + q["c"] * xh[0] * xh[0]
     raise ValueError(kind)
@@ -274,7 +284,7 @@ def make_problem(seed: int, **forced) -> Problem:
         elif law == "pwl":
             q.update(c=rng.uniform(0.5, 1.5, m), th=rng.uniform(-0.5, 0.5), r=rng.uniform(0.3, 1.5))
         elif law == "lookup":
-            q.update(c=rng.uniform(0.3, 1.0, m), nodes=np.linspace(-3.0, 3.0, 7), vals=rng.normal(0.0, 1.0, 7))
+            q.update(c=rng.uniform(0.3, 1.0, m), vals=rng.normal(0.0, 1.0, LOOKUP_N))
         elif law == "square":
             q["c"] = rng.uniform(-0.8, 0.8, m)
         controller = rc.AnalyticController(_LAW_FN[law], monotone=law.startswith("monotone"),
@@ -329,7 +339,7 @@ def make_problem(seed: int, **forced) -> Problem:
 
     l_np = lambda x: float((r * r - np.dot(x, x)) / (2.0 * r))
     grid = rc.Grid([LO] * n, [HI] * n, GRID_NODES[n])
-    B_states = 16
+    B_states = 24
     if n == 1:
         states = (np.linspace(-1.9, 1.9, B_states) + rng.uniform(-0.05, 0.05, B_states))[:, None]
     else:

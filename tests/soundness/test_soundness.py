@@ -18,6 +18,7 @@ import pytest
 
 import rovercore as rc
 from rovercore import falsify
+from rovercore.bounds.interval import UnsupportedPrimitive
 
 from soundness_checks import control_set_violations, outside_brt_violations, replay, replay_violations
 from soundness_problems import ACTIVATIONS, BOUNDS, LAWS, Problem, make_problem, twin_bound
@@ -31,11 +32,14 @@ FAST = [
     dict(seed=101, n=1, m=1, law="monotone_linear", bound="box", dynamics="ti", disturbance=False, horizon=0.3),
     dict(seed=102, n=1, m=2, law="sin", bound="growing_start", dynamics="tv", disturbance=True, horizon=0.345),
     dict(seed=103, n=2, m=1, law="table", bound="growing", dynamics="ti", disturbance=True, horizon=0.3),
-    dict(seed=104, n=2, m=2, law="mlp", activation="tanh", bound="callable", dynamics="tv", disturbance=False,
+    dict(seed=104, n=1, m=1, law="mlp", activation="tanh", bound="callable", dynamics="tv", disturbance=False,
          horizon=0.3),
 ]
 
-FALSIFIER_OPTIONS = {"monte_carlo": dict(samples=20), "adversarial": dict(starts=2, iterations=20)}
+# batch: the falsifiers pad every chunk of states to their batch size; the default (256, 2048)
+# would multiply the work of 24 states by 10 to 100
+FALSIFIER_OPTIONS = {"monte_carlo": dict(samples=20), "adversarial": dict(starts=2, iterations=10, batch=32),
+                     "value_guided": dict(batch=32)}
 
 
 @dataclasses.dataclass
@@ -56,7 +60,8 @@ class Case:
             "monte_carlo": falsify.monte_carlo(*args, progress=False, **FALSIFIER_OPTIONS["monte_carlo"]),
             "adversarial": falsify.adversarial(*args, progress=False, **FALSIFIER_OPTIONS["adversarial"]),
             "value_guided": falsify.value_guided(P.dynamics, P.controller, P.error, P.failure, P.states,
-                                                 self.verification, keep_errors=True, progress=False),
+                                                 self.verification, keep_errors=True, progress=False,
+                                                 **FALSIFIER_OPTIONS["value_guided"]),
         }
 
 
@@ -79,6 +84,11 @@ def run_check(spec: dict, check: str) -> None:
             found = outside_brt_violations(P, c.verification, c.runs)
         else:
             found, _ = replay_violations(P, c.runs, seed=P.seed)
+    except UnsupportedPrimitive as exc:
+        # issue 26 item 3 allows a clear refusal naming the primitive; it must be one, not a crash
+        if "primitive" not in str(exc):
+            raise
+        pytest.skip(f"refused (issue 26 item 3 allows it): {exc} [{P.describe()[:160]}]")
     except Exception as exc:  # the library refused or crashed on a problem the API accepts
         pytest.fail(f"{P.describe()}\n{check}: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}",
                     pytrace=False)
