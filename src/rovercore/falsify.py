@@ -248,27 +248,28 @@ class Replay:
     substeps: int
 
 
+_DENSE = {}  # (id of the bound, horizon, dt, samples) -> (bound, (K, n)): replays of one run share it
+
+
 def _dense_bound(error, sched, n: int, samples: int) -> np.ndarray:
-    """min over ``samples`` instants of each piece (its ends included) of ebar(t): (K, n)."""
+    """min over ``samples`` instants of each piece (its ends included) of ebar(t): (K, n),
+    each instant through ``errors.error_bound`` (the arithmetic of ``errors.error_inf``)."""
     err = as_error(error)
     if err.time_invariant:
         return np.broadcast_to(error_bound(err, 0.0, n), (sched.K, n))
+    key = (id(error), sched.horizon, sched.dt, samples, n)
+    hit = _DENSE.get(key)
+    if hit is not None and hit[0] is error:
+        return hit[1]
     frac = np.linspace(0.0, 1.0, samples)
-    ts = sched.starts[:, None] + frac[None] * sched.lengths[:, None]
-    ts[:, 0], ts[:, -1] = sched.starts, sched.ends
-    try:
-        b = np.asarray(jax.jit(jax.vmap(lambda t: jnp.atleast_1d(jnp.asarray(err(t), jnp.float32))))(
-            jnp.asarray(ts.ravel(), jnp.float32)), float)
-    except Exception:  # a callable that cannot be vmapped: one instant at a time
-        b = np.stack([error_bound(err, float(t), n) for t in ts.ravel()])
-    if b.shape != (ts.size, n):
-        raise ValueError(f"the error bound has shape {b.shape[1:]}; the state has {n} components")
-    if not np.all(np.isfinite(b)) or np.any(b < 0):
-        raise ValueError("the error bound is not finite and >= 0 at every instant of the horizon; fix the bound")
-    # the ends once more through error_bound: the same arithmetic as errors.error_inf's
-    ends = np.stack([np.minimum(error_bound(err, float(a), n), error_bound(err, float(c), n))
-                     for a, c in zip(sched.starts, sched.ends)])
-    return np.minimum(b.reshape(sched.K, samples, n).min(1), ends)
+    out = np.empty((sched.K, n))
+    for k, (a, h, c) in enumerate(zip(sched.starts, sched.lengths, sched.ends)):
+        ts = [float(a)] + [float(a + f * h) for f in frac[1:-1]] + [float(c)]
+        out[k] = np.min([error_bound(err, t, n) for t in ts], axis=0)
+    if len(_DENSE) > 32:
+        _DENSE.clear()
+    _DENSE[key] = (error, out)
+    return out
 
 
 def _replay_program(dynamics, controller, failure, T, dt, substeps):
@@ -958,6 +959,7 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
     from .value import node_gradient
 
     v = np.asarray(verification.at(falsified.states, t, out_of_bounds="nan"))
+    rule = "given" if margin is not None else "one cell diagonal x |grad V| at the state"
     if margin is None:
         vf = verification.value
         slice_ = np.asarray(vf._slice(t - verification.horizon))
@@ -979,8 +981,7 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
         "falsified_outside_brt_without_margin": int((fals & ~in_brt).sum()),
         "brt_not_falsified": int((in_brt & ~fals).sum()),
         "margin": float(np.max(margin)) if margin.size else 0.0,
-        "margin_rule": "one cell diagonal x |grad V| at the state" if margin.ndim and margin.size > 1
-        and not np.all(margin == margin.flat[0]) else "given",
+        "margin_rule": rule,
         "replay_margin": float(falsified.replay_margin),
         "method": falsified.method,
     }
