@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import rovercore as rc
 from rovercore.cases import rover
 from rovercore.controllers.mpc import RoverMPC
 
@@ -64,12 +65,14 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
 
     with open(os.path.join(run_dir, "lights_runs.json")) as fh:
         runs = json.load(fh)
+    ends = set()
     for name, L in lights.items():
         rs = runs[name]
         for r in rs:
             x, e = np.asarray(r["x"], float), r["end_step"]
             d = np.hypot(x[:, 0] - rover.GOAL[0], x[:, 1] - rover.GOAL[1])
             assert r["end"] in ("goal", "left_grid", "duration")
+            ends.add(r["end"])
             if r["end"] == "goal":
                 assert d[e] <= goal_radius and np.all(d[:e] > goal_radius)
             elif r["end"] == "duration":
@@ -86,6 +89,8 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
         assert sum(L["missions_ended"].values()) == len(rs)
         assert L["collisions"] == sum(r["collided"] for r in rs)
         assert L["collisions_after_mission"] == sum(r["collided_after_mission"] for r in rs)
+    # both checked branches occur: runs that reach the goal and runs that last the whole duration
+    assert {"goal", "duration"} <= ends, ends
 
 
 def check_saved(s: dict, run_dir: str) -> None:
@@ -107,9 +112,12 @@ def check_saved(s: dict, run_dir: str) -> None:
             assert v.volume(0.0) == s["brt_volume"][name][f"{T}.0"]  # the same float32 values
     f = np.load(os.path.join(run_dir, sv["falsification"]))  # no pickles: allow_pickle stays False
     assert len(f["states"]) == s["mc"]["states"]
-    assert int((f["min_l_monte_carlo"] <= 0).sum()) == s["mc"]["falsified"]
-    assert int((f["min_l_adversarial"] <= 0).sum()) == s["adversarial"]["falsified"]
-    assert int((f["min_l_monte_carlo_10"] <= 0).sum()) == s["mc"]["snapshots_falsified"]["10"]
+    # falsified: min l <= 0 in the loop and confirmed by the independent replay
+    assert int(((f["min_l_monte_carlo"] <= 0) & f["confirmed_monte_carlo"]).sum()) == s["mc"]["falsified"]
+    assert int(((f["min_l_adversarial"] <= 0) & f["confirmed_adversarial"]).sum()) == s["adversarial"]["falsified"]
+    assert int(((f["min_l_monte_carlo_10"] <= 0) & f["confirmed_monte_carlo_10"]).sum()) == \
+        s["mc"]["snapshots_falsified"]["10"]
+    assert not np.any(f["confirmed_adversarial"] & (f["min_l_adversarial"] > 0))
     idx, errs = f["falsified_index"], f["errors"]
     assert len(idx) >= s["adversarial"]["falsified"] and errs.shape[:1] == idx.shape and errs.shape[2] == 3
     meta = json.loads(str(f["meta"]))
@@ -119,6 +127,11 @@ def check_saved(s: dict, run_dir: str) -> None:
     replay = jax.jit(jax.vmap(lambda x0, e: falsify.simulate(dyn, table, rover.failure, x0, e, meta["dt"])[0]))
     m = np.asarray(replay(jnp.asarray(f["states"][idx]), jnp.asarray(errs)))
     assert np.all(m <= 0), m.max()
+    # and independently: float64 RK4 with substeps, admissibility on a dense sampling of each piece
+    T = float(meta["horizon"])
+    rep = falsify.replay(dyn, table, rc.GrowingBoxError(meta["error_rate"]), rover.failure, f["states"][idx], errs,
+                         dt=meta["dt"], horizon=T)
+    assert rep.confirmed.all() and np.all(rep.min_l <= -rep.margin)
     # the error stays in its box: |e_k| <= rate * t_k at the step's start
     t = np.arange(errs.shape[1]) * meta["dt"]
     assert np.all(np.abs(errs) <= np.asarray(meta["error_rate"]) * t[:, None] + 1e-6)
@@ -188,11 +201,12 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     # counterexamples are real: a rollout that collides has min l <= 0 on the simulated trajectory
     for name in ("mpc", "nn"):
         rs = s["rollouts"][name]
-        assert s["counterexamples"][name] == sum(r["collided"] for r in rs)
+        assert s["counterexamples"][name] == sum(r["confirmed"] for r in rs)
         for r in rs:
-            assert r["collided"] == (r["min_l"] <= 0)
-            if r["value_x0"] > 0.3:  # clearly safe start: the worst case must not collide
-                assert not r["collided"]
+            assert r["collided"] == (r["min_l"] <= 0) and (r["collided"] or not r["confirmed"])
+        # clearly safe starts (there are some): the worst case must not collide
+        safe = [r for r in rs if r["value_x0"] > 0.3]
+        assert safe and not any(r["collided"] for r in safe)
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the
     # lights policy (worst-case errors while the lights are off) never collides
     assert s["nn_nominal"]["collisions"] == 0 and s["nn_nominal"]["reached_goal"] == 6

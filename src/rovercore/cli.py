@@ -201,7 +201,8 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
         r = result[name]
         typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
                    f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")
-    typer.echo(f"worst-case rollouts from the six start states that collide: {result['counterexamples']}")
+    typer.echo(f"worst-case rollouts from the six start states that collide (replay-confirmed): "
+               f"{result['counterexamples']}")
     for name, L in result.get("lights", {}).items():
         typer.echo(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights on "
                    f"{100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s of missions; "

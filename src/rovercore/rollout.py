@@ -34,7 +34,7 @@ from .dynamics import admissible_bounds, loop_step, piece_schedule
 from .errors import as_error
 from .programs import program
 
-__all__ = ["Rollout", "rollout", "counterexample"]
+__all__ = ["Rollout", "rollout", "confirm", "counterexample"]
 
 
 @dataclass(frozen=True)
@@ -335,12 +335,19 @@ def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, control
                 verification.horizon, policy="worst", verification=verification, dt=dt)
     if not r.collided:
         return None
-    rep = falsify.replay(prob["dynamics"], prob["controller"], prob["error"], prob["failure"],
-                         np.asarray(r.x[0])[None], r.e[None], dt=dt, horizon=verification.horizon,
-                         disturbances=r.d[None] if r.d.size else None,
-                         margin=falsify.REPLAY_MARGIN if margin is None else margin)
-    if not rep.confirmed[0]:
-        return None
+    r = confirm(r, prob["dynamics"], prob["controller"], prob["error"], prob["failure"], dt=dt, margin=margin)
+    return r if r.confirmed else None
+
+
+def confirm(r: Rollout, dynamics, controller, error, failure, *, dt: float, margin: float | None = None) -> Rollout:
+    """``r`` with the independent replay's verdict (``falsify.replay`` of its e and d from
+    its x0 over its horizon): ``confirmed`` (min l <= -(margin + estimate), every piece
+    admissible) and ``replay_min_l``. A rollout that does not collide is replayed too."""
     from dataclasses import replace
 
-    return replace(r, confirmed=True, replay_min_l=float(rep.min_l[0]))
+    from . import falsify
+
+    rep = falsify.replay(dynamics, controller, error, failure, np.asarray(r.x[0])[None], np.asarray(r.e)[None],
+                         dt=dt, horizon=float(r.times[-1]), disturbances=r.d[None] if r.d.size else None,
+                         margin=falsify.REPLAY_MARGIN if margin is None else margin)
+    return replace(r, confirmed=bool(rep.confirmed[0]), replay_min_l=float(rep.min_l[0]))

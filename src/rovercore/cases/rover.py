@@ -263,8 +263,9 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     states = states[np.asarray(jax.vmap(failure)(jnp.asarray(states, jnp.float32))) > 0]
     ver = vers[("mpc", T_max)]
     par = _parallel(cfg, out)
-    # the backend in the key: the numba kernel's minima are replays (unit files of the two never mix)
-    mkey = cache.key("rover-mc", _fingerprint(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
+    # the backend in the key: the numba kernel's minima are replays (unit files of the two never mix);
+    # "loop-rk4": the continuous loop with replay-confirmed witnesses (older unit files do not apply)
+    mkey = cache.key("rover-mc", "loop-rk4", _fingerprint(table), cfg.error_rate, T_max, cfg.mc_samples, cfg.dt, cfg.seed,
                      states, falsify._mc_backend("auto", dyn, table, failure, cfg.dt))
     mc = falsify.in_batches("monte_carlo", dyn, table, err, failure, states, T_max, samples=cfg.mc_samples,
                             dt=cfg.dt, seed=cfg.seed, key=mkey, progress=cfg.progress, **par)
@@ -325,7 +326,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                                states, best, table, err, cfg.dt)
     cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
-    from ..rollout import rollout
+    from ..rollout import confirm, rollout
 
     t0 = time.perf_counter()
     ces = {}
@@ -334,7 +335,10 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         for x0 in STARTS:
             r = rollout(dyn, ctrl, err, failure, np.asarray(x0), T_max, policy="worst",
                         verification=vers[(name, T_max)], dt=cfg.dt, fast=not cfg.exact_counterexamples)
+            # a counterexample is a collision the independent replay confirms (falsify.replay)
+            r = confirm(r, dyn, ctrl, err, failure, dt=cfg.dt)
             ces[name].append({"x0": list(x0), "collided": r.collided, "min_l": r.min_l, "policy": r.policy,
+                              "confirmed": bool(r.collided and r.confirmed), "replay_min_l": r.replay_min_l,
                               "value_x0": float(vers[(name, T_max)].at(np.asarray(x0))),
                               "x": r.x.tolist(), "x_hat": r.x_hat.tolist()})
     cache.record(timings, "counterexamples", t0, cfg.progress)
@@ -352,12 +356,12 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             lights[name] = lights_policy(cfg, dyn, ctrl, err, grid, sets[name], out, name)
         cache.record(timings, "lights", t0, cfg.progress)
     keys = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
-            "brt_not_falsified", "margin")
+            "brt_not_falsified", "margin", "candidates_not_confirmed", "replay_margin")
     summary = {
         "grid": grid.describe(), "table_grid": tg.describe(), "accuracy": cfg.accuracy,
         "max_principle": cfg.max_principle, "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples, "method": mc.method,
-               "snapshots_falsified": {str(k): int((v <= 0).sum()) for k, v in mc.snapshots.items()}},
+               "snapshots_falsified": {str(k): int(mc.falsified_at(k).sum()) for k in mc.snapshots}},
         "adversarial": {**{k: rep_adv[k] for k in keys}, "iterations": cfg.adversarial_iterations,
                         "starts": "projected gradient from the value-guided signal"
                                   + (f", from zero and from {cfg.adversarial_starts - 1} random signals"
@@ -368,7 +372,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         "exact_range_brt": None if exact_brt is None else {
             **_exact_range_summary(exact_brt, ver, states, best), "gap": exact_gap},
         "solver_path": None if solver_path is None else solver_path[0],
-        "counterexamples": {name: int(sum(c["collided"] for c in v)) for name, v in ces.items()},
+        "counterexamples": {name: int(sum(c["confirmed"] for c in v)) for name, v in ces.items()},
         "nn_nominal": {"reached_goal": int(sum(r["reached_goal"] for r in nominal)),
                        "collisions": int(sum(r["collided"] for r in nominal)), "duration_s": cfg.nominal_duration,
                        "goal_radius_m": cfg.goal_radius},
@@ -570,7 +574,8 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     there is one the lights go off for d (error growing as rate * t from 0, the worst case
     of V_tau at time to go d - t, as in ``rollout(policy="worst")``), else they stay on
     for the step (zero error). The switch-on instant at the end of an off-period counts
-    one step of lights on.
+    one step of lights on. Each step is a piece of the falsifiers' loop (``dynamics.loop_step``:
+    the error held, the control re-evaluated at every RK4 stage).
 
     The mission of a run ends at the first state within ``goal_radius`` (m) of ``goal``, or
     at the first state off the value functions' grid (d(x) is undefined there and the
@@ -582,6 +587,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     """
     import jax
 
+    from ..dynamics import loop_step, piece_schedule
     from ..rollout import corner_signs, worst_error
     from ..value import node_gradient
 
@@ -598,7 +604,9 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     s_times = jnp.asarray(np.stack([np.asarray(vers[t].value.times, float) for t in taus]), jnp.float32)
     tau_arr = jnp.asarray(taus, jnp.float32)
     tau_steps = jnp.asarray([int(round(t / dt)) for t in taus], jnp.int32)
-    K = int(round(duration / dt))
+    sched = piece_schedule(duration, dt)
+    K = sched.K
+    t_k, h_k = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
     pi = lambda xh: jnp.clip(ctrl.one(xh), u_lo, u_hi)
     signs = corner_signs(n)
@@ -609,7 +617,7 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     # the value functions and gradients are arguments, not closure constants: captured, XLA
     # embeds them (1.3 GB on 100^3 x 10 taus x 11 slices) in the compiled program
     def one(x0, V0, grads, s_times):
-        def step(carry, _):
+        def step(carry, k):
             x, rem, ti, el = carry
             vals = jax.vmap(lambda V: grid.interpolate(V, x, out_of_bounds="nan"))(V0)
             ok = jnp.where(jnp.isfinite(vals), vals > 0, False)
@@ -625,14 +633,15 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
             k = jnp.argmin(jnp.where(st >= s - 1e-6, st - s, jnp.inf))
             p = grid.interpolate(grads[ti, k], x, out_of_bounds="nan")
             p = jnp.where(jnp.isfinite(p), p, 0.0)
-            e = jnp.where(off, worst_error(dyn, pi, p, x, rate * t_el, signs, search), 0.0)
-            u = pi(x + e)
-            x_new = dyn.step(x, u, dt)  # the exact arc, as in the falsifiers and rollouts
+            e = jnp.where(off, worst_error(dyn, pi, p, x, rate * t_el, signs, search, t_k[k]), 0.0)
+            # e held over the piece, the control re-evaluated at every stage: the loop of the
+            # falsifiers and rollouts (dynamics.loop_step)
+            x_new = loop_step(dyn, pi, x, t_k[k], h_k[k], e)
             rem_new = jnp.where(off, rem - 1, 0)
             return (x_new, rem_new, ti, el + 1), (x_new, x + e, off, off & (rem_new == 0), failure(x_new), ti)
 
         init = (x0, jnp.int32(0), jnp.int32(0), jnp.int32(0))
-        return jax.lax.scan(step, init, None, length=K)[1]
+        return jax.lax.scan(step, init, jnp.arange(K))[1]
 
     xs, xh, off, switch, ls, ti = (np.asarray(a) for a in jax.jit(jax.vmap(one, in_axes=(0, None, None, None)))(
         jnp.asarray(starts, jnp.float32), V0, grads, s_times))

@@ -185,10 +185,11 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
     * ``falsification.npz``: the theta = 0 slice's ``states`` (B, 3), ``value`` (B,) V(x, 0)
       of the reported T-max MPC BRT, ``min_l_<falsifier>`` (B,) for each of ``falsifiers``
       ({name: Falsification} on the same states; Monte Carlo also ``min_l_monte_carlo_<N>``
-      at its snapshots), and for the F states that ``best`` (their best_of) falsified:
-      ``falsified_index`` (F,) and ``errors`` (F, K, 3), the error signal held over each step
-      of ``dt`` that drives the true state into failure (replayable with
-      ``falsify.simulate``); ``meta``: JSON text.
+      at its snapshots), ``confirmed_<falsifier>`` (B,) (the replay confirmed its witness) and
+      ``replay_min_l_<falsifier>`` (B,), and for the F states that ``best`` (their best_of)
+      falsified (min l <= 0, confirmed): ``falsified_index`` (F,) and ``errors`` (F, K, 3),
+      the error signal held over each piece of ``dt`` that drives the true state into
+      failure (replayable with ``falsify.simulate`` and ``falsify.replay``); ``meta``: JSON text.
     * ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
       tau whose lights-off BRT leaves x out, 0 if none) and ``lights_on_value`` V of the
       lights-on BRT at t = 0; ``lights_runs.json``: the lights policy's runs.
@@ -209,13 +210,17 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
     arrays = {"states": np.asarray(best.states, np.float32), "value": np.asarray(brt_slice, np.float32)}
     for name, f in falsifiers.items():
         arrays[f"min_l_{name}"] = np.asarray(f.min_l, np.float32)
+        arrays[f"confirmed_{name}"] = np.asarray(f.confirmed, bool)
+        arrays[f"replay_min_l_{name}"] = np.asarray(f.replay_min_l, np.float64)
         for N, m in f.snapshots.items():
             arrays[f"min_l_{name}_{N}"] = np.asarray(m, np.float32)
+            arrays[f"confirmed_{name}_{N}"] = np.asarray(f.snapshot_confirmed[N], bool)
     idx = np.flatnonzero(best.falsified)
     arrays["falsified_index"] = idx
     arrays["errors"] = np.asarray(best.errors, np.float32)[idx]
     arrays["meta"] = np.asarray(json.dumps({**meta, "dt": best.dt, "best_of": best.method,
-                                            "falsified": "min_l <= 0 on the simulated trajectory"}))
+                                            "falsified": "min_l <= 0 on the simulated loop, confirmed by falsify.replay",
+                                            "replay_margin": best.replay_margin}))
     cache.save_npz(arrays, os.path.join(out, "falsification.npz"))
     saved["falsification"] = "falsification.npz"
     for name, L in lights.items():
@@ -318,7 +323,8 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 {exact_range}
 {gaps}
 {path_text}
-<h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide:
+<h2>Counterexamples</h2><p>Worst-case rollouts from the six start states that collide, confirmed by the
+independent replay (falsify.replay):
 {esc(str(summary['counterexamples']))} (MPC: exact table provenance; NN: found by search).</p>
 <h2>NN imitation</h2><p>Validation MSE {summary['nn_mse']:.4f}; under perfect estimation
 {summary['nn_nominal']['reached_goal']} of 6 runs reach the goal, {summary['nn_nominal']['collisions']} collide.</p>

@@ -219,9 +219,10 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
         # cell diagonal x |grad V| (falsify.soundness_report) must not exist
         ids_f = np.flatnonzero(fals)
         pts = states.reshape(-1, 3)[ids_f]
+        # these nodes were falsified and replay-confirmed above (res.falsified)
         rep = falsify.soundness_report(vers["rovercore"], falsify.Falsification(
             pts, np.full(len(ids_f), -1.0, np.float32), np.empty((0,), np.float32), "value-guided", {},
-            cfg.falsify_dt), t=T_max - T)
+            cfg.falsify_dt, confirmed=np.ones(len(ids_f), bool)), t=T_max - T)
         outside[T] = {"beyond_margin": rep["falsified_outside_brt"],
                       "without_margin": int((fals & ~masks["rovercore"][T]).sum()), "margin": rep["margin"]}
     masks["falsified"] = fals_masks

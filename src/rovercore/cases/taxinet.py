@@ -371,7 +371,7 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
 
 def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
     """Worst-case true and perceived trajectories from x0 for four controllers."""
-    from ..rollout import rollout
+    from ..rollout import confirm, rollout
     from ..verification import verify
 
     a_hi = float(min(design["a"]))  # most negative: the highest crosstrack gain
@@ -386,10 +386,13 @@ def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
                      accuracy=cfg.accuracy, progress=False)
         r = rollout(dyn, ctrl, error_box(cfg, 2, bound), failure_fn(cfg), x0, cfg.horizon, policy="worst",
                     verification=ver, dt=0.02)
+        # leaving the runway counts when the independent replay confirms it (falsify.replay)
+        r = confirm(r, dyn, ctrl, error_box(cfg, 2, bound), failure_fn(cfg), dt=0.02)
         # p_y does not feed back: integrate it along the reduced trajectory
         py = config.x0[1] + np.concatenate([[0.0], np.cumsum(config.v * np.cos(r.x[:-1, 1]) * 0.02)])
         py_hat = py[:-1]
-        out[name] = {"a": g[0], "b": g[1], "value_x0": float(ver.at(x0)), "leaves_runway": r.collided,
+        out[name] = {"a": g[0], "b": g[1], "value_x0": float(ver.at(x0)),
+                     "leaves_runway": bool(r.collided and r.confirmed), "replay_min_l": r.replay_min_l,
                      "t": r.times.tolist(), "px": r.x[:, 0].tolist(), "py": py.tolist(),
                      "px_hat": r.x_hat[:, 0].tolist(), "py_hat": py_hat.tolist(),
                      "theta": r.x[:, 1].tolist(), "theta_hat": r.x_hat[:, 1].tolist()}
