@@ -102,22 +102,25 @@ class GrowingBoxError:
 @dataclass(frozen=True)
 class CallableError:
     """Wraps a user's ``bound(t) -> (n,)`` (a pytree with the function static, so it can be
-    an argument of compiled programs like the other bounds)."""
+    an argument of compiled programs like the other bounds). ``scale`` multiplies it and
+    is traced (``max_safe_scale`` sweeps it without recompiling)."""
 
     fn: Callable = field(metadata=dict(static=True))
+    scale: Any = 1.0
 
     def __call__(self, t):
-        return jnp.asarray(self.fn(t))
+        return self.scale * jnp.asarray(self.fn(t))
 
     @property
     def time_invariant(self) -> bool:
         return False
 
     def scaled(self, s):
-        return CallableError(lambda t: s * jnp.asarray(self.fn(t)))
+        return CallableError(self.fn, self.scale * s)
 
     def describe(self) -> dict:
-        return {"type": "callable", "fn": getattr(self.fn, "__name__", repr(self.fn))}
+        return {"type": "callable", "fn": getattr(self.fn, "__qualname__", repr(self.fn)),
+                "scale": float(np.asarray(self.scale)) if not isinstance(self.scale, jax.core.Tracer) else "traced"}
 
 
 def as_error(error):

@@ -70,9 +70,11 @@ class Verification:
     Attributes:
         value: ValueFunction over solver times s = t - T (0 = end of the horizon).
         horizon: T (s).
-        exact: True only when the control set was exact (then V is the exact value of
-            the closed loop up to the grid's numerical error); otherwise V is a sound
-            lower bound and the BRT an over-approximation ("conservative").
+        exact: True only when the Hamiltonian's min over the control set is the exact
+            min over the error box (scalar control, exact range at the instant it is used;
+            see docs/concepts/labels.md); V is then the exact value of the closed loop up
+            to the grid's numerical error. Otherwise V is a sound lower bound and the BRT
+            an over-approximation ("conservative").
         description: JSON-ready account of what was computed.
     """
 
@@ -294,7 +296,8 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
     For a monotone analytic law the scale is a traced parameter of one compiled solve
     (the corners are evaluated inside it); for other controllers the control set is
     recomputed for each scale and fed to the same compiled solver (its arrays are
-    traced too). Returns ``scale``, the bracket ``[safe, unsafe]`` and V(x0) at both ends.
+    traced too). A declared monotone law is checked by sampling at scale 1 only (larger
+    scales are not sampled). Returns ``scale``, the bracket ``[safe, unsafe]`` and V(x0) at both ends.
     """
     from .controllers.analytic import AnalyticController
 
@@ -307,6 +310,17 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
     times = jnp.asarray([0.0, -T], jnp.float32)
     x0j = jnp.asarray(x0, jnp.float32)
 
+    check_controller(controller, grid, dynamics)
+    if isinstance(controller, AnalyticController) and controller.monotone:
+        import dataclasses
+
+        from .bounds.control_set import _limits, _refuted_warning, refute_monotone
+
+        u_lo, u_hi = _limits(dynamics, controller, grid)
+        found = refute_monotone(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi)
+        if found is not None:  # corners would be unsound: the interval inclusion instead
+            warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=2)
+            controller = dataclasses.replace(controller, monotone=False)
     if isinstance(controller, AnalyticController) and controller.monotone:
         @jax.jit
         def _v(s):

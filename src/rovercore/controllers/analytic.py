@@ -29,6 +29,9 @@ class AnalyticController:
         fn: the law in JAX for one estimate.
         monotone: True if fn is monotone (either direction) in each component of x_hat
             on the region of interest; the range over a box is then its corners (exact).
+            verify() and control_set() sample the grid's error boxes and fall back to the
+            interval inclusion, with a warning, where the samples refute it (sampling
+            cannot prove it: the exact label says so).
         params: optional pytree of arrays (gains), traced: a sweep does not recompile.
         name: a label for reports.
     """
