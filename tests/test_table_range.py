@@ -168,7 +168,8 @@ def test_value_guided_uses_the_exact_table_extremes():
     exact = falsify.value_guided(integrator(), table, err, fail, states, ver, keep_errors=True, progress=False)
     corners = falsify.value_guided(integrator(), Law(), err, fail, states, ver, progress=False)
     assert "exact table extremes" in exact.method and "corners" in corners.method
-    assert exact.falsified.sum() >= corners.falsified.sum() and exact.falsified.sum() > 0
+    # strictly more: a tie would not show that the exact extremes find what corners miss
+    assert exact.falsified.sum() > corners.falsified.sum()
     assert np.all(np.abs(exact.errors) <= 1.2 + 1e-6)
     b = int(np.argmax(exact.falsified))  # the signal replays to a real failure
     m, _ = falsify.simulate(integrator(), table, fail, jnp.asarray(states[b], jnp.float32),
