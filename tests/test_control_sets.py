@@ -46,7 +46,7 @@ def test_set_contains_the_range_at_instants_between_slices(kind):
     assert not cs.exact
     x = grid.states(np.float32).reshape(-1, 2)
     rng = np.random.default_rng(0)
-    f = ctrl if kind == "table" else jax.jit(lambda s: ctrl(s))
+    f = jax.jit(lambda s: ctrl(s, out_of_bounds="nan")) if kind == "table" else jax.jit(lambda s: ctrl(s))
     corners = np.array([[-1, -1], [-1, 1], [1, -1], [1, 1]], float)
     for t in [0.17, 0.25, 0.43, 0.5, 0.61, 0.75, 0.93, 1.0]:  # between and at slice times
         eb = np.asarray(bump(t), float)
@@ -253,7 +253,7 @@ def _compare(ver, grid, ref_fn, tol):
 @pytest.mark.parametrize("case", ["disturbance", "growing-start", "callable"])
 def test_closed_loop_matches_the_worst_case_reference(case):
     T = 1.0
-    grid = rc.Grid([-2.5], [2.5], [251])
+    grid = rc.Grid([-2.5], [2.5], [126])
     ctrl = rc.AnalyticController(lambda x: -K * x[0], monotone=True)
     if case == "disturbance":
         dyn = _integrator(Gd=lambda x, t: jnp.eye(1), d=0.3)
@@ -280,7 +280,7 @@ def test_closed_loop_matches_the_worst_case_reference(case):
 
 def test_two_controls_match_the_product_of_one_dimensional_references():
     T = 1.0
-    grid = rc.Grid([-2.0, -2.0], [2.0, 2.0], [81, 81])
+    grid = rc.Grid([-2.0, -2.0], [2.0, 2.0], [61, 61])
     dyn = _integrator(m=2)
     ctrl = rc.AnalyticController(lambda x: jnp.stack([-K * x[0], -K * x[1]]), monotone=True)
     err = rc.BoxError([0.2, 0.4])

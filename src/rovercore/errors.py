@@ -155,6 +155,16 @@ def _interval_check(t0, t1) -> tuple[float, float]:
     return t0, t1
 
 
+@jax.jit
+def _enclosures(err, a, b):
+    """Interval inclusions (lo, hi), each (K, n), of a bound over the time intervals [a_k, b_k]
+    (a, b (K, 1)); one compiled program per callable (its function is static)."""
+    from .bounds.interval import interval_bounds
+
+    fn = lambda tt: jnp.atleast_1d(jnp.asarray(err(tt[0]), jnp.float32))
+    return jax.vmap(lambda lo, hi: interval_bounds(fn, lo, hi))(a, b)
+
+
 def _callable_enclosure(err, t0: float, t1: float, n: int | None):
     """Interval inclusion (lo, hi) of a callable bound over t in [t0, t1], each (n,)."""
     from .bounds.interval import UnsupportedPrimitive, interval_bounds
@@ -162,10 +172,8 @@ def _callable_enclosure(err, t0: float, t1: float, n: int | None):
     # 32 sub-intervals: the enclosure of each is tighter (the dependency problem shrinks
     # with the width), and the max / min over them still covers every t in [t0, t1]
     edges = np.linspace(t0, t1, 33)
-    fn = lambda tt: jnp.atleast_1d(jnp.asarray(err(tt[0]), jnp.float32))
     try:
-        lo, hi = jax.vmap(lambda a, b: interval_bounds(fn, a, b))(jnp.asarray(edges[:-1, None], jnp.float32),
-                                                                 jnp.asarray(edges[1:, None], jnp.float32))
+        lo, hi = _enclosures(err, jnp.asarray(edges[:-1, None], jnp.float32), jnp.asarray(edges[1:, None], jnp.float32))
     except UnsupportedPrimitive as exc:
         raise ValueError(f"the callable error bound cannot be bounded over the time interval [{t0}, {t1}] s: {exc}. "
                          "Write it in JAX with primitives that have interval rules, or give a BoxError / "
