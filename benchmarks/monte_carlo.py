@@ -2,15 +2,20 @@
 
 rovercore's ``falsify.monte_carlo`` on its two backends: "numba" (the CPU kernel of
 ``rovercore.cpu_rollouts``, with and without the speed-bound stop) and "jax" (uniforms from
-a counter hash inside the rollout loop, the Dubins car's exact arc step, the table read as
-one 2^n block per lookup), against a straightforward JAX peer written here: one threefry
-key per rollout, the (K, n) error signal drawn up front, RK4 steps, ``Grid.interpolate``
-(2^n point gathers). All run the same states, samples, dt = 0.01 s and 5 s horizon in this
-process; printed: rollout steps per second (of the full 500-step rollouts, so a stopped
-rollout counts all its steps), the ratios, and what the paper's default (100 x 100 states x
-10^4 samples x 500 steps) would take at each measured rate.
+a counter hash inside the rollout loop, ``dynamics.loop_step``, the table read as one 2^n
+block per lookup), against a straightforward JAX peer written here: one threefry key per
+rollout, the (K, n) error signal drawn up front, ``Grid.interpolate`` (2^n point gathers).
+All simulate the same loop (one RK4 step per piece, the control re-evaluated at every
+stage) on the same states, samples, dt = 0.01 s and 5 s horizon in this process; printed:
+rollout steps (pieces) per second (of the full 500-piece rollouts, so a stopped rollout
+counts all its pieces), the ratios, and what the paper's default (100 x 100 states x 10^4
+samples x 500 pieces) would take at each measured rate. The falsifier's times include its
+replay of the candidates (``falsify.replay``); the peer has none.
 
-    python benchmarks/monte_carlo.py [--states 1000] [--samples 128]
+    python benchmarks/monte_carlo.py [--states 1000] [--samples 128] [--quick]
+
+``--quick``: the rover's quick configuration (a coarser MPC table, computed in minutes
+where the full one is not cached), for checking that the benchmark runs.
 """
 
 from __future__ import annotations
@@ -25,20 +30,22 @@ import numpy as np
 
 
 def peer(dyn, ctrl, ebar, failure, states, samples, dt, K):
-    """Threefry + RK4, the plain way (the shape of rovercore's MC before its rewrite)."""
+    """Threefry + RK4 with the control at every stage, the plain way (the Dubins car is
+    time-invariant: the stages' times do not enter)."""
     args = dyn._args()
-    f = lambda x, u: dyn.f0(x, 0.0, *args) + dyn.G(x, 0.0, *args) @ u
+    u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
 
     def one(x0, key):
         e = jax.random.uniform(key, (K, 3), minval=-1.0, maxval=1.0) * ebar
 
         def body(c, ek):
             x, m = c
-            u = jnp.clip(ctrl.grid.interpolate(ctrl.table, x + ek, out_of_bounds="nan"), -1.0, 1.0)
-            k1 = f(x, u)
-            k2 = f(x + 0.5 * dt * k1, u)
-            k3 = f(x + 0.5 * dt * k2, u)
-            k4 = f(x + dt * k3, u)
+            f = lambda y: dyn.f0(y, 0.0, *args) + dyn.G(y, 0.0, *args) @ jnp.clip(
+                ctrl.grid.interpolate(ctrl.table, y + ek, out_of_bounds="nan"), u_lo, u_hi)
+            k1 = f(x)
+            k2 = f(x + 0.5 * dt * k1)
+            k3 = f(x + 0.5 * dt * k2)
+            k4 = f(x + dt * k3)
             x = x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
             return (x, jnp.minimum(m, failure(x))), None
 
@@ -57,20 +64,25 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--states", type=int, default=1000)
     ap.add_argument("--samples", type=int, default=128)
+    ap.add_argument("--quick", action="store_true", help="the rover's quick configuration (coarser MPC table)")
     args = ap.parse_args()
     import rovercore as rc
     from rovercore import falsify
     from rovercore.cases import rover
 
     cfg = rover.RoverConfig(progress=False)
+    if args.quick:
+        cfg = rover.quick(cfg)
     table, _ = rover.mpc_table(cfg)
+    from rovercore.dynamics import admissible_bounds, piece_schedule
     from rovercore.systems import dubins_car
 
     dyn = dubins_car()
     err = rc.GrowingBoxError(cfg.error_rate)
     rng = np.random.default_rng(0)
     S, N, dt, T = args.states, args.samples, 0.01, 5.0
-    K = int(round(T / dt))
+    sched = piece_schedule(T, dt)
+    K = sched.K  # 500 pieces of dt: the peer's fixed step is the same loop
     states = np.stack([rng.uniform(0, 20, S), rng.uniform(-5, 5, S), np.zeros(S)], -1).astype(np.float32)
     states = states[np.asarray(jax.vmap(rover.failure)(jnp.asarray(states))) > 0]
     S = len(states)
@@ -84,10 +96,12 @@ def main():
         t0 = time.perf_counter()
         res = falsify.monte_carlo(dyn, table, err, rover.failure, states, T, samples=N, progress=False, **opts)
         runs[label] = (time.perf_counter() - t0, res)
-    ebar = jnp.asarray(np.stack([np.asarray(err(k * dt)) for k in range(K)]), jnp.float32)
+    ebar = jnp.asarray(admissible_bounds(err, sched, 3))  # the falsifier's bound over each piece
     t_peer, m_peer = peer(dyn, table, ebar, rover.failure, states, N, dt, K)
-    print(f"Monte Carlo, {S} states x {N} samples x {K} steps (rover, MPC table, {os.cpu_count()} cores)")
-    print(f"  peer (threefry + RK4): {steps / t_peer:.3g} steps/s ({t_peer:.1f} s), {int((m_peer <= 0).sum())} falsified")
+    print(f"Monte Carlo, {S} states x {N} samples x {K} pieces (rover, MPC table on {table.grid.shape}, "
+          f"{os.cpu_count()} cores)")
+    print(f"  peer (threefry + RK4, control per stage): {steps / t_peer:.3g} steps/s ({t_peer:.1f} s), "
+          f"{int((m_peer <= 0).sum())} states with min l <= 0 (not replayed)")
     full = 100 * 100 * 10_000 * K
     for label, (t, res) in runs.items():
         print(f"  rovercore {label}: {steps / t:.3g} steps/s ({t:.1f} s) -> {t_peer / t:.2f}x the peer, "
