@@ -275,39 +275,32 @@ def _kernel():
                     ex[q] = pm1(w0) * e0
                     ey[q] = pm1(w0 + np.uint64(1)) * e1
                     et[q] = pm1(w0 + np.uint64(2)) * e2
+                for q in range(L):
+                    kc[q] = 0.0
+                    ks[q] = 0.0
+                    kw[q] = 0.0
+                    sc[q] = 0.0
+                    ss[q] = 0.0
+                    sw[q] = 0.0
                 for stage in range(4):
-                    # RK4: the stage's state is x + a dt k_prev (a = 0, 1/2, 1/2, 1), its weight 1, 2, 2, 1
+                    # RK4: the stage's state is x + a dt k_prev (a = 0, 1/2, 1/2, 1), its weight 1, 2, 2, 1;
+                    # at a = 0 the stage is x itself exactly (cos_sin(0) = (1, 0)), so no branch
                     a = 0.0 if stage == 0 else (1.0 if stage == 3 else 0.5)
                     wt = 1.0 if (stage == 0 or stage == 3) else 2.0
                     for q in range(L):
-                        if stage == 0:
-                            xs = x[q]
-                            ys = y[q]
-                            ths = th[q]
-                            cs = c[q]
-                            sn = s[q]
-                        else:
-                            xs = x[q] + a * dt * v * kc[q]
-                            ys = y[q] + a * dt * v * ks[q]
-                            z = a * dt * kw[q]
-                            ths = th[q] + z
-                            cz, sz = cos_sin(z)
-                            cs = c[q] * cz - s[q] * sz
-                            sn = s[q] * cz + c[q] * sz
-                        w, inside = control(xs + ex[q], ys + ey[q], ths + et[q], flat, lo, hi, sp, shape,
-                                            sy, sz_, sxy, u_lo, u_hi)
+                        z = a * dt * kw[q]
+                        cz, sz = cos_sin(z)
+                        cs = c[q] * cz - s[q] * sz
+                        sn = s[q] * cz + c[q] * sz
+                        w, inside = control(x[q] + a * dt * v * kc[q] + ex[q], y[q] + a * dt * v * ks[q] + ey[q],
+                                            th[q] + z + et[q], flat, lo, hi, sp, shape, sy, sz_, sxy, u_lo, u_hi)
                         alive[q] = alive[q] & inside
                         kc[q] = cs
                         ks[q] = sn
                         kw[q] = w
-                        if stage == 0:
-                            sc[q] = cs
-                            ss[q] = sn
-                            sw[q] = w
-                        else:
-                            sc[q] += wt * cs
-                            ss[q] += wt * sn
-                            sw[q] += wt * w
+                        sc[q] += wt * cs
+                        ss[q] += wt * sn
+                        sw[q] += wt * w
                 for q in range(L):
                     x[q] = x[q] + dt / 6.0 * (v * sc[q])
                     y[q] = y[q] + dt / 6.0 * (v * ss[q])
