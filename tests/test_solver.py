@@ -1,4 +1,5 @@
-"""Solver properties: monotone BRT, traced parameters, vmap, bad inputs."""
+"""Solver properties: monotone BRT, traced parameters, vmap, time-varying dynamics and BRS mode
+against closed forms, bad inputs."""
 
 import jax
 import jax.numpy as jnp
@@ -56,17 +57,47 @@ def test_new_parameter_values_do_not_recompile_and_vmap_works():
     assert vf2.values.shape == (2,) + GRID.shape
 
 
+def _phased(x, t):
+    # solver time t runs 0 -> -1 (times=[0, -1]): the first half of the horizon is t < -0.5.
+    # Contraction x' = -x then drift x' = 1: the two flows do not commute, so the sets below
+    # change if the phases are swapped, if t is read forward (t + 1) or with its sign flipped.
+    return jnp.where(t < -0.5, -x, jnp.ones_like(x))
+
+
+def _set_edges(vf, g):
+    inside = g.axes[0][np.asarray(vf.values[-1]) <= 0]
+    assert inside.size and np.all(np.diff(inside) < 1.5 * g.spacing[0]), "one interval expected"
+    return inside.min(), inside.max()
+
+
 def test_time_varying_dynamics_detected_and_solved():
-    # x' = u with |u| <= 1 for t > 0.5 only (solver time runs 0 -> -1 backward: sign flips)
-    dyn = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.where(t < -0.5, 1.0, 0.0) * jnp.eye(1),
-                                   [-1.0], [1.0], control="min")
+    dyn = rc.ControlAffineDynamics(_phased, lambda x, t: 0.0 * jnp.eye(1), [-1.0], [1.0], control="min")
     assert not dyn.time_invariant(1)
     g = rc.Grid([-2], [2], [201])
-    l = np.abs(g.axes[0]) - 0.5
-    vf = rc.solve(dyn, g, l, [0.0, -1.0], progress=False)
-    # moving only during half the horizon at speed 1: reach set grows by 0.5
-    x_edge = g.axes[0][np.asarray(vf.values[-1]) <= 0].max()
-    assert x_edge == pytest.approx(1.0, abs=0.03)
+    vf = rc.solve(dyn, g, np.abs(g.axes[0]) - 0.25, [0.0, -1.0], progress=False)
+    # tube: reached while contracting (|x| e^-s <= 1/4, s <= 1/2) or while drifting from x e^-1/2
+    # (sweeps [y, y + 1/2] from y = x e^-1/2): x in [-3/4 e^1/2, 1/4 e^1/2] = [-1.237, 0.412].
+    # Phases swapped: [-0.912, 0.25]; drift all along: [-1.25, 0.25].
+    lo, hi = _set_edges(vf, g)
+    assert lo == pytest.approx(-0.75 * np.exp(0.5), abs=0.03)
+    assert hi == pytest.approx(0.25 * np.exp(0.5), abs=0.03)
+
+
+def test_brs_mode_is_the_set_reached_at_the_horizon():
+    g = rc.Grid([-2], [2], [201])
+    l = np.abs(g.axes[0]) - 0.25
+    G0 = lambda x, t: 0.0 * jnp.eye(1)
+    # constant drift x' = 1 over 1 s: the BRS is the target shifted by -1, the BRT the sweep
+    drift = rc.ControlAffineDynamics(lambda x, t: jnp.ones_like(x), G0, [-1.0], [1.0], control="min")
+    brs = _set_edges(rc.solve(drift, g, l, [0.0, -1.0], mode="brs", progress=False), g)
+    brt = _set_edges(rc.solve(drift, g, l, [0.0, -1.0], mode="brt", progress=False), g)
+    np.testing.assert_allclose(brs, (-1.25, -0.75), atol=0.03)
+    np.testing.assert_allclose(brt, (-1.25, 0.25), atol=0.03)
+    # time-varying: x(1) = x e^-1/2 + 1/2 in [-1/4, 1/4] <=> x in e^1/2 [-3/4, -1/4]
+    # (phases swapped: [-0.912, -0.088]; drift all along: [-1.25, -0.75])
+    phased = rc.ControlAffineDynamics(_phased, G0, [-1.0], [1.0], control="min")
+    lo, hi = _set_edges(rc.solve(phased, g, l, [0.0, -1.0], mode="brs", progress=False), g)
+    np.testing.assert_allclose((lo, hi), (-0.75 * np.exp(0.5), -0.25 * np.exp(0.5)), atol=0.03)
 
 
 def test_obstacle_blocks_reach_avoid():
