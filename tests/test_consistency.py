@@ -209,6 +209,8 @@ def test_refusals():
         consistency.inclusion_reach(ver, np.ones((2, 1)), box="nearest", progress=False)
     with pytest.raises(ValueError, match=r"shape \(B, 1\)"):
         consistency.inclusion_reach(ver, np.ones((2, 3)), progress=False)
+    with pytest.raises(ValueError, match="dt must be finite and > 0"):
+        consistency.inclusion_reach(ver, np.ones((2, 1)), dt=0.0, progress=False)
     none = Falsification(np.ones((2, 1)), np.ones(2), np.zeros((0,)), "none")
     with pytest.raises(ValueError, match="one per state"):
         consistency.gap_attribution(ver, none, np.ones(3))

@@ -82,9 +82,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     grid = vf.grid
     n = grid.ndim
     T = float(verification.horizon)
-    if not (np.isfinite(dt) and dt > 0) or dt > T * (1 + 1e-9):
-        raise ValueError(f"dt must be > 0 and at most the horizon ({T} s), got {dt}")
-    sched = piece_schedule(T, dt)
+    sched = piece_schedule(T, dt)  # refuses a dt that is not finite and > 0
     K = sched.K
     # the stages' forward times: t_k, t_k + h/2 (stages 2 and 3), t_k+1
     stage_t = np.stack([sched.starts, sched.starts + 0.5 * sched.lengths, sched.ends], 1)
