@@ -44,25 +44,41 @@ FALSIFIER_OPTIONS = {"monte_carlo": dict(samples=20), "adversarial": dict(starts
 
 @dataclasses.dataclass
 class Case:
-    problem: Problem
+    """One problem's verification and falsifier runs, computed once for its three checks (an
+    exception is kept too, so the other checks report it without recomputing)."""
 
-    @functools.cached_property
+    problem: Problem
+    _memo: dict = dataclasses.field(default_factory=dict)
+
+    def _once(self, key, compute):
+        if key not in self._memo:
+            try:
+                self._memo[key] = (True, compute())
+            except Exception as exc:
+                self._memo[key] = (False, exc)
+        ok, value = self._memo[key]
+        if not ok:
+            raise value
+        return value
+
+    @property
     def verification(self):
         P = self.problem
-        return rc.verify(P.dynamics, P.controller, P.error, P.grid, P.failure, P.horizon,
-                         control_set_times=P.control_set_times, progress=False)
+        return self._once("verification", lambda: rc.verify(
+            P.dynamics, P.controller, P.error, P.grid, P.failure, P.horizon,
+            control_set_times=P.control_set_times, progress=False))
 
-    @functools.cached_property
+    @property
     def runs(self) -> dict:
         P = self.problem
         args = (P.dynamics, P.controller, P.error, P.failure, P.states, P.horizon)
-        return {
+        return self._once("runs", lambda: {
             "monte_carlo": falsify.monte_carlo(*args, progress=False, **FALSIFIER_OPTIONS["monte_carlo"]),
             "adversarial": falsify.adversarial(*args, progress=False, **FALSIFIER_OPTIONS["adversarial"]),
             "value_guided": falsify.value_guided(P.dynamics, P.controller, P.error, P.failure, P.states,
                                                  self.verification, keep_errors=True, progress=False,
                                                  **FALSIFIER_OPTIONS["value_guided"]),
-        }
+        })
 
 
 @functools.lru_cache(maxsize=2)  # the three checks of one problem run one after the other
@@ -193,3 +209,13 @@ def test_replay_check_catches_a_false_witness_and_an_inadmissible_piece():
     Fake.errors = np.full((1, K, 1), 1e-3)  # at t = 0 the growing bound is 0: inadmissible
     found, _ = replay_violations(P, {"fake": Fake()})
     assert "error piece 0" in found[0]
+
+
+def test_outside_brt_check_catches_a_brt_computed_for_a_smaller_bound():
+    """Verify with perfect perception, falsify under a box that lets the error pick any control: falsified states lie outside."""
+    P = make_problem(9, n=1, m=1, law="monotone_linear", bound="box", dynamics="ti", disturbance=False,
+                     horizon=0.5)
+    ver = rc.verify(P.dynamics, P.controller, rc.BoxError([0.0]), P.grid, P.failure, P.horizon, progress=False)
+    adv = falsify.adversarial(P.dynamics, P.controller, rc.BoxError([1.5]), P.failure, P.states, P.horizon,
+                              progress=False, **FALSIFIER_OPTIONS["adversarial"])
+    assert outside_brt_violations(P, ver, {"adversarial": adv})
