@@ -23,9 +23,10 @@ enter. l = min over the discs at the piece ends t_0 .. t_K. The table interpolan
 multilinear (blend x, then y, then theta, as ``Grid.interpolate_one``), periodic in theta.
 A rollout whose estimate leaves the table's domain on a non-periodic axis at any stage
 stops counting from that piece on (the JAX path's NaN from there on). Arithmetic is
-float64 on the float32 table (JAX's is float32 throughout), and each stage's cos / sin of
-theta is the previous one rotated by the stage's small angle (series exact to float64
-rounding for |w| dt <= 0.1, checked by ``unsupported_reason``); the difference from the
+float64 on the float32 table (JAX's is float32 throughout), and the cos / sin of a stage's
+heading is the piece start's rotated by the stage's small angle (the piece start's is
+advanced by each step's angle the same way; series exact to float64 rounding for
+|w| dt <= 0.1, checked by ``unsupported_reason``); the difference from the
 JAX path is float32 rounding along a switching law, small. ``falsify.monte_carlo``
 therefore replays each state's chosen sample through its own simulation and reports that.
 
