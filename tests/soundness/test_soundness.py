@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import json
+import os
 import traceback
 
 import jax.numpy as jnp
@@ -86,9 +88,31 @@ def case(spec: tuple) -> Case:
     return Case(make_problem(**dict(spec)))
 
 
+def _record(P: Problem, check: str, outcome: str, messages) -> None:
+    """With $ROVERCORE_SOUNDNESS_LOG set, one JSON line per check (the problem's description,
+    the outcome and every message), written as it happens: a long run keeps what it found."""
+    path = os.environ.get("ROVERCORE_SOUNDNESS_LOG")
+    if path:
+        with open(path, "a") as fh:
+            fh.write(json.dumps({"seed": P.seed, "kinds": P.kinds, "check": check, "outcome": outcome,
+                                 "problem": P.describe(), "messages": list(messages)}) + "\n")
+
+
 def run_check(spec: dict, check: str) -> None:
     c = case(tuple(sorted(spec.items())))
     P = c.problem
+    try:
+        _run_check(c, P, check)
+    except pytest.skip.Exception as exc:
+        _record(P, check, "skipped", [str(exc)])
+        raise
+    except BaseException as exc:
+        _record(P, check, "failed", [str(exc)])
+        raise
+    _record(P, check, "passed", [])
+
+
+def _run_check(c: Case, P: Problem, check: str) -> None:
     try:
         if check == "control_sets":
             times = None if P.kinds["bound"] == "box" else np.linspace(0.0, P.horizon, 6)
