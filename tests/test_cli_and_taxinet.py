@@ -78,15 +78,40 @@ def test_real_data_path_and_keys(quick_run):
 
 def test_value_monotone_in_coverage_and_verdict_flips_once(quick_run):
     cfg, res, out = quick_run
-    v = res["value_x0"]
+    v, s, covs = res["value_x0"], res["safe"], res["coverages"]
     assert all(a >= b - 1e-6 for a, b in zip(v, v[1:]))
-    s = res["safe"]
-    flips = sum(a != b for a, b in zip(s, s[1:]))
-    assert flips <= 1
+    assert s == [x > 0 for x in v]
+    k = sum(s)
+    assert s == [True] * k + [False] * (len(s) - k)  # safe up to a coverage, unsafe beyond it
+    # the reported coverage lies where the verdict flips, whichever case this run is in
     m = res["max_safe_coverage"]
-    if flips == 1:
-        k = s.index(False)
-        assert res["coverages"][k - 1] <= m <= res["coverages"][k]
+    expected = (None if k == 0 else (covs[-1], covs[-1]) if k == len(s) else (covs[k - 1], covs[k]))
+    if expected is None:
+        assert m is None
+    else:
+        assert expected[0] <= m <= expected[1]
+    # the flip itself, along the scale of the bound: safe at the bracket's lower end, not at
+    # its upper end, and scale 1 safe exactly when the largest coverage (the same bound) is
+    sc = res["max_safe_scale"]
+    lo, hi = sc["bracket"]
+    assert lo == sc["scale"] < hi <= lo + 1e-2
+    assert sc["value_x0"][0] > 0 >= sc["value_x0"][1]
+    assert np.allclose(sc["along_bound"], res["bounds"][-1], atol=1e-6)  # 32 samples: coverage > 31/32
+    assert (sc["scale"] >= 1.0) == s[-1]
+
+
+def test_max_safe_coverage_bisects_to_the_flip():
+    # V(x0) as a decreasing function of the bound: safe below b = 6, unsafe from there on; the
+    # samples' componentwise coverage bound reaches 6 at coverage 0.6 (|e| uniform on 0..10)
+    from rovercore import ErrorSamples
+
+    e = np.linspace(0.0, 10.0, 1001)[1:, None] * np.ones((1, 2))
+    samples = ErrorSamples(e)
+    value = lambda b: 6.0 - b[0]
+    lo, hi = taxinet.max_safe_coverage(samples, value, 0.5, 0.7, tol=1e-4)
+    assert lo < hi <= lo + 1e-4
+    assert value(samples.bound(lo)) > 0 >= value(samples.bound(hi))
+    assert lo == pytest.approx(0.6, abs=2e-3)
 
 
 def test_design_value_equals_a_single_verification(quick_run):
@@ -107,13 +132,14 @@ def test_design_value_equals_a_single_verification(quick_run):
 
 def test_worst_case_rollouts_match_verdicts(quick_run):
     cfg, res, out = quick_run
-    for name, tr in res["trajectories"].items():
-        px = np.array(tr["px"])
-        # beyond the coarse grid's numerical error (a few tenths of a metre here)
-        if tr["value_x0"] < -0.5:
-            assert tr["leaves_runway"] and np.abs(px).max() >= cfg.half_width, name
-        if tr["value_x0"] > 0.5:
-            assert not tr["leaves_runway"] and np.abs(px).max() < cfg.half_width, name
+    # beyond the coarse grid's numerical error (a few tenths of a metre here) the verdict is
+    # decided, and the worst-case rollout leaves the runway exactly when V(x0) < 0
+    decided = {name: tr for name, tr in res["trajectories"].items() if abs(tr["value_x0"]) > 0.5}
+    assert decided, "no trajectory with a decided verdict: the check would test nothing"
+    for name, tr in decided.items():
+        unsafe = tr["value_x0"] < 0
+        assert tr["leaves_runway"] == unsafe, name
+        assert (np.abs(np.array(tr["px"])).max() >= cfg.half_width) == unsafe, name
 
 
 def test_report_figures_and_json_written(quick_run):
