@@ -295,3 +295,17 @@ def test_two_controls_match_the_product_of_one_dimensional_references():
     v = np.asarray(ver.value.values[-1])[np.ix_(band, band)]
     # independent components: the box is the exact range set, so the bound is tight
     assert float(np.abs(v - ref).max()) < 0.03
+
+
+def test_max_safe_scale_with_a_callable_bound_and_a_monotone_law():
+    """A callable bound is traced through the compiled solve (its scale a traced field) and
+    gives the scale of the equal BoxError; x' = -(x + e) from x0 = 0.5 under the outward
+    error |e| <= s 0.2 reaches |x|(1) = e + (0.5 - e) / exp(1), safe while that is < 1."""
+    dyn = _integrator()
+    ctrl = rc.AnalyticController(lambda x: -x[0], monotone=True)
+    g = rc.Grid([-2.5], [2.5], [101])
+    a = rc.max_safe_scale(dyn, ctrl, lambda t: jnp.atleast_1d(0.2 + 0.0 * t), g, _fail, 1.0, [0.5], tol=1e-2)
+    b = rc.max_safe_scale(dyn, ctrl, rc.BoxError([0.2]), g, _fail, 1.0, [0.5], tol=1e-2)
+    assert a["scale"] == pytest.approx(b["scale"], rel=2e-2)
+    e_crit = (1.0 - 0.5 / np.e) / (1.0 - 1.0 / np.e)
+    assert a["scale"] == pytest.approx(e_crit / 0.2, rel=0.05)

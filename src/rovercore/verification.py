@@ -330,6 +330,7 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
 
         v_x0 = lambda s: float(_v(jnp.float32(s)))
     else:
+        control_set_times = _check_cs_times(control_set_times, T)
         if control_set_times is None and not err.time_invariant:
             control_set_times = np.linspace(0.0, T, 101)
 

@@ -100,9 +100,13 @@ class ControlSet:
         return jnp.stack([jnp.where(jnp.asarray(p), hi, lo) for p in picks])
 
     def describe(self) -> dict:
+        import json
+
+        built = json.loads(self.built_for) if self.built_for else None
         return {"method": self.method, "exact": self.exact, "n_times": int(self.lo.shape[0]),
                 "times": np.asarray(self.times).tolist() if self.lo.shape[0] <= 200 else "many",
-                "m": self.m}
+                "m": self.m, "built_for": None if built is None else
+                {k: built[k] for k in ("error", "grid", "controller", "u_lo", "u_hi") if k in built}}
 
 
 def pair_index(times, t):
