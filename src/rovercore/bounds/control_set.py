@@ -475,7 +475,9 @@ def check_controller(controller, grid: Grid, dynamics=None) -> int:
         except (TypeError, ValueError, IndexError) as exc:
             raise ValueError(f"the controller {controller.name!r} fails on a state of the grid's {n} components: "
                              f"{exc}") from exc
-        msg = err.get()
+        except Exception:  # a primitive checkify cannot instrument: the shape check alone
+            err, out = None, jax.eval_shape(controller.one, x0)
+        msg = None if err is None else err.get()
         if msg:
             raise ValueError(f"the controller {controller.name!r} indexes outside an array on a state of the grid's "
                              f"{n} components ({msg.strip()}): does it read a state component the grid lacks? "
