@@ -146,6 +146,17 @@ def test_given_set_must_match_its_provenance():
     cs1 = rc.control_set(t1, err, grid, dynamics=dyn, progress=False)
     with pytest.raises(ValueError, match="controller"):
         rc.verify(dyn, t2, err, grid, _fail, 0.5, control_set=cs1, progress=False)
+    # a network's set is accepted for the same network, refused for other weights
+    net = _controllers()["mlp"]
+    g2 = rc.Grid([-1.0, -1.0], [1.0, 1.0], [9, 9])
+    dyn2 = rc.ControlAffineDynamics(lambda x, t: 0.0 * x, lambda x, t: jnp.array([[1.0], [0.0]]), [-5.0], [5.0])
+    err2 = rc.BoxError([0.1, 0.1])
+    ncs = rc.control_set(net, err2, g2, dynamics=dyn2, progress=False)
+    rc.verify(dyn2, net, err2, g2, _fail, 0.2, control_set=ncs, progress=False)
+    rc.verify(dyn2, net, err2, g2, _fail, 0.2, control_set=from_arrays(to_arrays(ncs)), progress=False)
+    other = rc.MLPController([(np.asarray(W) * 1.01, b) for W, b in net.weights], net.activations, 2)
+    with pytest.raises(ValueError, match="controller"):
+        rc.verify(dyn2, other, err2, g2, _fail, 0.2, control_set=ncs, progress=False)
     # a growing bound of another rate, same type
     g1 = rc.control_set(ctrl, rc.GrowingBoxError([0.2]), grid, [0.0, 0.5], dynamics=dyn, progress=False)
     with pytest.raises(ValueError, match="error"):

@@ -325,9 +325,10 @@ def check_provenance(cs: ControlSet, error, grid: Grid, controller, dynamics, ho
     if list(grid.periodic_dims) != list(g["periodic_dims"]):
         raise ValueError(f"control_set grid periodic_dims: built for {g['periodic_dims']}, verifying on "
                          f"{list(grid.periodic_dims)}")
-    if controller is not None and controller_fingerprint(controller) != rec["controller"]:
-        raise ValueError(f"control_set controller: built for {rec['controller']}, verifying "
-                         f"{controller_fingerprint(controller)}")
+    mine = None if controller is None else json.loads(json.dumps(controller_fingerprint(controller), sort_keys=True,
+                                                                  default=str))
+    if controller is not None and mine != rec["controller"]:
+        raise ValueError(f"control_set controller: built for {rec['controller']}, verifying {mine}")
     if dynamics is not None:
         for name, mine, theirs in (("u_lo", dynamics.u_lo, rec["u_lo"]), ("u_hi", dynamics.u_hi, rec["u_hi"])):
             theirs = np.asarray(theirs, float)
