@@ -218,6 +218,17 @@ def _digest(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
+def _code_digest(code) -> str:
+    """Byte code, names and constants of a code object, nested code objects by their own
+    digest (their repr holds a memory address)."""
+    import hashlib
+    import types
+
+    consts = [_code_digest(c) if isinstance(c, types.CodeType) else repr(c) for c in code.co_consts]
+    text = "|".join([code.co_code.hex(), repr(code.co_names), *consts])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def _function_digest(fn) -> str:
     """Module, qualified name, byte code and simple closure values of a Python function."""
     import hashlib
@@ -225,7 +236,7 @@ def _function_digest(fn) -> str:
     code = getattr(fn, "__code__", None)
     parts = [getattr(fn, "__module__", ""), getattr(fn, "__qualname__", repr(type(fn)))]
     if code is not None:
-        parts += [code.co_code.hex(), repr(code.co_consts), repr(code.co_names)]
+        parts += [_code_digest(code)]
     for cell in getattr(fn, "__closure__", None) or ():
         try:
             v = cell.cell_contents
