@@ -242,8 +242,13 @@ def _function_digest(fn) -> str:
             v = cell.cell_contents
         except ValueError:
             continue
-        if isinstance(v, (int, float, complex, str, bool)) or hasattr(v, "shape"):
-            parts.append(repr(np.asarray(v).tolist()))
+        if isinstance(v, (int, float, complex, str, bool)):
+            parts.append(repr(v))
+        elif hasattr(v, "shape"):
+            try:
+                parts.append(_digest(v))
+            except (TypeError, ValueError):
+                parts.append(type(v).__name__)
         elif callable(v):
             parts.append(_function_digest(v))
         else:
