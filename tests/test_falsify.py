@@ -67,6 +67,10 @@ def test_batches_of_states_equal_one_call(method):
                                scheduler="inprocess", progress=False, **opts)
     np.testing.assert_array_equal(parts.min_l, whole.min_l)
     np.testing.assert_array_equal(parts.errors, whole.errors)
+    # the replay's verdicts travel with the units
+    assert whole.falsified.any()
+    np.testing.assert_array_equal(parts.confirmed, whole.confirmed)
+    np.testing.assert_array_equal(parts.replay_min_l, whole.replay_min_l)
     if method == "monte_carlo":
         assert set(parts.snapshots) == {10, 100, 120}
         for k in whole.snapshots:

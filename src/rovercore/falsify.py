@@ -514,14 +514,15 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         from . import cpu_rollouts
 
         ebar64 = np.asarray(ebar, np.float64)
+        _simulate_signal = lambda x0, e, d: simulate(dynamics, controller, failure, x0, e, dt, d if kd else None,
+                                                     horizon=horizon)[0]
         # one float when every piece is dt long, else the (K,) lengths (the last piece shorter)
         lengths = float(dt) if np.allclose(sched.lengths, dt, rtol=1e-9, atol=0) else np.asarray(sched.lengths)
         states_np = np.asarray(states)
         run = lambda x, sid, j: cpu_rollouts.minima(dynamics, controller, failure, x, sid, j, seed, ebar64, lengths,
                                                     speed_bound)
         replay_run = program("monte_carlo_replay", (dynamics, controller, failure), settings,
-                             lambda: jax.jit(jax.vmap(lambda x0, sid, j: simulate(
-                                 dynamics, controller, failure, x0, *signal(sid, j), dt, horizon=horizon)[0])))
+                             lambda: jax.jit(jax.vmap(lambda x0, sid, j: _simulate_signal(x0, *signal(sid, j)))))
 
         def resimulate(idx, js):
             """min l of sample js of states idx, through ``simulate`` (padded shapes)."""
