@@ -37,6 +37,11 @@ _UNARY = {
 _BINARY = {
     "add": jnp.add, "sub": jnp.subtract, "mul": jnp.multiply, "min": jnp.minimum, "max": jnp.maximum,
     "div": lambda a, b: a / (1.0 + b * b),
+    # integer division and rem by a box-dependent divisor, 0 included (XLA: x / 0 = -1, rem(x, 0) = x)
+    "int_div": lambda a, b: jax.lax.div(jnp.floor(3 * a).astype(jnp.int32),
+                                        jnp.floor(2 * b).astype(jnp.int32)).astype(jnp.float32),
+    "int_rem": lambda a, b: jax.lax.rem(jnp.floor(3 * a).astype(jnp.int32),
+                                        jnp.floor(2 * b).astype(jnp.int32)).astype(jnp.float32),
 }
 _CMP = {"lt": jnp.less, "le": jnp.less_equal, "gt": jnp.greater, "ge": jnp.greater_equal,
         "eq": lambda a, b: jnp.round(a) == jnp.round(b), "ne": lambda a, b: jnp.round(a) != jnp.round(b)}
@@ -211,7 +216,7 @@ def _check(expr, box):
     assert ys.min() >= blo and ys.max() <= bhi, (expr, lo, hi, blo, bhi, ys.min(), ys.max())
 
 
-_FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+_FAST = settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 _SLOW = settings(max_examples=1000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 

@@ -18,7 +18,10 @@ constant index is exact and a ``while_loop`` over constants is allowed.
 What is assumed of the function: integer arithmetic does not overflow; float -> int
 conversion saturates (XLA's rule); a value outside a primitive's domain (log of a
 negative number, an out-of-range lookup with NaN fill) is NaN, which no bounds
-contain, so the law must stay inside the domains over the box. A primitive with no
+contain, so the law must stay inside the domains over the box (an end that comes out
+NaN is made unbounded). Floating-point ends of library functions (exp, tanh, sin, ...),
+of divisions and of sums are widened by their rounding error, since their results need
+not be monotone to the last ulp; the final ends are rounded outward again. A primitive with no
 sound rule here raises :class:`UnsupportedPrimitive` naming it.
 
 Hand-written because the options on PyPI either pin old JAX releases (immrax) or
@@ -151,13 +154,21 @@ def _div(a, b):
     if _is_float(a[0]):
         return _div_float(a, b)
     # integer division truncates toward zero: x / y is monotone in each argument while y
-    # keeps its sign, and truncation is monotone, so the extremes are at the corners
+    # keeps its sign, and truncation is monotone, so the extremes are at the corners of the
+    # negative and of the positive part of y; y = 0 gives -1 (XLA)
     (bl, bh) = b
-    ok = (bl > 0) | (bh < 0)
-    safe = lambda y: jnp.where(ok, y, jnp.ones_like(y))
-    lo, hi = _corners(jax.lax.div, a, (safe(bl), safe(bh)))
-    dt = jnp.result_type(lo)
-    return jnp.where(ok, lo, _bottom(dt)), jnp.where(ok, hi, _top(dt))
+    dt = jnp.result_type(a[0])
+    one = jnp.ones_like(bl)
+    neg = bl <= -1
+    pos = bh >= 1
+    n_lo, n_hi = _corners(jax.lax.div, a, (jnp.where(neg, bl, -one), jnp.where(neg, jnp.minimum(bh, -1), -one)))
+    p_lo, p_hi = _corners(jax.lax.div, a, (jnp.where(pos, jnp.maximum(bl, 1), one), jnp.where(pos, bh, one)))
+    zero = (bl <= 0) & (bh >= 0)
+    top, bottom = jnp.asarray(_top(dt), dt), jnp.asarray(_bottom(dt), dt)
+    lo = jnp.minimum(jnp.where(neg, n_lo, top), jnp.where(pos, p_lo, top))
+    hi = jnp.maximum(jnp.where(neg, n_hi, bottom), jnp.where(pos, p_hi, bottom))
+    minus_one = jnp.asarray(-1, dt)
+    return jnp.where(zero, jnp.minimum(lo, minus_one), lo), jnp.where(zero, jnp.maximum(hi, minus_one), hi)
 
 
 def _integer_pow(a, y):
@@ -193,6 +204,10 @@ def _rem(a, b):
     zero = jnp.zeros_like(xl)
     g_lo = jnp.where(xl >= 0, zero, jnp.maximum(xl, -ymax))
     g_hi = jnp.where(xh <= 0, zero, jnp.minimum(xh, ymax))
+    # an integer rem by 0 is x itself (XLA); a float one is NaN
+    can_be_zero = (yl <= 0) & (yh >= 0)
+    g_lo = jnp.where(can_be_zero, jnp.minimum(xl, zero), g_lo)
+    g_hi = jnp.where(can_be_zero, jnp.maximum(xh, zero), g_hi)
     # a fixed divisor and an interval inside one period (same quotient, same sign): rem is
     # x - q y there, increasing in x; the period test compares differences, robust to rounding
     y = jnp.where(yl == 0, jnp.ones_like(yl), yl)
@@ -457,6 +472,9 @@ def _rule(eqn, ins, points):
     name = eqn.primitive.name
     if not outs or not _is_float(outs[0][0]):
         return outs
+    # a NaN end (inf - inf, 0 * inf, a domain error) means nothing is known: unbounded, so no
+    # NaN reaches a comparison or a float -> int conversion (where NaN would become 0)
+    outs = [(_nan_to(lo, -jnp.inf), _nan_to(hi, jnp.inf)) for lo, hi in outs]
     if name in _APPROXIMATE:
         return [(lo - _ulps(lo, 4), hi + _ulps(hi, 4)) for lo, hi in outs]
     if name in _SUMS:
