@@ -204,9 +204,11 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
         assert s["counterexamples"][name] == sum(r["confirmed"] for r in rs)
         for r in rs:
             assert r["collided"] == (r["min_l"] <= 0) and (r["collided"] or not r["confirmed"])
-        # clearly safe starts (there are some): the worst case must not collide
-        safe = [r for r in rs if r["value_x0"] > 0.3]
-        assert safe and not any(r["collided"] for r in safe)
+        # soundness on the starts: a confirmed collision starts inside the BRT (up to the grid margin).
+        # (every quick-run start lies in the BRT and collides, so a "safe start never collides"
+        # check would test nothing here; this one applies to all six)
+        hits = [r for r in rs if r["confirmed"]]
+        assert hits and all(r["value_x0"] <= s["adversarial"]["margin"] for r in hits)
     # the NN reaches the goal under perfect estimation without touching an obstacle, and the
     # lights policy (worst-case errors while the lights are off) never collides
     assert s["nn_nominal"]["collisions"] == 0 and s["nn_nominal"]["reached_goal"] == 6
