@@ -59,7 +59,7 @@ def test_batches_of_states_equal_one_call(method):
     """Random signals are keyed by the global state index: units of 7 states reproduce one
     call on all 39 (what makes Dask batches identical to a serial run)."""
     dyn, ctrl, fail, _ = scalar_problem()
-    states = np.linspace(-0.95, 0.95, 39)[:, None]
+    states = np.linspace(-0.995, 0.995, 39)[:, None]  # sampling falsifies the outermost
     opts = {"samples": 120, "batch": 64} if method == "monte_carlo" else {"iterations": 15, "batch": 16}
     fn = getattr(falsify, method)
     whole = fn(dyn, ctrl, rc.BoxError([1.5]), fail, states, 1.0, progress=False, **opts)
