@@ -908,8 +908,8 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
     if states.ndim != 2:
         raise ValueError(f"states must be (B, n), got shape {states.shape}")
     starts = range(0, len(states), states_per_unit)
-    per_state = {k: options.pop(k) for k in ("init_errors", "init_disturbances") if options.get(k) is not None}
-    options.pop("init_errors", None), options.pop("init_disturbances", None)
+    # per-state seeds are split with the states; None (not given) is dropped
+    per_state = {k: v for k in ("init_errors", "init_disturbances") if (v := options.pop(k, None)) is not None}
     units = [parallel.Unit(f"{method}-{i:05d}", {"offset": int(c), "states": states[c:c + states_per_unit],
                                                  **{k: np.asarray(v[c:c + states_per_unit])
                                                     for k, v in per_state.items()}})
