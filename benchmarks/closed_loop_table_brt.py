@@ -4,8 +4,8 @@ The rover's kind of solve: Dubins car (v = 1 m/s, |w| <= 1), the seven rover obs
 a smooth table controller on [0, 20] x [-5, 5] x [-pi, pi) and its control set under the
 error bound (0.1, 0.1, 0.02) t (100 time slices over 5 s), WENO5 + TVD-RK3, CFL 0.75,
 BRT, horizon 5 s. hj_reachability gets the same boxes through its Dynamics interface
-(the node's box at forward time, the union of the two slices around it, as rovercore
-reads them; the peer is the one of tests/test_closed_loop_oracle.py). Both run in this process on the same grid, each twice (the first call
+(the node's box at forward time: the slice of the interval [t_k, t_k+1] holding it, as
+rovercore reads them; the peer is the one of tests/test_closed_loop_oracle.py). Both run in this process on the same grid, each twice (the first call
 compiles); the ratio uses the second call. rovercore also runs with its discrete
 maximum-principle limiter (what the rover case uses; hj_reachability has none).
 

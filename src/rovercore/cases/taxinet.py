@@ -206,9 +206,7 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
     fail = failure_fn(config)
     summary = {"x0": list(config.x0), "gains": list(config.gains), "grid": grid.describe(),
                "reduction": "2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
-               "accuracy": config.accuracy, "exact": True,
-               "answer": "exact: monotone law, corner errors (up to the grid's numerical error)",
-               "horizon_s": config.horizon}
+               "accuracy": config.accuracy, "horizon_s": config.horizon}
     v_fn = value_at_x0_fn(config)
     gains = jnp.asarray(config.gains, jnp.float32)
     v_of_bound = lambda b: float(v_fn(jnp.asarray(b, jnp.float32), gains))
@@ -271,6 +269,12 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
             summary["max_safe_scale"]["coverage"] = config.scale_coverage
             timings["max_safe_scale_s"] = time.perf_counter() - t0
 
+    # the label is the verifications' own (verify() checks the declared monotonicity on the
+    # grid's boxes and labels a refuted law conservative), never assumed by the case
+    labels = [v.exact for v in verifications.values()]
+    summary["exact"] = bool(labels) and all(labels)
+    summary["answer"] = ("; ".join(dict.fromkeys(v.description["answer"] for v in verifications.values()))
+                         if verifications else "no verification run")
     if config.design:
         t0 = time.perf_counter()
         dbound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
