@@ -195,7 +195,7 @@ class Problem:
     error: Any
     failure: Callable
     horizon: float
-    states: np.ndarray  # (B, n) falsifier starts, spread over the grid
+    states: np.ndarray  # (24, n) falsifier starts: 20 in the safe set, 4 in the rest of the grid
     control_set_times: np.ndarray | None  # verify's control-set times (time-varying bounds)
     twin: Twin = field(repr=False)
 
@@ -339,11 +339,18 @@ def make_problem(seed: int, **forced) -> Problem:
 
     l_np = lambda x: float((r * r - np.dot(x, x)) / (2.0 * r))
     grid = rc.Grid([LO] * n, [HI] * n, GRID_NODES[n])
-    B_states = 24
+    # 20 starts in the safe set |x| < r (their witnesses need a trajectory, which the replay
+    # integrates) and 4 in the rest of the grid (already failed: their own witnesses)
     if n == 1:
-        states = (np.linspace(-1.9, 1.9, B_states) + rng.uniform(-0.05, 0.05, B_states))[:, None]
+        inside = np.linspace(-0.97 * r, 0.97 * r, 20) + rng.uniform(-0.02, 0.02, 20)
+        outside = rng.uniform(r + 0.02, 1.95, 4) * rng.choice([-1.0, 1.0], 4)
+        states = np.concatenate([inside, outside])[:, None]
     else:
-        states = rng.uniform(-1.9, 1.9, (B_states, 2))
+        ang, rad = rng.uniform(0, 2 * np.pi, 20), r * np.sqrt(rng.uniform(0.0, 0.97, 20))
+        inside = np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+        outside = rng.uniform(-1.95, 1.95, (64, 2))
+        outside = outside[np.linalg.norm(outside, axis=1) > r][:4]
+        states = np.concatenate([inside, outside])
     cs_times = None if bound == "box" else np.linspace(0.0, T, 11)
     twin = Twin(_twin_dynamics(p, tv), pi, ebar, l_np)
     return Problem(int(seed), kinds, tuple(sorted(forced)), numbers, grid, dynamics, controller, error, failure,

@@ -102,17 +102,18 @@ def run_check(spec: dict, check: str) -> None:
     c = case(tuple(sorted(spec.items())))
     P = c.problem
     try:
-        _run_check(c, P, check)
+        info = _run_check(c, P, check)
     except pytest.skip.Exception as exc:
         _record(P, check, "skipped", [str(exc)])
         raise
     except BaseException as exc:
         _record(P, check, "failed", [str(exc)])
         raise
-    _record(P, check, "passed", [])
+    _record(P, check, "passed", [info])
 
 
-def _run_check(c: Case, P: Problem, check: str) -> None:
+def _run_check(c: Case, P: Problem, check: str) -> str:
+    """Runs one check (fails the test on a violation); returns what it looked at."""
     try:
         if check == "control_sets":
             times = None if P.kinds["bound"] == "box" else np.linspace(0.0, P.horizon, 6)
@@ -123,7 +124,7 @@ def _run_check(c: Case, P: Problem, check: str) -> None:
         elif check == "outside_brt":
             found = outside_brt_violations(P, c.verification, c.runs)
         else:
-            found, _ = replay_violations(P, c.runs, seed=P.seed)
+            found, replayed = replay_violations(P, c.runs, seed=P.seed)
     except UnsupportedPrimitive as exc:
         # issue 26 item 3 allows a clear refusal naming the primitive; it must be one, not a crash
         if "primitive" not in str(exc):
@@ -133,6 +134,10 @@ def _run_check(c: Case, P: Problem, check: str) -> None:
         pytest.fail(f"{P.describe()}\n{check}: {type(exc).__name__}: {exc}\n{traceback.format_exc(limit=6)}",
                     pytrace=False)
     assert not found, f"{P.describe()}\n{check}: {len(found)} violation(s):\n  " + "\n  ".join(found)
+    if check == "control_sets":
+        return f"{P.grid.size if hasattr(P.grid, 'size') else int(np.prod(P.grid.shape))} nodes"
+    falsified = {k: int(np.sum(r.falsified)) for k, r in c.runs.items()}
+    return f"falsified {falsified}" + (f"; {replayed} witnesses integrated" if check == "replay" else "")
 
 
 def _id(spec: dict) -> str:
