@@ -21,13 +21,16 @@ import numpy as np
 from .bounds.control_set import ControlSet
 from .bounds.control_set import check_controller, check_provenance
 from .bounds.control_set import control_set as compute_control_set
+from .bounds.control_set import corner_range
 from .closed_loop import closed_loop_hamiltonian
-from .errors import as_error, describe_error, error_bound
+from .dynamics import box_support
+from .errors import as_error, describe_error, error_bound, error_sup
 from .grid import Grid
-from .hj.solve import SolverSettings, check_grid_array, solve, solve_values
+from .hj.solve import FailureBoundary, SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset
 
-__all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid"]
+__all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid", "outside_failure",
+           "OUTSIDE_RULES"]
 
 log = logging.getLogger("rovercore")
 
@@ -63,6 +66,138 @@ def _forward_times(times, T) -> np.ndarray:
     return np.unique(t)
 
 
+# ------------------------------------------------------------------ leaving the grid
+OUTSIDE_RULES = ("failure", "exit")
+
+OUTSIDE_NOTE = {
+    "failure": ("leaving the grid through a non-periodic face counts as failure: l is replaced by min(l, -max l) "
+                "at the boundary nodes where some admissible control, disturbance and time gives an outward flow "
+                "(dilated by one node along the face), and the outside reads as failure there; the dynamics' time "
+                "dependence is sampled at the solve's saved times (see docs/concepts/domain.md)"),
+    "exit": ("leaving the grid ends the run safely (the problem's own rule): the boundary is extrapolated and "
+             "what happens outside the grid is not modelled, so a trajectory that leaves and would come back "
+             "or fail outside is not seen (see docs/concepts/domain.md)"),
+}
+
+
+def check_outside(outside) -> str:
+    """The rule for trajectories that leave the grid: "failure" (sound default) or "exit"."""
+    if outside not in OUTSIDE_RULES:
+        raise ValueError(f"outside must be 'failure' (leaving the grid counts as failure: the sound default) or "
+                         f"'exit' (leaving ends the run safely, where the problem says so), got {outside!r}")
+    return outside
+
+
+def _face_dilate(mask, grid: Grid, axis: int):
+    """mask (*shape with 1 on ``axis``) grown by one node along every other axis (its
+    3^(n-1) neighbourhood on the face; periodic axes wrap, bounded ones are cut)."""
+    for j in range(grid.ndim):
+        if j == axis or mask.shape[j] < 2:
+            continue
+        if grid.is_periodic(j):
+            a, b = jnp.roll(mask, 1, j), jnp.roll(mask, -1, j)
+        else:
+            pad = [(0, 0)] * mask.ndim
+            pad[j] = (1, 1)
+            mp = jnp.pad(mask, pad)  # False beyond the ends
+            n = mask.shape[j]
+            a, b = jax.lax.slice_in_dim(mp, 0, n, axis=j), jax.lax.slice_in_dim(mp, 2, n + 2, axis=j)
+        mask = mask | a | b
+    return mask
+
+
+def outside_failure(dynamics, grid: Grid, l, times, *, control_set: ControlSet | None = None, controller=None,
+                    ebar=None):
+    """l with leaving the grid counted as failure: ``(l_aug, FailureBoundary)``.
+
+    A boundary node of a non-periodic axis is marked where the closed loop can flow OUT
+    there: for some control u in the node's admissible box, some disturbance d in
+    [d_lo, d_hi] (whatever its role in the game: conservative) and some sampled time,
+    f . n > 0 with n the face's outward normal (f = f0 + G u + Gd d, the max over the
+    boxes is their support function). Each face's marks are then dilated by one node
+    along the face, so a crossing between two nodes is not missed.
+
+    The outside is failure with the value -L, L = max l on the grid (1 if l <= 0
+    everywhere): ``l_aug`` is min(l, -L) at the marked nodes and l elsewhere, and the
+    returned FailureBoundary (pass it as ``solve(..., failure_boundary=)`` or
+    ``solve_values``) makes the ghost nodes beyond a marked node read min(V, -L). The
+    BRT does not depend on L (any negative value marks the same set); V inside it does.
+    Why not 0: a state that reaches the face would end on a tie at V = 0, and the
+    smeared jump to the safe side's l would put the BRT's edge a few nodes short.
+    Traceable (gains, bounds and l may be traced).
+
+    Args:
+        dynamics: ControlAffineDynamics.
+        grid: the Grid (periodic axes have no faces).
+        l: (*grid.shape) failure values (l <= 0 failure).
+        times: forward times (s), e.g. the solve's saved times. The dynamics' f0, G, Gd
+            are evaluated at each of them when they depend on time (at the first only
+            otherwise): an outward flow that exists only between two of them is missed,
+            which is what the sampling assumes away.
+        control_set: the admissible controls are the hull of its boxes over all its
+            slices (each slice covers its interval: the hull covers the horizon).
+        controller, ebar: a monotone analytic law and a box (n,) holding the error bound
+            at every time of the horizon (e.g. ``errors.error_sup`` over [0, T]): the
+            exact corner range over x +- ebar (it contains the range at every time).
+        Neither: the actuator limits [u_lo, u_hi] (sound, cruder).
+
+    Returns:
+        (l_aug (*grid.shape), FailureBoundary); its ``mask`` (*grid.shape) bool holds
+        the marked nodes.
+    """
+    if control_set is not None and controller is not None:
+        raise ValueError("outside_failure: give control_set, or controller with ebar, or neither (actuator limits)")
+    if controller is not None and ebar is None:
+        raise ValueError("outside_failure: a controller needs ebar, the error box (n,) holding every time's bound")
+    l = jnp.asarray(l)
+    dtype = l.dtype if jnp.issubdtype(l.dtype, jnp.floating) else jnp.float32
+    x = grid.coordinates(dtype)
+    n = grid.ndim
+    u_lo_lim, u_hi_lim = jnp.asarray(dynamics.u_lo, dtype), jnp.asarray(dynamics.u_hi, dtype)
+    times = np.atleast_1d(np.asarray(times, float))
+    if times.ndim != 1 or times.size == 0 or not np.all(np.isfinite(times)):
+        raise ValueError(f"outside_failure: times must be finite forward times (s), got {times.tolist()}")
+    ts = [float(t) for t in times] if not dynamics.time_invariant(n) else [float(times[0])]
+    marked = jnp.zeros(grid.shape, bool)
+    for axis in range(n):
+        if grid.is_periodic(axis):
+            continue
+        for end, sign in ((0, -1.0), (grid.shape[axis] - 1, 1.0)):
+            xf = tuple(jax.lax.slice_in_dim(c, end, end + 1, axis=axis) for c in x)
+            if control_set is not None:
+                lo = jax.lax.slice_in_dim(jnp.min(jnp.asarray(control_set.lo, dtype), axis=0), end, end + 1, axis=axis)
+                hi = jax.lax.slice_in_dim(jnp.max(jnp.asarray(control_set.hi, dtype), axis=0), end, end + 1, axis=axis)
+                U = ([lo[..., j] for j in range(lo.shape[-1])], [hi[..., j] for j in range(hi.shape[-1])])
+            elif controller is not None:
+                lo, hi, _, _ = corner_range(controller.one, xf, jnp.asarray(ebar, dtype), u_lo_lim, u_hi_lim)
+                U = ([lo[..., j] for j in range(lo.shape[-1])], [hi[..., j] for j in range(hi.shape[-1])])
+            else:
+                U = ([u_lo_lim[j] for j in range(u_lo_lim.shape[0])], [u_hi_lim[j] for j in range(u_hi_lim.shape[0])])
+            face = jnp.zeros(xf[0].shape, bool)
+            for t in ts:
+                fld = dynamics.fields(xf, t)
+                out = sign * fld["f0"][axis]
+                for j in range(fld["G"].shape[1]):
+                    out = out + box_support(sign * fld["G"][axis, j], U[0][j], U[1][j], "max")
+                if dynamics.Gd is not None:
+                    for k in range(fld["Gd"].shape[1]):
+                        out = out + box_support(sign * fld["Gd"][axis, k], jnp.asarray(dynamics.d_lo[k], dtype),
+                                                jnp.asarray(dynamics.d_hi[k], dtype), "max")
+                face = face | (out > 0)
+            face = _face_dilate(face, grid, axis)
+            idx = [slice(None)] * n
+            idx[axis] = slice(end, end + 1)
+            marked = marked.at[tuple(idx)].set(marked[tuple(idx)] | face)
+    # The outside's value: -max l. At 0 (the failure set's edge) a state that reaches the
+    # face would end on a tie, and the solver smears the jump to the safe side's l on the
+    # unsafe side (a 1-D transport put the BRT's edge 4 nodes short); at -max l the jump is
+    # at least as deep as it is high, so the smeared edge errs towards unsafe.
+    depth = jnp.max(l)
+    depth = jnp.where(depth > 0, depth, jnp.ones((), dtype)).astype(dtype)
+    l_aug = jnp.where(marked, jnp.minimum(l, -depth), l)
+    return l_aug, FailureBoundary(marked, -depth)
+
+
 @dataclass(frozen=True)
 class Verification:
     """The answer of verify(): a value function of the closed loop and what it means.
@@ -74,8 +209,10 @@ class Verification:
             min over the error box (scalar control, exact range at the instant it is used;
             see docs/concepts/labels.md); V is then the exact value of the closed loop up
             to the grid's numerical error. Otherwise V is a sound lower bound and the BRT
-            an over-approximation ("conservative").
-        description: JSON-ready account of what was computed.
+            an over-approximation ("conservative"). Both are answers under the rule for
+            leaving the grid (``description["outside"]``, docs/concepts/domain.md).
+        description: JSON-ready account of what was computed; ``"outside"`` records
+            the rule ("failure" or "exit") and how many boundary nodes were marked.
     """
 
     value: ValueFunction
@@ -205,7 +342,7 @@ def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
 def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,
            accuracy: str = "very_high", method: str = "auto", control_set_times=None,
            control_set: ControlSet | None = None, saved_slices: int = 21, max_principle: bool = False,
-           progress: bool = True) -> Verification:
+           outside: str = "failure", progress: bool = True) -> Verification:
     """Verify a fixed controller under perception error; see the module docstring.
 
     Args:
@@ -223,9 +360,16 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
             horizons: its forward times must cover [0, horizon]).
         saved_slices: evenly spaced forward times also kept (for worst-case error
             policies along rollouts, which need V at every time to go).
+        outside: what leaving the grid through a non-periodic face means.
+            "failure" (default, sound whatever the problem): it counts as reaching the
+            failure set (``outside_failure``: l <- min(l, 0) at the boundary nodes where
+            the loop can flow out). "exit": leaving ends the run safely, for problems
+            whose own rule says so; the boundary is extrapolated and nothing outside the
+            grid is modelled. See docs/concepts/domain.md.
     """
     t0 = time.perf_counter()
     T = _check_horizon(horizon)
+    check_outside(outside)
     fwd = _forward_times(times, T)
     error_bound(error, 0.0, grid.ndim)  # validates shape, finiteness, sign
     error_bound(error, T, grid.ndim)
@@ -243,14 +387,21 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
              time.perf_counter() - t0)
     extra = np.linspace(0.0, T, max(int(saved_slices), 2))
     solver_times = np.unique(np.concatenate([[0.0, -T], fwd - T, extra - T]))[::-1]  # 0 down to -T
-    vf = solve(ham, grid, l, solver_times, mode="brt", accuracy=accuracy, max_principle=max_principle,
-               progress=progress)
+    l_solve, boundary = _outside_rule(outside, dynamics, grid, l, solver_times + T, cs, controller, error, T)
+    if boundary.get("conservative_in_time"):
+        # a node marked for the whole horizon from an outflow at some sampled time
+        exact = False
+    vf = solve(ham, grid, l_solve, solver_times, mode="brt", accuracy=accuracy, max_principle=max_principle,
+               progress=progress, failure_boundary=boundary.pop("held"))
     log.info("HJ solve (%s, BRT): %d steps, %.1f s in all", accuracy, vf.metadata.get("steps") or -1,
              time.perf_counter() - t0)
-    stability = check_stable(vf.values, l, accuracy)
+    stability = check_stable(vf.values, l_solve, accuracy)
+    rule = ("leaving the grid counts as failure" if outside == "failure"
+            else "leaving the grid ends the run safely; outside the grid not modelled")
     desc = {
-        "answer": ("exact (up to the grid's numerical error)" if exact
-                   else "conservative (sound over-approximation of the BRT)"),
+        "answer": (f"exact (up to the grid's numerical error; {rule})" if exact
+                   else f"conservative (sound over-approximation of the BRT; {rule})"),
+        "outside": boundary,
         "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
         "error": describe_error(error), "controller": getattr(controller, "describe", lambda: str(controller))(),
         "method": how, "horizon_s": T, "forward_times_s": fwd.tolist(),
@@ -260,6 +411,45 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     return Verification(vf, T, bool(exact), desc, cs,
                         problem={"dynamics": dynamics, "controller": controller, "error": error,
                                  "failure": failure, "l": l, "accuracy": accuracy})
+
+
+def _outside_rule(outside, dynamics, grid, l, fwd_times, cs, controller, error, T):
+    """(l the solve starts from, the description's "outside" record) under the rule."""
+    if outside == "exit":
+        return l, {"rule": "exit", "note": OUTSIDE_NOTE["exit"], "marked_nodes": 0, "held": None}
+    n = grid.ndim
+    if cs is not None:
+        src = {"control_set": cs}
+        how = "the control set's boxes (hull over its slices)"
+        box_varies = cs.lo.shape[0] > 1
+    elif controller is not None:
+        src = {"controller": controller, "ebar": error_sup(error, 0.0, T, n)}
+        how = "the corner range over x +- sup of the error bound over [0, T]"
+        box_varies = not as_error(error).time_invariant
+    else:
+        src, how, box_varies = {}, "the actuator limits", False
+    l_aug, fb = outside_failure(dynamics, grid, l, fwd_times, **src)
+    count = int(np.asarray(fb.mask).sum())
+    varies = box_varies or not dynamics.time_invariant(n)
+    rec = {"rule": "failure", "note": OUTSIDE_NOTE["failure"], "marked_nodes": count,
+           "boundary_nodes": int(np.asarray(_boundary_mask(grid)).sum()), "controls": how,
+           "dynamics_times_s": "every saved time" if not dynamics.time_invariant(n) else "time-invariant",
+           # a node whose outflow exists only at some times is failure for the whole horizon: conservative
+           "conservative_in_time": bool(count and varies),
+           "outside_value": float(fb.level), "held": fb}
+    return np.asarray(l_aug), rec
+
+
+def _boundary_mask(grid: Grid):
+    """Nodes on a non-periodic face (*grid.shape)."""
+    m = np.zeros(grid.shape, bool)
+    for axis in range(grid.ndim):
+        if not grid.is_periodic(axis):
+            idx = [slice(None)] * grid.ndim
+            for end in (0, grid.shape[axis] - 1):
+                idx[axis] = end
+                m[tuple(idx)] = True
+    return m
 
 
 def check_stable(values, l, accuracy: str) -> dict:
@@ -290,20 +480,25 @@ def check_stable(values, l, accuracy: str) -> dict:
 
 
 def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0, *, tol: float = 1e-3,
-                   s_max: float = 1024.0, accuracy: str = "very_high", control_set_times=None) -> dict:
+                   s_max: float = 1024.0, accuracy: str = "very_high", control_set_times=None,
+                   outside: str = "failure") -> dict:
     """The largest s with x0 safe under the error bound scaled by s (bisection).
 
     For a monotone analytic law the scale is a traced parameter of one compiled solve
     (the corners are evaluated inside it); for other controllers the control set is
     recomputed for each scale and fed to the same compiled solver (its arrays are
     traced too). A declared monotone law is checked by sampling at scale 1 only (larger
-    scales are not sampled). Returns ``scale``, the bracket ``[safe, unsafe]`` and V(x0) at both ends.
+    scales are not sampled). ``outside``: the rule for leaving the grid, as in verify()
+    (the boundary marking is redone at every scale). Returns ``scale``, the bracket
+    ``[safe, unsafe]`` and V(x0) at both ends.
     """
     from .controllers.analytic import AnalyticController
 
     T = _check_horizon(horizon)
+    check_outside(outside)
     err = as_error(error)
     l = jnp.asarray(failure_on_grid(failure, grid), jnp.float32)
+    fwd_times = np.linspace(0.0, T, 21)  # where time-varying dynamics are sampled for the boundary marking
     x0 = np.asarray(x0, float)
     grid.interpolate(np.zeros(grid.shape), x0)  # raises if x0 is outside the grid
     settings = SolverSettings.with_accuracy(accuracy)
@@ -322,10 +517,15 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
             warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=2)
             controller = dataclasses.replace(controller, monotone=False)
     if isinstance(controller, AnalyticController) and controller.monotone:
+        ebar_sup = jnp.asarray(error_sup(err, 0.0, T, grid.ndim), jnp.float32)
+
         @jax.jit
         def _v(s):
             ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err.scaled(s), n=grid.ndim)
-            vals, _ = solve_values(settings, grid, ham, l, times)
+            # every bound here scales linearly: the sup of the scaled bound is s times the sup
+            l_s, held = (l, None) if outside == "exit" else outside_failure(
+                dynamics, grid, l, fwd_times, controller=controller, ebar=s * ebar_sup)
+            vals, _ = solve_values(settings, grid, ham, l_s, times, failure_boundary=held)
             return grid.interpolate(vals[-1], x0j, out_of_bounds="nan")
 
         v_x0 = lambda s: float(_v(jnp.float32(s)))
@@ -337,7 +537,9 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
         def v_x0(s):
             cs = compute_control_set(controller, err.scaled(float(s)), grid, control_set_times, dynamics=dynamics)
             ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
-            vals, _ = solve_values(settings, grid, ham, l, times)
+            l_s, held = (l, None) if outside == "exit" else outside_failure(dynamics, grid, l, fwd_times,
+                                                                            control_set=cs)
+            vals, _ = solve_values(settings, grid, ham, l_s, times, failure_boundary=held)
             return float(grid.interpolate(vals[-1], x0j, out_of_bounds="nan"))
 
     v0 = v_x0(0.0)

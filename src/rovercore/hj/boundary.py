@@ -3,13 +3,18 @@
 Each condition is a function ``pad(values, width, axis) -> padded`` that adds
 ``width`` ghost nodes on both sides of ``axis``. Schemes pad once per axis and then
 work on whole-array slices (no per-line vmap).
+
+An extrapolated boundary models nothing outside the grid: a characteristic that leaves
+carries the extrapolated values. ``rovercore.verify`` therefore counts leaving as
+failure by default (docs/concepts/domain.md) and pads the marked boundary nodes with
+``failure_ghosts``.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["periodic", "extrapolate", "extrapolate_away_from_zero", "BOUNDARY_CONDITIONS", "take"]
+__all__ = ["periodic", "extrapolate", "extrapolate_away_from_zero", "failure_ghosts", "BOUNDARY_CONDITIONS", "take"]
 
 
 def take(a, start: int, stop: int | None, axis: int):
@@ -55,6 +60,31 @@ def extrapolate_away_from_zero(values, width: int, axis: int):
     left = v0 + jnp.sign(v0) * jnp.abs(v1 - v0) * _ramp(width, axis, values.ndim, values.dtype, reverse=True)
     right = vn + jnp.sign(vn) * jnp.abs(vn - vm) * _ramp(width, axis, values.ndim, values.dtype, reverse=False)
     return jnp.concatenate([left, values, right], axis)
+
+
+def failure_ghosts(pad, lo_mask, hi_mask, level):
+    """``pad`` with failure outside the masked boundary nodes: their ghost nodes read
+    min(v, level), v the node's value and ``level`` (< 0) the outside's depth in V's
+    units. ``lo_mask`` / ``hi_mask``: bool arrays of the values' shape with 1 along the
+    padded axis (the first / last node's face), or None.
+
+    Why not the axis's own extrapolation there: extrapolating away from zero feeds the
+    node's descent back into it through the outflow (V ran away to -170 within one second
+    on a 1-D transport: sound, but it wrecks the gradients near the face).
+    """
+    def padded(values, width: int, axis: int):
+        p = pad(values, width, axis)
+        n = values.shape[axis]
+        m = p.shape[axis]
+        left, right = take(p, 0, width, axis), take(p, m - width, m, axis)
+        lv = jnp.asarray(level, values.dtype)
+        if lo_mask is not None:
+            left = jnp.where(lo_mask, jnp.minimum(take(values, 0, 1, axis), lv), left)
+        if hi_mask is not None:
+            right = jnp.where(hi_mask, jnp.minimum(take(values, n - 1, n, axis), lv), right)
+        return jnp.concatenate([left, values, right], axis)
+
+    return padded
 
 
 BOUNDARY_CONDITIONS = {

@@ -44,7 +44,7 @@ from . import boundary as bc
 from .hamiltonian import Hamiltonian, global_alpha, lax_friedrichs
 from .upwind import MIN_NODES, SCHEMES
 
-__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form"]
+__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form", "FailureBoundary"]
 
 ACCURACY = {
     "low": ("first_order", 1),
@@ -159,13 +159,45 @@ def tube_form(settings: SolverSettings, time_invariant: bool) -> str | None:
     return "variational inequality: V <- min(V, l) after every step (time-varying Hamiltonian)"
 
 
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class FailureBoundary:
+    """Boundary nodes outside which the grid's complement is failure (the ghost nodes of
+    ``boundary.failure_ghosts``); built by ``verification.outside_failure``.
+
+    Attributes:
+        mask: (*grid.shape) bool; entries off the non-periodic faces are ignored.
+        level: the outside's value (< 0, V's units): ghost nodes read min(node, level).
+    """
+
+    mask: object
+    level: object
+
+
+def _held_faces(grid: Grid, fb: "FailureBoundary | None"):
+    """Per axis (lo face mask, hi face mask, level) of a FailureBoundary, or None."""
+    if fb is None:
+        return None
+    mask = jnp.asarray(fb.mask, bool)
+    faces = []
+    for axis, n in enumerate(grid.shape):
+        if grid.is_periodic(axis):
+            faces.append(None)
+        else:
+            faces.append((jax.lax.slice_in_dim(mask, 0, 1, axis=axis), jax.lax.slice_in_dim(mask, n - 1, n, axis=axis),
+                          fb.level))
+    return tuple(faces)
+
+
 def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha, values, direction,
-          restrict: bool):
+          restrict: bool, faces=None):
     """Time derivative of V from the numerical Hamiltonian (one Euler stage); ``restrict``:
-    the BRT's min(H, 0) form."""
+    the BRT's min(H, 0) form; ``faces``: ``_held_faces`` (failure beyond those nodes)."""
     scheme = SCHEMES[settings.upwind]
     left, right = [], []
     for axis, (dx, pad) in enumerate(zip(grid.spacing, settings.boundaries(grid))):
+        if faces is not None and faces[axis] is not None:
+            pad = bc.failure_ghosts(pad, *faces[axis])
         l, r = scheme(values, dx, axis, pad)
         left.append(l)
         right.append(r)
@@ -216,7 +248,8 @@ def neighbourhood_extrema(grid: Grid, v):
 
 
 def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t0, t1,
-            obstacle=None, fixed=None, progress: bool = False, span=None, target=None):
+            obstacle=None, fixed=None, progress: bool = False, span=None, target=None,
+            failure_boundary=None):
     """Integrate V from t0 to t1 (t1 < t0 integrates backward). Traceable.
 
     ``target``: l of the BRT's variational inequality (V <- min(V, l) after every step),
@@ -225,7 +258,9 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
     Hamiltonians, or (None, None, None, pre) with the state-only precomputation; ``progress`` reports each step to the open progress bar.
     ``span``: the whole solve's |T| when [t0, t1] is one of its output intervals (sets the
     default step cap of time-varying Hamiltonians; default |t1 - t0|).
+    ``failure_boundary``: a FailureBoundary (see ``solve``) or None.
     """
+    faces = _held_faces(grid, failure_boundary)
     direction = jnp.sign(t1 - t0).astype(values.dtype)
     rk = settings.rk_order
 
@@ -244,7 +279,7 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
 
     def stage(t, v, h):
         coeffs, alpha, _ = terms(t)
-        return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction, restrict)
+        return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction, restrict, faces)
 
     if settings.max_step is not None:
         cap = jnp.asarray(settings.max_step, values.dtype)
@@ -304,11 +339,12 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
 
 @functools.partial(jax.jit, static_argnames=("settings", "grid", "progress"))
 def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial_values, times,
-                 obstacle=None, progress: bool = False):
+                 obstacle=None, progress: bool = False, failure_boundary=None):
     """Values at every time in ``times`` (shape (len(times), *grid.shape)) and the step count.
 
     Pure and jitted: the Hamiltonian's params and the times are traced, so new values
-    reuse the compiled program, and ``jax.vmap`` over params works.
+    reuse the compiled program, and ``jax.vmap`` over params works. ``failure_boundary``:
+    see ``solve``.
     """
     dtype = jnp.dtype(settings.dtype)
     values = jnp.asarray(initial_values, dtype)
@@ -330,7 +366,7 @@ def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial
     def one_interval(carry, t_pair):
         v, steps = carry
         v, k = advance(settings, grid, ham, x, v, t_pair[0], t_pair[1], obst, fixed, progress,
-                       span=jnp.abs(times[-1] - times[0]), target=target)
+                       span=jnp.abs(times[-1] - times[0]), target=target, failure_boundary=failure_boundary)
         return (v, steps + k), v
 
     pairs = jnp.stack([times[:-1], times[1:]], axis=-1)
@@ -390,7 +426,7 @@ def progress_bar(t0: float, t1: float, enabled: bool, desc: str = "HJ solve"):
 def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: str = "brt",
           accuracy: str = "very_high", *, obstacle=None, settings: SolverSettings | None = None,
           dtype: str = "float32", cfl: float = 0.75, dissipation: str = "local",
-          max_principle: bool = False, progress: bool = True):
+          max_principle: bool = False, progress: bool = True, failure_boundary=None):
     """Solve the HJ PDE and return a ValueFunction.
 
     Args:
@@ -408,6 +444,10 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
         max_principle: bound each step by the old neighbourhood min/max (see SolverSettings;
             off by default: it clips smooth extrema to first order).
         progress: show a progress bar for solves longer than ~2 s.
+        failure_boundary: optional FailureBoundary: boundary nodes of non-periodic axes
+            beyond which the outside is failure (their ghost nodes get
+            ``boundary.failure_ghosts`` instead of the axis's condition); verify() builds
+            it for its default outside="failure" (``verification.outside_failure``).
 
     Returns:
         ValueFunction with values (len(times), *grid.shape).
@@ -424,14 +464,19 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
     ham = dynamics if isinstance(dynamics, Hamiltonian) else dynamics.hamiltonian(grid.ndim)
     v0 = check_grid_array(initial_values, grid, "initial_values")
     obst = None if obstacle is None else check_grid_array(obstacle, grid, "obstacle")
+    fb = failure_boundary
+    if fb is not None and (tuple(np.shape(fb.mask)) != grid.shape or np.shape(fb.level) != ()):
+        raise ValueError(f"failure_boundary needs a mask of the grid's shape {grid.shape} and a scalar level, "
+                         f"got {np.shape(fb.mask)} and {np.shape(fb.level)}")
     traced = isinstance(v0, jax.core.Tracer)
     with progress_bar(float(t[0]), float(t[-1]), progress and not traced) as on:
-        values, steps = solve_values(settings, grid, ham, v0, t, obst, progress=bool(on))
+        values, steps = solve_values(settings, grid, ham, v0, t, obst, progress=bool(on), failure_boundary=fb)
         values = jax.block_until_ready(values)
     scheme = dict(settings.describe(), tube=tube_form(settings, bool(ham.time_invariant)))
     meta = {"grid": grid.describe(), "scheme": scheme, "accuracy": _accuracy_name(settings), "hamiltonian": ham.name,
             "time_invariant_hamiltonian": bool(ham.time_invariant), "steps": int(steps) if not traced else None,
-            "obstacle": obstacle is not None}
+            "obstacle": obstacle is not None,
+            "failure_boundary_nodes": None if fb is None or traced else int(np.asarray(fb.mask).sum())}
     return ValueFunction(values, t, grid, meta)
 
 
