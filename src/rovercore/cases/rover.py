@@ -36,6 +36,12 @@ from ..systems import dubins_car
 
 __all__ = ["RoverConfig", "run", "quick"]
 
+# REFERENCE 2.2: "Leaving the domain is not failure." The rover's problem ends a run that
+# leaves [0, 20] x [-5, 5] safely, so every solve here uses verify(outside="exit"): the
+# boundary stays extrapolated and what happens outside the domain is not modelled (a rover
+# that leaves and would come back into an obstacle is not seen; the problem excludes it).
+OUTSIDE = "exit"
+
 OBSTACLES = ((3.0, 2.0, 1.0), (6.0, -1.0, 0.3), (9.0, 0.8, 0.5), (12.0, -1.5, 0.7), (14.0, 1.0, 0.4),
              (17.0, -0.5, 0.6), (18.5, 1.5, 0.4))
 GOAL = (20.0, 0.0)
@@ -247,7 +253,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             # the longest horizon keeps 21 slices: the worst-case error policy needs V at every time to go
             ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=sets[name], accuracy=cfg.accuracy,
                             max_principle=cfg.max_principle,
-                            progress=cfg.progress, saved_slices=21 if T == T_max else 2)
+                            progress=cfg.progress, saved_slices=21 if T == T_max else 2, outside=OUTSIDE)
             vols[name][f"{T:.1f}"] = ver.volume(0.0)
             vers[(name, T)] = ver
         cache.record(timings, f"brts_{name}", t0, cfg.progress)
@@ -287,7 +293,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
         cs_exact = rc.control_set(table, err, grid, cs_times, dynamics=dyn, progress=cfg.progress,
                                   table_bound="exact")
         exact_brt = rc.verify(dyn, table, err, grid, failure, T_max, control_set=cs_exact, accuracy=cfg.accuracy,
-                              max_principle=cfg.max_principle, progress=cfg.progress, saved_slices=21)
+                              max_principle=cfg.max_principle, progress=cfg.progress, saved_slices=21,
+                              outside=OUTSIDE)
         del cs_exact
         cache.record(timings, "exact_range_brt", t0, cfg.progress)
         t0 = time.perf_counter()
@@ -359,6 +366,8 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
             "brt_not_falsified", "margin", "candidates_not_confirmed", "replay_margin")
     summary = {
         "grid": grid.describe(), "table_grid": tg.describe(), "accuracy": cfg.accuracy,
+        "outside": "exit: leaving the domain is not failure (REFERENCE 2.2); the boundary is extrapolated and "
+                   "nothing outside the domain is modelled",
         "max_principle": cfg.max_principle, "brt_volume": vols, "nn_mse": nn_report.get("val_mse"), "nn_training": nn_report,
         "mc": {**{k: rep_mc[k] for k in keys}, "samples": cfg.mc_samples, "method": mc.method,
                "snapshots_falsified": {str(k): int(mc.falsified_at(k).sum()) for k in mc.snapshots}},
@@ -530,7 +539,8 @@ def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accu
     from ..verification import to_arrays
 
     return to_arrays(rc.verify(dynamics, controller, error, grid, l_off, float(tau), control_set=control_set,
-                               accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11))
+                               accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11,
+                               outside=OUTSIDE))
 
 
 def _first(mask):
@@ -698,7 +708,7 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     T_on = max(cfg.horizons)
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
                    max_principle=cfg.max_principle,
-                   progress=False, saved_slices=2)
+                   progress=False, saved_slices=2, outside=OUTSIDE)
     # the lights-on BRT is the new failure set, inflated by the grid's numerical error (one
     # cell diagonal x |grad V|, the margin of the soundness reports): err towards "unsafe"
     from ..value import node_gradient

@@ -22,6 +22,14 @@ T = 0.5 ... 2.5 s and 5 s by:
 
 One HJ solve per method covers all horizons: the problem is time-invariant, so the
 BRT for horizon T is {V(x, time to go T) <= 0} of the longest solve.
+
+Leaving the grid: the comparison's problem is the rover's Dubins car with one obstacle
+(REFERENCE 2.3 "Same Dubins car"; 2.2: "Leaving the domain is not failure"), and its
+peers compute the set that reaches the obstacle (NNV and immrax propagate the obstacle
+backward; leaving the domain is no failure to them either). So the HJ solves use
+verify(outside="exit"): the boundary is extrapolated and nothing outside the domain is
+modelled. Counting the exit as failure would add every state that can leave within T
+to the BRT and compare a different set with the published volumes.
 """
 
 from __future__ import annotations
@@ -185,7 +193,7 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
         t0 = time.perf_counter()
         ver = rc.verify(dyn, net, err, grid, l, T_max, times=fwd, control_set=cs, accuracy=cfg.accuracy,
                         saved_slices=int(round(T_max / 0.25)) + 1 if name == "rovercore" else 2,
-                        progress=cfg.progress)
+                        progress=cfg.progress, outside="exit")
         timings[f"hj_{name}_s"] = time.perf_counter() - t0
         masks[name] = {T: np.asarray(ver.brt(T_max - T)) for T in horizons}
         vers[name] = ver
@@ -256,6 +264,8 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
                       "nnv": [PUBLISHED[T][1] for T in sorted(PUBLISHED)]},
         "obstacle_cylinder_volume": float(np.pi * cfg.obstacle[2] ** 2 * (cfg.hi[2] - cfg.lo[2])),
         "grid": grid.describe(), "cell_volume": cv, "accuracy": cfg.accuracy,
+        "outside": "exit: leaving the domain is not failure (REFERENCE 2.2 / 2.3, and the set-based peers' "
+                   "problem); the HJ boundary is extrapolated, nothing outside the domain is modelled",
         "scheme": ", ".join(f"{k} {v}" for k, v in vers["rovercore"].description["scheme"].items()),
         "answers": {**answers, "immrax": "conservative (set-based over-approximation)",
                     "falsified": "proven unsafe (lower bound on the true BRT)"},

@@ -42,6 +42,13 @@ __all__ = ["TaxiNetConfig", "run", "taxi_law", "taxi_law_2d", "problem", "synthe
 
 DEG = math.pi / 180.0
 
+# The grid's heading (and crosstrack) range is a truncation, not part of the problem: the
+# loop can turn past it, and what it does there is not modelled. So every solve here
+# (verify, max_safe_scale, the design sweep's own solves) counts leaving the grid as
+# failure, verify()'s sound default.
+OUTSIDE = ("failure: leaving the grid (heading beyond its theta range, crosstrack beyond its p_x range) counts as "
+           "failure, in every solve of the study (the range is a truncation of the problem, not one of its rules)")
+
 
 def taxi_law(xhat, p):
     """u = tan(clip(a p_x_hat + b theta_hat, +-phi_max)) for (p_x, p_y, theta); p = (a, b, phi_max)."""
@@ -130,7 +137,14 @@ def error_box(config: TaxiNetConfig, ndim: int, bound=None) -> BoxError:
 
 
 def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
-    """A jitted (bound (2,), gains (2,)) -> V(x0): bound and gains traced, one compile."""
+    """A jitted (bound (2,), gains (2,)) -> V(x0): bound and gains traced, one compile.
+
+    Leaving the grid counts as failure, as in verify()'s default (the theta range is a
+    truncation, not part of the problem): the boundary nodes where the loop can flow out
+    are marked with the traced gains' corner range over the traced bound
+    (``verification.outside_failure``)."""
+    from ..verification import outside_failure
+
     dyn, ctrl, grid, failure, x0 = problem(config, grid_shape=grid_shape)
     settings = SolverSettings.with_accuracy(config.accuracy)
     l = jnp.asarray(failure, jnp.float32)
@@ -143,7 +157,9 @@ def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
         e = jnp.stack([bound[0], bound[1]]) if nd == 2 else jnp.stack([bound[0], 0.0 * bound[0], bound[1]])
         c = ctrl.with_params(jnp.stack([gains[0], gains[1], jnp.float32(config.phi_max)]))
         ham = closed_loop_hamiltonian(dyn, config.horizon, controller=c, error=BoxError(e), n=nd)
-        vals, _ = solve_values(settings, grid, ham, l, times)
+        # the bound is constant in time and the dynamics time-invariant: one time suffices
+        l_aug, fb = outside_failure(dyn, grid, l, [0.0], controller=c, ebar=e)
+        vals, _ = solve_values(settings, grid, ham, l_aug, times, failure_boundary=fb)
         return grid.interpolate(vals[-1], x0j, out_of_bounds="nan")
 
     return v
@@ -206,7 +222,7 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
     fail = failure_fn(config)
     summary = {"x0": list(config.x0), "gains": list(config.gains), "grid": grid.describe(),
                "reduction": "2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
-               "accuracy": config.accuracy, "horizon_s": config.horizon}
+               "accuracy": config.accuracy, "horizon_s": config.horizon, "outside": OUTSIDE}
     v_fn = value_at_x0_fn(config)
     gains = jnp.asarray(config.gains, jnp.float32)
     v_of_bound = lambda b: float(v_fn(jnp.asarray(b, jnp.float32), gains))
@@ -364,9 +380,12 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
     feedback = (a_vals[:, None] != 0) & (b_vals[None, :] != 0)
     i, j = np.unravel_index(np.nanargmax(np.where(feedback, V, -np.inf)), V.shape)
     v_orig = float(v_fn(bj, jnp.asarray(config.gains, jnp.float32)))
+    best = {"a": float(a_vals[i]), "b": float(b_vals[j]), "value_x0": float(V[i, j])}
+    if not V[i, j] > 0:
+        best["note"] = "no feedback controller of the sweep is safe at this bound (the largest V(x0) is <= 0)"
     return {"a": a_vals.tolist(), "b": b_vals.tolist(), "value_x0": V.tolist(), "bound": [float(x) for x in bound],
-            "coverage": config.design_coverage, "grid": list(config.design_grid),
-            "best": {"a": float(a_vals[i]), "b": float(b_vals[j]), "value_x0": float(V[i, j])},
+            "coverage": config.design_coverage, "grid": list(config.design_grid), "outside": OUTSIDE,
+            "best": best,
             "best_rule": "largest V(x0) among controllers with a != 0 and b != 0 (zero gains ignore an "
                          "estimate; (0, 0) is open loop)",
             "original": {"a": config.gains[0], "b": config.gains[1], "value_x0": v_orig},
@@ -397,6 +416,9 @@ def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
         py_hat = py[:-1]
         out[name] = {"a": g[0], "b": g[1], "value_x0": float(ver.at(x0)),
                      "leaves_runway": bool(r.collided and r.confirmed), "replay_min_l": r.replay_min_l,
+                     # the worst-case rollout can turn past the grid's heading range, which the
+                     # verification counts as failure (the rollout itself checks the runway only)
+                     "leaves_grid": bool(not np.all(np.asarray(grid.in_domain(jnp.asarray(r.x, jnp.float32))))),
                      "t": r.times.tolist(), "px": r.x[:, 0].tolist(), "py": py.tolist(),
                      "px_hat": r.x_hat[:, 0].tolist(), "py_hat": py_hat.tolist(),
                      "theta": r.x[:, 1].tolist(), "theta_hat": r.x_hat[:, 1].tolist()}

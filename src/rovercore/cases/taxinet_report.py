@@ -130,11 +130,13 @@ def html(out, config, summary) -> str:
         design = (f"<h2>Robust design</h2><p>V(x0) over {len(d['a'])} x {len(d['b'])} gains at coverage "
                   f"{d['coverage']} (bound {d['bound'][0]:.3f} m, {d['bound'][1]:.4f} rad), on a "
                   f"{d['grid'][0]}x{d['grid'][1]} grid. Safest: a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, "
-                  f"V(x0) = {d['best']['value_x0']:.3f} m. Original (a = {d['original']['a']}, "
+                  f"V(x0) = {d['best']['value_x0']:.3f} m{' (' + esc(d['best']['note']) + ')' if 'note' in d['best'] else ''}. "
+                  f"Original (a = {d['original']['a']}, "
                   f"b = {d['original']['b']}): V(x0) = {d['original']['value_x0']:.3f} m.</p>")
         for name, r in summary.get("trajectories", {}).items():
+            grid_note = "; it leaves the grid's state range" if r.get("leaves_grid") else ""
             design += (f"<p>{esc(name)} (a = {r['a']:.4f}, b = {r['b']:.3f}): V(x0) = {r['value_x0']:.3f}; worst-case "
-                       f"rollout {'leaves the runway' if r['leaves_runway'] else 'stays on the runway'}.</p>")
+                       f"rollout {'leaves the runway' if r['leaves_runway'] else 'stays on the runway'}{grid_note}.</p>")
     msc = ""
     if "max_safe_coverage" in summary:
         msc = f"<p>Largest safe coverage: <b>{summary['max_safe_coverage']}</b> "
@@ -154,6 +156,7 @@ def html(out, config, summary) -> str:
 |p_x| ≥ {config.half_width} m; x0 = {tuple(config.x0)}; horizon {config.horizon} s.</p>
 <p><b>What is exact:</b> {esc(summary['answer'])}. Grid {summary['grid']['shape']} ({esc(summary['reduction'])}),
 accuracy {esc(summary['accuracy'])} (WENO5 + TVD-RK3 for very_high), BRT mode.</p>
+<p><b>Leaving the grid:</b> {esc(summary.get('outside', 'not recorded'))}.</p>
 <p>Errors: {esc(summary.get('error_source', ''))}. Coverage definition: {esc(summary.get('coverage_definition', 'n/a'))}.</p>
 {warn}
 <table><tr><th>coverage</th><th>e_px (m)</th><th>e_theta (rad)</th><th>V(x0)</th><th>verdict</th></tr>{rows}</table>
