@@ -39,8 +39,12 @@ def test_taxinet_bad_option_is_a_clear_error():
 def test_2d_reduction_agrees_with_3d():
     base = dict(bound=(2.0, 0.1), progress=False, design=False)
     v2 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 41), **base))["value_x0"][0]
-    # 3-D grid: same p_x, theta resolution; p_y is irrelevant away from its boundary
-    v3 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 11, 41), **base))["value_x0"][0]
+    # 3-D grid: same p_x, theta resolution; p_y is irrelevant away from its boundary. Leaving
+    # the grid counts as failure (every p_y = hi node flows out), so the p_y range reaches
+    # well past the 100 m any trajectory from x0 can travel in 20 s and past the scheme's
+    # numerical reach on top of that (on [100, 250] the face lowered V(x0) by 0.17)
+    cfg3 = taxinet.TaxiNetConfig(grid=(51, 21, 41), lo=(-11.0, 100.0, -0.49), hi=(11.0, 400.0, 0.49), **base)
+    v3 = taxinet.run(cfg3)["value_x0"][0]
     assert v3 == pytest.approx(v2, abs=1e-3)
 
 
@@ -72,7 +76,10 @@ def test_real_data_path_and_keys(quick_run):
     assert res["bounds"][-1][0] == pytest.approx(3.71, abs=0.01)
     assert res["bounds"][-1][1] == pytest.approx(np.deg2rad(7.18), abs=1e-3)
     d = res["design"]
-    assert set(d) >= {"a", "b", "value_x0", "best"} and set(d["best"]) == {"a", "b", "value_x0"}
+    assert set(d) >= {"a", "b", "value_x0", "best"} and set(d["best"]) - {"note"} == {"a", "b", "value_x0"}
+    # the note says so exactly when no feedback controller of the sweep is safe
+    assert ("note" in d["best"]) == (d["best"]["value_x0"] <= 0)
+    assert d["outside"].startswith("failure") and res["outside"].startswith("failure")
     assert np.array(d["value_x0"]).shape == (len(d["a"]), len(d["b"]))
 
 
@@ -133,13 +140,17 @@ def test_design_value_equals_a_single_verification(quick_run):
 def test_worst_case_rollouts_match_verdicts(quick_run):
     cfg, res, out = quick_run
     # beyond the coarse grid's numerical error (a few tenths of a metre here) the verdict is
-    # decided, and the worst-case rollout leaves the runway exactly when V(x0) < 0
+    # decided, and the worst-case rollout leaves the runway or the grid (which the
+    # verification counts as failure) exactly when V(x0) < 0
     decided = {name: tr for name, tr in res["trajectories"].items() if abs(tr["value_x0"]) > 0.5}
     assert decided, "no trajectory with a decided verdict: the check would test nothing"
+    lo, hi = np.asarray(cfg.lo)[[0, 2]], np.asarray(cfg.hi)[[0, 2]]
     for name, tr in decided.items():
         unsafe = tr["value_x0"] < 0
-        assert tr["leaves_runway"] == unsafe, name
-        assert (np.abs(np.array(tr["px"])).max() >= cfg.half_width) == unsafe, name
+        assert (tr["leaves_runway"] or tr["leaves_grid"]) == unsafe, name
+        assert (np.abs(np.array(tr["px"])).max() >= cfg.half_width) == tr["leaves_runway"], name
+        x = np.stack([tr["px"], tr["theta"]], 1)
+        assert bool(((x < lo) | (x > hi)).any()) == tr["leaves_grid"], name
 
 
 def test_report_figures_and_json_written(quick_run):

@@ -7,6 +7,10 @@ cell, like the rover's MPC, and an error box that grows with time). hj_reachabil
 given the same boxes through its own Dynamics interface (its optimal control and its
 dissipation bound read them at the node and forward time), so the comparison checks
 that verify() solves this PDE, not that the boxes are right (test_table_range does).
+
+The problem is the rover's (obstacle only: leaving the domain is not failure) and
+hj_reachability extrapolates at the boundary, so verify() runs with outside="exit", the
+same boundary: the comparison is of the two solvers on one PDE.
 """
 
 import jax
@@ -113,7 +117,7 @@ def test_table_closed_loop_with_a_fixed_box_matches_hj_reachability():
     grid, ctrl, dyn, _, _ = problem()
     err = rc.BoxError([0.2, 0.2, 0.04])
     cs = rc.control_set(ctrl, err, grid, None, dynamics=dyn, progress=False, table_bound="exact")
-    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="very_high", progress=False)
+    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="very_high", progress=False, outside="exit")
     # hj_reachability reads the one slice at every time
     both = rc.ControlSet(jnp.stack([cs.lo[0]] * 2), jnp.stack([cs.hi[0]] * 2), jnp.asarray([0.0, T]), True, "copy")
     # a time-invariant Hamiltonian: verify() solves the min(H, 0) form, as hj does
@@ -130,7 +134,7 @@ def test_table_closed_loop_under_growing_error_matches_hj_reachability(accuracy)
     grid, ctrl, dyn, err, cs = problem()
     # the table really switches inside the error boxes: some nodes get the full range
     assert float(np.mean((np.asarray(cs.lo[-1]) < -0.9) & (np.asarray(cs.hi[-1]) > 0.9))) > 0.02
-    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy=accuracy, progress=False)
+    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy=accuracy, progress=False, outside="exit")
     assert ver.value.metadata["scheme"]["tube"].startswith("variational inequality")
     ours = np.asarray(ver.value.values[-1])
     q50, q99, worst, masks = _compare(ours, hj_solve(grid, cs, accuracy))
@@ -151,7 +155,7 @@ def test_restricted_tube_is_larger_under_growing_error():
     it holds clearly more nodes than the variational inequality verify() solves (the
     restricted form is the tube of the system allowed to stop, so it contains ours)."""
     grid, ctrl, dyn, err, cs = problem()
-    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="low", progress=False)
+    ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="low", progress=False, outside="exit")
     ours = np.asarray(ver.value.values[-1]) <= 0
     restricted = hj_solve(grid, cs, "low", form="restricted") <= 0
     assert int((ours & ~restricted).sum()) <= 5
