@@ -37,12 +37,17 @@ def _failure(x):
 
 
 def _verify(lo_fn, hi_fn):
+    # The closed forms are of the unbounded line and the runs they check go down, towards
+    # failure, never leaving the grid; so leaving the grid (the upper face x = 4, where
+    # u = 0.5 flows out) is not counted as failure (outside="exit"): it would redirect the
+    # V-steered runs to that face, away from the closed forms' paths.
     grid = rc.Grid([-2.5], [4.0], [261])  # wide enough below 0 that no run leaves it
     dyn = rc.ControlAffineDynamics(_f0, _G, [-1.0], [1.0])
     x = grid.axes[0]
     cs = ControlSet(jnp.asarray(lo_fn(x), jnp.float32)[None, :, None], jnp.asarray(hi_fn(x), jnp.float32)[None, :, None],
                     jnp.zeros(1), exact=True, method="given")
-    ver = rc.verify(dyn, None, rc.BoxError([0.0]), grid, _failure, T, control_set=cs, progress=False)
+    ver = rc.verify(dyn, None, rc.BoxError([0.0]), grid, _failure, T, control_set=cs, progress=False,
+                    outside="exit")
     return grid, ver
 
 
@@ -84,7 +89,8 @@ def test_the_dynamics_see_the_forward_time():
     dyn = rc.ControlAffineDynamics(lambda x, t: jnp.full(1, -0.5 * t, x.dtype), _G, [-1.0], [1.0])
     n = grid.shape[0]
     cs = ControlSet(jnp.full((1, n, 1), -1.0), jnp.full((1, n, 1), 0.5), jnp.zeros(1), exact=True, method="given")
-    ver = rc.verify(dyn, None, rc.BoxError([0.0]), grid, _failure, T, control_set=cs, progress=False)
+    ver = rc.verify(dyn, None, rc.BoxError([0.0]), grid, _failure, T, control_set=cs, progress=False,
+                    outside="exit")  # as _verify: the closed form is of the unbounded line
     x0 = np.array([[1.2], [2.0], [3.5]])
     m = consistency.inclusion_reach(ver, x0, progress=False)
     np.testing.assert_allclose(m, x0[:, 0] - T - T ** 2 / 4, atol=1e-4)
