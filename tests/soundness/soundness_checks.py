@@ -1,4 +1,4 @@
-"""The harness's three checks; each returns a list of violations (strings, empty = none).
+"""The harness's four checks; each returns a list of violations (strings, empty = none).
 
 (a) ``control_set_violations``: boxes of ``rovercore.control_set`` (and the set verify()
     used) at every grid node against clip(pi(x + e)) for e at the corners of ebar(t) and at
@@ -10,6 +10,9 @@
     by ``replay`` below (SciPy's DOP853 on the problem's float64 twin, e and d piecewise
     constant, u = clip(pi(x(t) + e_k)) in the right-hand side), reaches l <= 0, and each
     piece is admissible against ebar sampled densely inside it.
+(d) ``value_bound_violations``: every falsifier's signal from every start, replayed on the
+    twin (the unbounded space), has min l while in the grid >= V(x0) - (local margin + replay
+    margin), and V(x0) <= that margin if it reaches failure anywhere (where V is finite).
 
 The replay follows the contract's loop model: pieces t_k = k dt, K = ceil(T / dt) (1e-9
 relative slack), the last piece ending at T exactly.
@@ -86,11 +89,12 @@ def outside_brt_violations(problem: Problem, ver, runs: dict) -> list[str]:
 
 
 # ------------------------------------------------------------------------- (c) replay
-def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int = 4):
+def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int = 4, path: list | None = None):
     """Replay one witness on the twin: returns (min l over piece ends and ``interior`` instants
     inside every piece, the same over piece ends only, edges of the pieces).
 
-    errors (K, n), disturbances (K, k) or None (no disturbance acts).
+    errors (K, n), disturbances (K, k) or None (no disturbance acts). ``path``, if given, gets
+    every sampled state (n,) appended in time order (x0 first).
     """
     T = problem.horizon
     K = errors.shape[0]
@@ -101,6 +105,8 @@ def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int 
     u_lo, u_hi = problem.u_lo, problem.u_hi
     l_ends = [l(x)]
     l_all = [l(x)]
+    if path is not None:
+        path.append(x.copy())
     for k in range(K):
         t0, t1 = float(edges[k]), float(edges[k + 1])
         if t1 <= t0:
@@ -115,6 +121,8 @@ def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int 
         x = sol.y[:, -1]
         l_ends.append(l(x))
         l_all.extend(l(y) for y in sol.y.T)
+        if path is not None:
+            path.extend(sol.y.T[1:])
     return float(min(l_all)), float(min(l_ends)), edges
 
 
@@ -202,3 +210,86 @@ def replay_violations(problem: Problem, runs: dict, max_replays: int = 6, seed: 
                 out.append(f"{name}: witness from x0 = {x0.tolist()}: " + "; ".join(probs)
                            + (f" [{out_note}]" if out_note else ""))
     return out, replayed
+
+
+# ------------------------------------------------------------------------- (d) V bounds min l
+def local_margin(ver, states) -> np.ndarray:
+    """soundness_report's margin rule at the states (B, n) -> (B,): one cell diagonal times
+    |grad V| (V's node gradient at t = 0 interpolated there); 0 where there is no gradient."""
+    from rovercore.value import node_gradient
+
+    vf = ver.value
+    g = np.asarray(vf.grid.interpolate(node_gradient(vf.grid, np.asarray(vf._slice(-ver.horizon))),
+                                       np.asarray(states, np.float32), out_of_bounds="nan"))
+    m = math.hypot(*vf.grid.spacing) * np.linalg.norm(g, axis=-1)
+    return np.where(np.isfinite(m), m, 0.0)
+
+
+def value_bound_violations(problem: Problem, ver, runs: dict, interior: int = 2) -> tuple[list[str], int]:
+    """(d): V(x0) bounds from below what every admissible trajectory from x0 does. Each
+    falsifier's signal from each start is replayed on the twin, on the unbounded space, and
+    wherever V(x0) is finite it must satisfy, with margin = the local margin (soundness_report's
+    rule) + the falsifier's replay margin:
+
+    - V(x0) <= m_in + margin, m_in = min l over the samples before the trajectory first leaves
+      the grid (all of them if it stays): the grid's problem sees that part of the trajectory,
+      whatever it does on leaving, so V is a lower bound of it;
+    - V(x0) <= margin if the unbounded trajectory reaches min l <= -replay margin, inside the
+      grid or beyond it: a state whose trajectory fails is in the BRT, whatever the grid's
+      boundary rule (this is what outside="exit" breaks).
+
+    Beyond the grid V bounds no l (the grid does not see it), so no quantitative bound there.
+    Every start is replayed on the twin (the library's ``replay_min_l`` is NaN where the
+    falsifier saw no candidate, and the twin shares no code with it); a replay that fails (NaN)
+    is reported. Exits are detected at the samples (``interior`` per piece): an exit and return
+    between two samples is missed. Returns the violations and the (falsifier, start) pairs
+    compared."""
+    out, compared = [], 0
+    lo, hi = np.asarray(problem.grid.lo, float), np.asarray(problem.grid.hi, float)
+    v = np.asarray(ver.at(np.asarray(problem.states, np.float32), 0.0, out_of_bounds="nan"), float)
+    margin = local_margin(ver, problem.states)
+    for name, res in runs.items():
+        errors = np.asarray(res.errors)
+        if errors.ndim != 3 or errors.shape[0] != len(res.states):
+            out.append(f"{name}: no error signals for the {len(res.states)} starts (errors shape {errors.shape})")
+            continue
+        if not np.allclose(np.asarray(res.states, float), np.asarray(problem.states, float)):
+            out.append(f"{name}: the falsifier's states are not the problem's")
+            continue
+        has_d = problem.dynamics.Gd is not None
+        dist = getattr(res, "disturbances", None)
+        if has_d and (dist is None or np.asarray(dist).ndim != 3):
+            dist = np.zeros((len(res.states), errors.shape[1], int(np.asarray(problem.dynamics.d_lo).size)))
+        rm = float(getattr(res, "replay_margin", 0.0))
+        worst = []
+        for b in np.flatnonzero(np.isfinite(v)):
+            x0 = np.asarray(res.states[b], float)
+            d = np.asarray(dist)[b] if has_d else None
+            path = []
+            m_all, _, _ = replay(problem, x0, errors[b], d, res.dt, interior=interior, path=path)
+            compared += 1
+            if not np.isfinite(m_all):
+                worst.append((np.inf, f"x0 = {x0.tolist()}: the twin's replay failed (NaN)"))
+                continue
+            X = np.asarray(path)
+            off = np.flatnonzero(np.any((X < lo) | (X > hi), axis=1))
+            inside = X if off.size == 0 else X[:off[0]]
+            m_in = min(problem.twin.l(y) for y in inside) if len(inside) else np.inf
+            tol = margin[b] + rm
+            where = "stays in the grid" if off.size == 0 else "leaves the grid"
+            gap_in = v[b] - tol - m_in  # > 0: a trajectory inside the grid below the lower bound
+            gap_fail = (v[b] - tol) if m_all <= -rm else -np.inf  # > 0: a failing trajectory from V > 0
+            if gap_in > 0:
+                worst.append((gap_in, f"x0 = {x0.tolist()} ({where}): min l in the grid {m_in:.5g} < V {v[b]:.5g} "
+                                      f"- margin {tol:.4g} (by {gap_in:.4g})"))
+            elif gap_fail > 0:
+                worst.append((gap_fail, f"x0 = {x0.tolist()} ({where}): the unbounded replay fails (min l "
+                                        f"{m_all:.5g}; in the grid {m_in:.5g}) but V = {v[b]:.5g} > margin {tol:.4g} "
+                                        f"(falsifier min l {float(res.min_l[b]):.5g})"))
+        if worst:
+            worst.sort(key=lambda w: -w[0])
+            out.append(f"{name}: {len(worst)} of {int(np.isfinite(v).sum())} starts go below V beyond the margin "
+                       f"(answer {ver.description.get('answer')}; outside rule "
+                       f"{ver.description.get('outside', {}).get('rule')}); worst: "
+                       + "; ".join(w[1] for w in worst[:3]))
+    return out, compared

@@ -6,8 +6,15 @@ first, then every number. Any kind can be forced by keyword (the fast subset doe
 was forced and what was drawn is in ``Problem.describe()``, which every failure message
 carries, so ``make_problem(**problem.kinds, seed=problem.seed)`` rebuilds it exactly.
 
-Every problem lives on [-2, 2]^n with the failure set outside a ball of radius r:
-l(x) = (r^2 - |x|^2) / (2 r) (about the distance to the sphere near it, in state units).
+Every problem lives on the grid [-2, 2]^n. Its failure set is one of two kinds:
+- ``failure="outer_ball"`` (the default, never drawn: the seeds' draws predate the kind):
+  outside a ball of radius r <= 1.6, l(x) = (r^2 - |x|^2) / (2 r) (about the distance to the
+  sphere near it, in state units); the grid's faces lie inside the failure set.
+- ``failure="beyond_face"``: the half-space x_0 >= c with c in [2.05, 2.3], just beyond the
+  upper x_0 face, l(x) = c - x_0 (> 0 on the whole grid), and a constant push b_0 in
+  [1.5, 2.5] towards that face. Trajectories leave the grid through it and reach failure
+  only on the unbounded space, where the twin integrates: the family exercises verify()'s
+  outside="failure" rule (outside="exit" calls them safe).
 The drift is linear and unstable (A has eigenvalues with positive real part), so the
 bounded control has to work against it and the error and disturbance can defeat it: the
 BRT is neither empty nor everything.
@@ -42,6 +49,7 @@ HORIZONS = (0.3, 0.4, 0.5, 0.345)  # 0.345 s: not a multiple of dt, the last pie
 GRID_NODES = {1: (41,), 2: (31, 31)}
 LOOKUP_LO, LOOKUP_H, LOOKUP_N = -3.0, 1.0, 7  # the lookup law's entries at -3, -2, ..., 3
 LO, HI = -2.0, 2.0
+FAILURES = ("outer_ball", "beyond_face")
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -195,7 +203,7 @@ class Problem:
     error: Any
     failure: Callable
     horizon: float
-    states: np.ndarray  # (24, n) falsifier starts: 20 in the safe set, 4 in the rest of the grid
+    states: np.ndarray  # (24, n) falsifier starts (see make_problem: where depends on the failure kind)
     control_set_times: np.ndarray | None  # verify's control-set times (time-varying bounds)
     twin: Twin = field(repr=False)
 
@@ -231,6 +239,7 @@ def draw_kinds(rng) -> dict:
 def make_problem(seed: int, **forced) -> Problem:
     rng = np.random.default_rng(seed)
     kinds = draw_kinds(rng)
+    kinds["failure"] = "outer_ball"  # not drawn: the draws of every seed stay as they were
     unknown = set(forced) - set(kinds)
     if unknown:
         raise ValueError(f"unknown kinds {sorted(unknown)}; the kinds are {sorted(kinds)}")
@@ -239,7 +248,13 @@ def make_problem(seed: int, **forced) -> Problem:
         kinds["activation"] = str(rng.choice(ACTIVATIONS))
     if kinds["law"] != "mlp":
         kinds["activation"] = None
+    if kinds["failure"] not in FAILURES:
+        raise ValueError(f"failure={kinds['failure']!r}; the kinds of failure set are {FAILURES}")
     n, m, T = kinds["n"], kinds["m"], kinds["horizon"]
+    beyond = kinds["failure"] == "beyond_face"
+    # the family's own numbers come from a second stream, so the main draws stay the seed's
+    rng_f = np.random.default_rng([seed, 2])
+    push, c_face = float(rng_f.uniform(1.5, 2.5)), float(rng_f.uniform(2.05, 2.3))
     f32 = lambda a: jnp.asarray(np.asarray(a, float), jnp.float32)
 
     # dynamics: x' = A x (+ b) + B u (+ D d), A unstable
@@ -257,6 +272,9 @@ def make_problem(seed: int, **forced) -> Problem:
         p.update(a1=rng.uniform(0.2, 0.6), w=rng.uniform(4.0, 12.0), c=rng.uniform(3.0, 10.0),
                  g1=rng.uniform(0.2, 0.5))
         p["b"] = rng.uniform(0.5, 1.5, n) * rng.choice([-1.0, 1.0], n)  # strong, but only early
+    if beyond:
+        p["b"] = np.asarray(p["b"], float).copy()
+        p["b"][0] = push  # towards the upper x_0 face (in tv: b e^{-c t}, early in the horizon)
     umax = rng.uniform(0.8, 1.5, m)
     dyn_kw = {}
     if kinds["disturbance"]:
@@ -332,25 +350,39 @@ def make_problem(seed: int, **forced) -> Problem:
         numbers.update(bump_b0=b0, bump_b1=b1)
 
     r = float(rng.uniform(1.2, 1.6))
-    numbers["r"] = r
-
-    def failure(x):
-        return (r * r - jnp.sum(x * x)) / (2.0 * r)
-
-    l_np = lambda x: float((r * r - np.dot(x, x)) / (2.0 * r))
     grid = rc.Grid([LO] * n, [HI] * n, GRID_NODES[n])
-    # 20 starts in the safe set |x| < r (their witnesses need a trajectory, which the replay
-    # integrates) and 4 in the rest of the grid (already failed: their own witnesses)
-    if n == 1:
-        inside = np.linspace(-0.97 * r, 0.97 * r, 20) + rng.uniform(-0.02, 0.02, 20)
-        outside = rng.uniform(r + 0.02, 1.95, 4) * rng.choice([-1.0, 1.0], 4)
-        states = np.concatenate([inside, outside])[:, None]
+    if beyond:
+        numbers.update(c_face=c_face, push=push)
+
+        def failure(x):
+            return c_face - x[0]
+
+        l_np = lambda x: float(c_face - x[0])
+        # 24 starts, all in the grid and safe for l: 12 spread over it, 12 near the upper x_0
+        # face, where the push carries trajectories out of the grid towards x_0 = c
+        spread = rng.uniform(-1.9, 1.9, (12, n))
+        near = rng.uniform(-1.9, 1.9, (12, n))
+        near[:, 0] = rng.uniform(1.4, 1.98, 12)
+        states = np.concatenate([spread, near])
     else:
-        ang, rad = rng.uniform(0, 2 * np.pi, 20), r * np.sqrt(rng.uniform(0.0, 0.97, 20))
-        inside = np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
-        outside = rng.uniform(-1.95, 1.95, (64, 2))
-        outside = outside[np.linalg.norm(outside, axis=1) > r][:4]
-        states = np.concatenate([inside, outside])
+        numbers["r"] = r
+
+        def failure(x):
+            return (r * r - jnp.sum(x * x)) / (2.0 * r)
+
+        l_np = lambda x: float((r * r - np.dot(x, x)) / (2.0 * r))
+        # 20 starts in the safe set |x| < r (their witnesses need a trajectory, which the replay
+        # integrates) and 4 in the rest of the grid (already failed: their own witnesses)
+        if n == 1:
+            inside = np.linspace(-0.97 * r, 0.97 * r, 20) + rng.uniform(-0.02, 0.02, 20)
+            outside = rng.uniform(r + 0.02, 1.95, 4) * rng.choice([-1.0, 1.0], 4)
+            states = np.concatenate([inside, outside])[:, None]
+        else:
+            ang, rad = rng.uniform(0, 2 * np.pi, 20), r * np.sqrt(rng.uniform(0.0, 0.97, 20))
+            inside = np.stack([rad * np.cos(ang), rad * np.sin(ang)], -1)
+            outside = rng.uniform(-1.95, 1.95, (64, 2))
+            outside = outside[np.linalg.norm(outside, axis=1) > r][:4]
+            states = np.concatenate([inside, outside])
     cs_times = None if bound == "box" else np.linspace(0.0, T, 11)
     twin = Twin(_twin_dynamics(p, tv), pi, ebar, l_np)
     return Problem(int(seed), kinds, tuple(sorted(forced)), numbers, grid, dynamics, controller, error, failure,

@@ -1,7 +1,9 @@
-"""Soundness harness: random small problems, each checked three ways (see soundness_checks.py).
+"""Soundness harness: random small problems, each checked four ways (see soundness_checks.py).
 
 Default suite: the problems of FAST (chosen to cover the kinds in a few seconds each).
-``-m slow``: seeds 0 .. SLOW_PROBLEMS - 1, every kind drawn from the seed.
+``-m slow``: seeds 0 .. SLOW_PROBLEMS - 1, every kind drawn from the seed (failure set outside a
+ball), and seeds SLOW_PROBLEMS .. SLOW_PROBLEMS + SLOW_BEYOND - 1 with failure="beyond_face"
+(failure beyond the grid's upper x_0 face, the rest drawn).
 A failure message starts with the problem's description, whose first words rebuild it:
 ``make_problem(seed=..., ...)`` from tests/soundness/soundness_problems.py.
 """
@@ -22,20 +24,26 @@ import rovercore as rc
 from rovercore import falsify
 from rovercore.bounds.interval import UnsupportedPrimitive
 
-from soundness_checks import control_set_violations, outside_brt_violations, replay, replay_violations
-from soundness_problems import ACTIVATIONS, BOUNDS, LAWS, Problem, make_problem, twin_bound
+from soundness_checks import (control_set_violations, outside_brt_violations, replay, replay_violations,
+                               value_bound_violations)
+from soundness_problems import ACTIVATIONS, BOUNDS, FAILURES, LAWS, Problem, make_problem, twin_bound
 
-CHECKS = ("control_sets", "outside_brt", "replay")
+CHECKS = ("control_sets", "outside_brt", "replay", "value_bound")
 SLOW_PROBLEMS = 200
+SLOW_BEYOND = 40
 
 # the fast subset: a few problems that between them cover 1-D / 2-D, one / two controls,
 # every bound, both kinds of dynamics, a disturbance, a table, an MLP and a non-monotone law
+BEYOND = dict(seed=105, n=1, m=1, law="monotone_tanh", bound="box", dynamics="ti", disturbance=False, horizon=0.3,
+              failure="beyond_face")
 FAST = [
     dict(seed=101, n=1, m=1, law="monotone_linear", bound="box", dynamics="ti", disturbance=False, horizon=0.3),
     dict(seed=102, n=1, m=2, law="sin", bound="growing_start", dynamics="tv", disturbance=True, horizon=0.345),
     dict(seed=103, n=2, m=1, law="table", bound="growing", dynamics="ti", disturbance=True, horizon=0.3),
     dict(seed=104, n=1, m=1, law="mlp", activation="tanh", bound="callable", dynamics="tv", disturbance=False,
          horizon=0.3),
+    # failure just beyond the upper face, a push towards it: verify's outside="failure" rule
+    BEYOND,
 ]
 
 # batch: the falsifiers pad every chunk of states to their batch size; the default (256, 2048)
@@ -123,8 +131,10 @@ def _run_check(c: Case, P: Problem, check: str) -> str:
                 found += control_set_violations(P, c.verification.control_set, "verify's control set", P.seed + 1)
         elif check == "outside_brt":
             found = outside_brt_violations(P, c.verification, c.runs)
-        else:
+        elif check == "replay":
             found, replayed = replay_violations(P, c.runs, seed=P.seed)
+        else:
+            found, compared = value_bound_violations(P, c.verification, c.runs)
     except UnsupportedPrimitive as exc:
         # issue 26 item 3 allows a clear refusal naming the primitive; it must be one, not a crash
         if "primitive" not in str(exc):
@@ -137,11 +147,12 @@ def _run_check(c: Case, P: Problem, check: str) -> str:
     if check == "control_sets":
         return f"{P.grid.size if hasattr(P.grid, 'size') else int(np.prod(P.grid.shape))} nodes"
     falsified = {k: int(np.sum(r.falsified)) for k, r in c.runs.items()}
-    return f"falsified {falsified}" + (f"; {replayed} witnesses integrated" if check == "replay" else "")
+    return (f"falsified {falsified}" + (f"; {replayed} witnesses integrated" if check == "replay" else "")
+            + (f"; {compared} (falsifier, start) pairs compared" if check == "value_bound" else ""))
 
 
 def _id(spec: dict) -> str:
-    return "-".join(str(spec[k]) for k in ("seed", "n", "m", "law", "bound", "dynamics") if k in spec)
+    return "-".join(str(spec[k]) for k in ("seed", "n", "m", "law", "bound", "dynamics", "failure") if k in spec)
 
 
 def _params(specs):
@@ -154,7 +165,9 @@ def test_fast_subset(spec, check):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("spec, check", _params([{"seed": s} for s in range(SLOW_PROBLEMS)]))
+@pytest.mark.parametrize("spec, check", _params([{"seed": s} for s in range(SLOW_PROBLEMS)]
+                                                + [{"seed": s, "failure": "beyond_face"}
+                                                   for s in range(SLOW_PROBLEMS, SLOW_PROBLEMS + SLOW_BEYOND)]))
 def test_random_problem(spec, check):
     run_check(spec, check)
 
@@ -165,6 +178,7 @@ def test_fast_subset_covers_the_kinds():
     assert {k["n"] for k in kinds} == {1, 2} and {k["m"] for k in kinds} == {1, 2}
     assert set(BOUNDS) <= {k["bound"] for k in kinds}
     assert {k["dynamics"] for k in kinds} == {"ti", "tv"} and {k["disturbance"] for k in kinds} == {True, False}
+    assert {k["failure"] for k in kinds} == set(FAILURES)
     laws = {k["law"] for k in kinds}
     assert {"table", "mlp"} <= laws and laws & {"sin", "pwl", "lookup", "square"} and laws & {"monotone_linear",
                                                                                                 "monotone_tanh"}
@@ -191,7 +205,7 @@ def test_twins_match_the_library(seed):
     """The replay integrates the twin: it must be the same problem as the library's."""
     for law in LAWS:
         P = make_problem(seed, law=law, bound=BOUNDS[seed % 4], dynamics="tv" if seed % 2 else "ti",
-                         disturbance=True)
+                         disturbance=True, failure=FAILURES[(seed // 2) % 2])
         rng = np.random.default_rng(seed)
         for _ in range(5):
             x = rng.uniform(-1.9, 1.9, P.n)
@@ -248,3 +262,35 @@ def test_outside_brt_check_catches_a_brt_computed_for_a_smaller_bound():
     adv = falsify.adversarial(P.dynamics, P.controller, rc.BoxError([1.5]), P.failure, P.states, P.horizon,
                               progress=False, **FALSIFIER_OPTIONS["adversarial"])
     assert outside_brt_violations(P, ver, {"adversarial": adv})
+
+
+def test_value_bound_check_catches_a_brt_computed_for_a_smaller_bound():
+    """(d)'s negative control: V of perfect perception is no lower bound of the trajectories a
+    larger error box allows; the check must see trajectories below it."""
+    P = make_problem(9, n=1, m=1, law="monotone_linear", bound="box", dynamics="ti", disturbance=False,
+                     horizon=0.5)
+    ver = rc.verify(P.dynamics, P.controller, rc.BoxError([0.0]), P.grid, P.failure, P.horizon, progress=False)
+    adv = falsify.adversarial(P.dynamics, P.controller, rc.BoxError([1.5]), P.failure, P.states, P.horizon,
+                              progress=False, **FALSIFIER_OPTIONS["adversarial"])
+    found, compared = value_bound_violations(P, ver, {"adversarial": adv})
+    assert compared == len(P.states) and found and "go below V" in found[0]
+    # the quantitative bound itself, not only the sign: trajectories that stay in the grid
+    assert "(stays in the grid): min l in the grid" in found[0]
+
+
+def test_beyond_face_family_is_caught_with_outside_exit():
+    """The beyond_face family exercises the outside rule: on the fast subset's problem, the
+    default verify() passes (b) and (d) (the fast subset checks it), while outside="exit" (the
+    extrapolated boundary: trajectories that leave count as safe) breaks (d) against the twin's
+    unbounded replays, and (b) against the falsifiers' confirmed witnesses."""
+    c = case(tuple(sorted(BEYOND.items())))
+    P = c.problem
+    assert P.kinds["failure"] == "beyond_face" and all(P.twin.l(x) > 0 for x in np.asarray(P.states, float))
+    exit_ = rc.verify(P.dynamics, P.controller, P.error, P.grid, P.failure, P.horizon, outside="exit",
+                      control_set_times=P.control_set_times, progress=False)
+    assert not exit_.brt().any()  # l > 0 on the whole grid: the extrapolated boundary sees no failure
+    found, compared = value_bound_violations(P, exit_, c.runs)
+    assert compared and found, "outside='exit' should put V above the unbounded trajectories' min l"
+    assert "(leaves the grid): the unbounded replay fails" in found[0]
+    assert outside_brt_violations(P, exit_, c.runs)
+    assert value_bound_violations(P, c.verification, c.runs)[0] == []
