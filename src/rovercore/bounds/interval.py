@@ -60,22 +60,22 @@ def _refuse(name: str, why: str = "has no interval rule") -> UnsupportedPrimitiv
 
 # ---------------------------------------------------------------- helpers
 
-def _top(dtype):
+def _extreme(dtype, top: bool):
+    """The largest (``top``) or smallest value of a dtype: the identity of a running min / max."""
     dtype = np.dtype(dtype)
     if dtype == np.bool_:
-        return True
+        return top
     if jnp.issubdtype(dtype, jnp.integer):
-        return jnp.iinfo(dtype).max
-    return jnp.inf
+        return jnp.iinfo(dtype).max if top else jnp.iinfo(dtype).min
+    return jnp.inf if top else -jnp.inf
+
+
+def _top(dtype):
+    return _extreme(dtype, True)
 
 
 def _bottom(dtype):
-    dtype = np.dtype(dtype)
-    if dtype == np.bool_:
-        return False
-    if jnp.issubdtype(dtype, jnp.integer):
-        return jnp.iinfo(dtype).min
-    return -jnp.inf
+    return _extreme(dtype, False)
 
 
 def _is_float(x) -> bool:
