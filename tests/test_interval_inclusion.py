@@ -302,3 +302,15 @@ def test_error_sup_of_a_callable_written_with_stack():
     dense = np.array([[0.1 + 0.05 * t, 0.2 * abs(np.sin(3.0 * t))] for t in ts]).max(0)
     assert np.all(sup >= dense - 1e-6)
     assert np.all(sup <= dense + 0.05)  # 32 sub-intervals: close to the sampled sup
+
+
+def test_a_product_of_one_variable_with_itself_is_a_square():
+    # x * x traced as mul of one variable: its enclosure is [0, 1] on [-1, 1] (the corner
+    # products of independent copies give [-1, 1]), so x / (1 + x * x) has finite bounds
+    lo, hi = interval_bounds(lambda x: x * x, jnp.asarray([-1.0]), jnp.asarray([1.0]))
+    assert float(lo[0]) <= 0.0 and abs(float(lo[0])) < 1e-6 and 1.0 <= float(hi[0]) < 1.0 + 1e-5
+    lo, hi = interval_bounds(lambda x: x / (1.0 + x * x), jnp.asarray([-1.0]), jnp.asarray([1.0]))
+    assert np.isfinite(lo[0]) and np.isfinite(hi[0]) and float(lo[0]) <= -0.5 and float(hi[0]) >= 0.5
+    lo, hi = interval_bounds(lambda x: jnp.atleast_1d(x[0] * x[1]), jnp.asarray([-1.0, -1.0]),
+                             jnp.asarray([1.0, 1.0]))
+    assert float(lo[0]) <= -1.0 and float(hi[0]) >= 1.0  # two variables: still the corner products

@@ -529,6 +529,11 @@ def _exact_rule(eqn, ins, points):
     if name == "mul":
         if _is_bool(lows[0]):
             raise _refuse(name, "on booleans has no interval rule")
+        a, b = eqn.invars
+        if a is b and not hasattr(a, "val"):
+            # x * x of one variable is a square (>= 0): the corner products of two independent
+            # copies would give [-1, 1] for x in [-1, 1], and a divisor 1 + x * x would contain 0
+            return [_square(ins[0])]
         return [_mul(*ins)]
     if name == "div":
         return [_div(*ins)]
