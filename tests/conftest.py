@@ -4,8 +4,15 @@ import shutil
 import tempfile
 
 import pytest
+from hypothesis import settings
 
 from rovercore.programs import persistent_compilation_cache
+
+# CI runs the property tests derandomized (the same examples every run, no example database),
+# so a submission's result does not depend on the draw; locally they explore new examples
+settings.register_profile("ci", derandomize=True, database=None)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 SHARED = pathlib.Path(__file__).resolve().parents[1].parent / "shared"
 
