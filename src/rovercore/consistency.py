@@ -63,7 +63,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     t_k, h_k): carry (x, alive), output (l(x_new) while inside, else inf; x_new; u at the
     piece's start)."""
     from .dynamics import piece_schedule
-    from .rollout import saved_slice_indices
+    from .rollout import saved_slice_indices, worst_disturbance
 
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
@@ -128,11 +128,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
         u = jnp.where(p @ G > 0, u_lo, u_hi)
         out = dyn.f0(y, s, *args) + G @ u
         if dyn.Gd is not None:
-            Gd = dyn.Gd(y, s, *args)
-            c = p @ Gd
-            lo_d, hi_d = jnp.asarray(dyn.d_lo), jnp.asarray(dyn.d_hi)
-            d = jnp.where(c >= 0, lo_d, hi_d) if dyn.disturbance == "min" else jnp.where(c >= 0, hi_d, lo_d)
-            out = out + Gd @ d
+            out = out + dyn.Gd(y, s, *args) @ worst_disturbance(dyn, p, y, s)
         return out, u, inside(y)
 
     def piece(grads, lo, hi, carry, inp):

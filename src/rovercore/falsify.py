@@ -416,11 +416,6 @@ def _uniform_pm1(base, k, n):
     return (c >> 8).astype(jnp.float32) * jnp.float32(2.0 / 16777216.0) - 1.0
 
 
-def _ebar_schedule(error, K, dt, n):
-    """The admissible half-widths (K, n) of the K pieces of K dt s (``admissible_bounds``)."""
-    return jnp.asarray(admissible_bounds(error, piece_schedule(K * float(dt), dt), n))
-
-
 _D_SALT = 0x68E31DA4  # separates the disturbance stream from the error stream of one rollout
 
 

@@ -322,8 +322,6 @@ def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, control
     A verification loaded from disk (``rovercore.load``) has no live problem: pass it back
     as ``dynamics=``, ``controller=``, ``error=``, ``failure=`` (the ones it was computed
     with; given ones override the live problem's)."""
-    from . import falsify
-
     given = {"dynamics": dynamics, "controller": controller, "error": error, "failure": failure}
     prob = {**(verification.problem or {}), **{k: v for k, v in given.items() if v is not None}}
     missing = [k for k in given if prob.get(k) is None]
