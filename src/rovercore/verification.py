@@ -158,6 +158,9 @@ def outside_failure(dynamics, grid: Grid, l, times, *, control_set: ControlSet |
     if times.ndim != 1 or times.size == 0 or not np.all(np.isfinite(times)):
         raise ValueError(f"outside_failure: times must be finite forward times (s), got {times.tolist()}")
     ts = [float(t) for t in times] if not dynamics.time_invariant(n) else [float(times[0])]
+    if control_set is not None:  # the hull over all slices, once for every face
+        hull_lo = jnp.min(jnp.asarray(control_set.lo, dtype), axis=0)
+        hull_hi = jnp.max(jnp.asarray(control_set.hi, dtype), axis=0)
     marked = jnp.zeros(grid.shape, bool)
     for axis in range(n):
         if grid.is_periodic(axis):
@@ -165,8 +168,8 @@ def outside_failure(dynamics, grid: Grid, l, times, *, control_set: ControlSet |
         for end, sign in ((0, -1.0), (grid.shape[axis] - 1, 1.0)):
             xf = tuple(jax.lax.slice_in_dim(c, end, end + 1, axis=axis) for c in x)
             if control_set is not None:
-                lo = jax.lax.slice_in_dim(jnp.min(jnp.asarray(control_set.lo, dtype), axis=0), end, end + 1, axis=axis)
-                hi = jax.lax.slice_in_dim(jnp.max(jnp.asarray(control_set.hi, dtype), axis=0), end, end + 1, axis=axis)
+                lo = jax.lax.slice_in_dim(hull_lo, end, end + 1, axis=axis)
+                hi = jax.lax.slice_in_dim(hull_hi, end, end + 1, axis=axis)
                 U = ([lo[..., j] for j in range(lo.shape[-1])], [hi[..., j] for j in range(hi.shape[-1])])
             elif controller is not None:
                 lo, hi, _, _ = corner_range(controller.one, xf, jnp.asarray(ebar, dtype), u_lo_lim, u_hi_lim)

@@ -380,10 +380,10 @@ def refute_monotone(controller, grid: Grid, ebars, u_lo, u_hi, *, max_nodes: int
         lo, hi, _, _ = corner_range(controller.one, x, jnp.asarray(e, jnp.float32), u_lo, u_hi)
         lo, hi = np.asarray(lo), np.asarray(hi)
         offs = np.concatenate([np.zeros((1, grid.ndim)), rng.uniform(-1, 1, (samples, grid.ndim))]) * e
+        tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
         for o in offs:
             pts = (states + o).astype(np.float32)
             u = np.asarray(law(jnp.asarray(pts)))
-            tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
             bad = (u < lo - tol) | (u > hi + tol)
             if np.any(bad):
                 i, j = np.argwhere(bad)[0]
