@@ -365,7 +365,7 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
             policies along rollouts, which need V at every time to go).
         outside: what leaving the grid through a non-periodic face means.
             "failure" (default, sound whatever the problem): it counts as reaching the
-            failure set (``outside_failure``: l <- min(l, 0) at the boundary nodes where
+            failure set (``outside_failure``: l <- min(l, -max l) at the boundary nodes where
             the loop can flow out). "exit": leaving ends the run safely, for problems
             whose own rule says so; the boundary is extrapolated and nothing outside the
             grid is modelled. See docs/concepts/domain.md.
