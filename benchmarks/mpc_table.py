@@ -30,7 +30,7 @@ def main():
 
     import rovercore as rc
     from rovercore.cases import rover
-    from rovercore.controllers.mpc import RoverMPC
+    from rovercore.cases.rover.mpc import RoverMPC
 
     mpc = RoverMPC(obstacles=rover.OBSTACLES)
     grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [args.n] * 3, periodic_dims=2)

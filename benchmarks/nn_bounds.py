@@ -33,7 +33,7 @@ def trained_net(seed=0, n_states=500_000, epochs=150, cache_dir="runs/cache"):
     (500,000 random states; cosine learning-rate decay). Cached by its recipe."""
     from rovercore.cases import cache
     from rovercore.controllers.mlp import MLPController
-    from rovercore.controllers.mpc import RoverMPC
+    from rovercore.cases.rover.mpc import RoverMPC
     from rovercore.controllers.training import fit_mlp
 
     mpc = RoverMPC(obstacles=((16.0, 0.0, 1.0),), margin=0.5)

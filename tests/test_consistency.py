@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import rovercore as rc
-from rovercore import consistency
+from rovercore.cases.rover import consistency
 from rovercore.bounds.control_set import ControlSet
 from rovercore.falsify import Falsification
 from rovercore.value import ValueFunction

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import rovercore as rc
-from rovercore import cpu_rollouts, errors, falsify
+from rovercore import falsify, perception as errors
+from rovercore.cases.rover import mc_kernel as cpu_rollouts
 from rovercore.failure_sets import Discs
 from rovercore.systems import dubins_car
 

@@ -294,7 +294,7 @@ def test_refused_primitives_with_constant_inputs_are_evaluated():
 
 
 def test_error_sup_of_a_callable_written_with_stack():
-    from rovercore.errors import error_sup
+    from rovercore.perception import error_sup
 
     err = lambda t: jnp.stack([0.1 + 0.05 * t, 0.2 * jnp.abs(jnp.sin(3.0 * t))])
     sup = error_sup(err, 0.0, 1.0, 2)

@@ -8,7 +8,7 @@ import pytest
 
 import rovercore as rc
 from rovercore.cases import rover
-from rovercore.controllers.mpc import RoverMPC
+from rovercore.cases.rover.mpc import RoverMPC
 
 
 def test_mpc_is_deterministic_across_batchings_and_matches_scipy():

@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("immrax")
 
-from rovercore import setbased  # noqa: E402
+from rovercore.cases.set_comparison import setbased  # noqa: E402
 from rovercore.controllers import MLPController  # noqa: E402
 from rovercore.grid import Grid  # noqa: E402
 from rovercore.systems import dubins_car  # noqa: E402
@@ -116,7 +116,7 @@ def test_immrax_boxes_contain_sampled_backward_closed_loop_trajectories():
 
 def test_cells_plus_box_control_set_is_the_intersection_and_sound():
     import rovercore as rc
-    from rovercore.errors import BoxError
+    from rovercore.perception import BoxError
 
     net = relu_net(5, hidden=(16, 16))
     grid = Grid([0.0, -2.0, -np.pi], [4.0, 2.0, np.pi], (11, 11, 10), periodic_dims=2)

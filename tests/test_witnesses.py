@@ -11,7 +11,8 @@ from scipy.integrate import solve_ivp
 
 import rovercore as rc
 from rovercore import dynamics as dynmod
-from rovercore import errors, falsify
+from rovercore import falsify
+from rovercore import perception as errors
 from rovercore.rollout import counterexample, rollout
 
 

@@ -6,7 +6,7 @@ from . import bounds
 from .bounds import ControlSet, control_set
 from .controllers import AnalyticController, MLPController, TabulatedController
 from .dynamics import ControlAffineDynamics
-from .errors import BoxError, ErrorSamples, GrowingBoxError
+from .perception import BoxError, ErrorSamples, GrowingBoxError
 from .grid import Grid
 from .hj import Hamiltonian, SolverSettings, solve
 from .value import ValueFunction

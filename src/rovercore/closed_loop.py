@@ -135,7 +135,7 @@ def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control
     if (control_set is None) == (controller is None):
         raise ValueError("give exactly one of control_set and controller")
     if controller is not None:
-        from .errors import as_error
+        from .perception import as_error
         if not getattr(controller, "monotone", False):
             raise ValueError("only monotone analytic laws have their control set evaluated in the solve; "
                              "compute a ControlSet first for other controllers")

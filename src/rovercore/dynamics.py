@@ -85,7 +85,7 @@ def admissible_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
     """The half-widths (K, n), float32, an error held over piece k may use:
     ``errors.error_inf`` over [t_k, t_{k+1}] rounded down to float32, so |e_k| <= this box
     is admissible at every instant of the piece (float32 signals included)."""
-    from .errors import as_error, error_bound, error_inf
+    from .perception import as_error, error_bound, error_inf
 
     err = as_error(error)
     if err.time_invariant:

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import admissible_bounds, loop_step, piece_schedule
-from .errors import as_error, error_bound
+from .perception import as_error, error_bound
 from .programs import program
 
 __all__ = ["Falsification", "Replay", "monte_carlo", "adversarial", "value_guided", "in_batches",
@@ -506,7 +506,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         return np.asarray(e), (np.asarray(d) if kd else None)
 
     if kernel:
-        from . import cpu_rollouts
+        from .cases.rover import mc_kernel as cpu_rollouts
 
         ebar64 = np.asarray(ebar, np.float64)
         _simulate_signal = lambda x0, e, d: simulate(dynamics, controller, failure, x0, e, dt, d if kd else None,
@@ -616,7 +616,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
 
 def _mc_backend(backend, dynamics, controller, failure, dt) -> bool:
     """True when monte_carlo runs on the numba kernel (see its ``backend``)."""
-    from . import cpu_rollouts
+    from .cases.rover import mc_kernel as cpu_rollouts
 
     if backend not in ("auto", "jax", "numba"):
         raise ValueError(f"backend must be 'auto', 'jax' or 'numba', got {backend!r}")

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import admissible_bounds, loop_step, piece_schedule
-from .errors import as_error
+from .perception import as_error
 from .programs import program
 
 __all__ = ["Rollout", "rollout", "confirm", "counterexample"]

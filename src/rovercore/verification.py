@@ -24,7 +24,7 @@ from .bounds.control_set import control_set as compute_control_set
 from .bounds.control_set import corner_range
 from .closed_loop import closed_loop_hamiltonian
 from .dynamics import box_support
-from .errors import as_error, describe_error, error_bound, error_sup
+from .perception import as_error, describe_error, error_bound, error_sup
 from .grid import Grid
 from .hj.solve import FailureBoundary, SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset

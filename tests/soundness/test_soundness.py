@@ -217,7 +217,7 @@ def test_twins_match_the_library(seed):
             np.testing.assert_allclose(P.twin.f(x, t, u, d), lib, rtol=1e-5, atol=1e-5, err_msg=P.describe())
             np.testing.assert_allclose(P.twin.pi(x), np.asarray(P.controller.one(jnp.asarray(x, jnp.float32)), float),
                                        rtol=1e-5, atol=1e-5, err_msg=P.describe())
-            np.testing.assert_allclose(twin_bound(P, t)[0], rc.errors.error_bound(P.error, t, P.n), rtol=1e-6,
+            np.testing.assert_allclose(twin_bound(P, t)[0], rc.perception.error_bound(P.error, t, P.n), rtol=1e-6,
                                        atol=1e-7, err_msg=P.describe())
             assert P.twin.l(x) == pytest.approx(float(P.failure(jnp.asarray(x, jnp.float32))), abs=1e-5)
 

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import as_error, describe_error, error_bound, error_sup
+from ..perception import as_error, describe_error, error_bound, error_sup
 from ..grid import Grid
 from .window import axis_windows, window_extreme_1d
 

@@ -33,7 +33,7 @@ from ..closed_loop import closed_loop_hamiltonian
 from ..parallel import Unit
 from ..verification import from_arrays
 from ..controllers import AnalyticController
-from ..errors import BoxError, ErrorSamples
+from ..perception import BoxError, ErrorSamples
 from ..grid import Grid
 from ..hj.solve import SolverSettings, solve_values
 from ..systems import taxiing_aircraft, taxiing_aircraft_2d

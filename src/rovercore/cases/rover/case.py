@@ -26,13 +26,13 @@ from dataclasses import asdict, dataclass, replace
 import jax.numpy as jnp
 import numpy as np
 
-from . import cache
-from ..controllers import MLPController, TabulatedController
-from ..controllers.mpc import RoverMPC
-from ..errors import GrowingBoxError
-from ..failure_sets import Discs
-from ..grid import Grid
-from ..systems import dubins_car
+from .. import cache
+from ...controllers import MLPController, TabulatedController
+from .mpc import RoverMPC
+from ...perception import GrowingBoxError
+from ...failure_sets import Discs
+from ...grid import Grid
+from ...systems import dubins_car
 
 __all__ = ["RoverConfig", "run", "quick"]
 
@@ -149,7 +149,7 @@ def _control_set(cfg: RoverConfig, name, ctrl, err, grid, times, dyn, out):
     """(ControlSet, cache hit). The NN's (CROWN per cell + window) is cached by a hash of the
     network, the error, the grid and the times; a table's is recomputed: a few seconds,
     against 800 MB of npz on 100^3 x 100 slices (and its provenance refers to the table)."""
-    from ..bounds.control_set import control_set, from_arrays, to_arrays
+    from ...bounds.control_set import control_set, from_arrays, to_arrays
 
     nn_method, nn_bound = "cells", "crown"
 
@@ -170,8 +170,8 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController):
     the states the NN's own closed loop (perfect estimation) visits, labelled by the table."""
     import jax
 
-    from ..controllers.training import dagger
-    from ..falsify import trajectories
+    from ...controllers.training import dagger
+    from ...falsify import trajectories
 
     key = _key("nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(table.table), cfg.nn_dagger_rounds,
                cfg.nn_dagger_starts, cfg.nn_dagger_epochs, cfg.nn_dagger_horizon, cfg.nn_dagger_failure_weight, cfg.lo, cfg.hi)
@@ -226,7 +226,8 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController):
 
 def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     import rovercore as rc
-    from .. import consistency, falsify
+    from . import consistency
+    from ... import falsify
 
     t_all = time.perf_counter()
     timings = {}
@@ -333,7 +334,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
                                states, best, table, err, cfg.dt)
     cache.record(timings, "solver_model", t0, cfg.progress)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
-    from ..rollout import confirm, rollout
+    from ...rollout import confirm, rollout
 
     t0 = time.perf_counter()
     ces = {}
@@ -399,7 +400,7 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> dict:
     summary["timings"] = timings
     if out is not None:
         os.makedirs(out, exist_ok=True)
-        from . import rover_report as rep
+        from . import report as rep
 
         t0 = time.perf_counter()
         figs = [_figure_brts(out, grid, vers, cfg), _figure_rollouts(out, ces),
@@ -425,7 +426,7 @@ def _solver_path(v, brt: str, states, best, table, err, dt):
     """(summary, paths) of the solver's inclusion from the unfalsified BRT state of v with the
     lowest V, both readings of the boxes, checked against the table's exact range (None when
     every BRT state of the slice was falsified)."""
-    from .. import consistency
+    from . import consistency
 
     vx = np.asarray(v.at(states, 0.0, out_of_bounds="nan"))
     cand = np.flatnonzero((vx <= 0) & ~best.falsified)
@@ -442,7 +443,7 @@ def _solver_path(v, brt: str, states, best, table, err, dt):
 def _exact_range_summary(exact_brt, ver, states, best) -> dict:
     """What the exact-range BRT (a diagnostic) says next to the reported one on the slice,
     given the best of the falsifiers per state."""
-    from .. import falsify
+    from ... import falsify
 
     rep = falsify.soundness_report(exact_brt, best)
     v_rep = np.asarray(ver.at(states, 0.0, out_of_bounds="nan"))
@@ -536,7 +537,7 @@ def _unstable(ver, **tag) -> list[dict]:
 def lights_unit(tau, dynamics, controller, error, grid, l_off, control_set, accuracy, max_principle=False) -> dict:
     """One lights-off horizon tau: the BRT of the lights-on BRT with the error growing from 0."""
     import rovercore as rc
-    from ..verification import to_arrays
+    from ...verification import to_arrays
 
     return to_arrays(rc.verify(dynamics, controller, error, grid, l_off, float(tau), control_set=control_set,
                                accuracy=accuracy, max_principle=max_principle, progress=False, saved_slices=11,
@@ -552,8 +553,8 @@ def perfect_estimation_mission(dyn, ctrl, x0, duration: float, cfg: RoverConfig)
     """A zero-error rollout from x0 split at its mission's end, the first state within the
     goal radius (else the whole run): (rollout, end, reached the goal, collided in the
     mission, collided after it)."""
-    from ..errors import BoxError
-    from ..rollout import rollout
+    from ...perception import BoxError
+    from ...rollout import rollout
 
     r = rollout(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), failure, np.asarray(x0), duration, policy="zero", dt=cfg.dt)
     k_goal = goal_step(r.x, GOAL, cfg.goal_radius)
@@ -597,9 +598,9 @@ def simulate_lights(dyn, ctrl, rate, taus, vers, starts, duration: float, dt: fl
     """
     import jax
 
-    from ..dynamics import loop_step, piece_schedule
-    from ..rollout import corner_signs, worst_error
-    from ..value import node_gradient
+    from ...dynamics import loop_step, piece_schedule
+    from ...rollout import corner_signs, worst_error
+    from ...value import node_gradient
 
     grid = vers[taus[0]].grid
     S = {len(vers[t].value.times) for t in taus}
@@ -703,7 +704,7 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
     ``lights_duration`` s from the six start states with worst-case errors.
     """
     import rovercore as rc
-    from ..errors import BoxError
+    from ...perception import BoxError
 
     T_on = max(cfg.horizons)
     on = rc.verify(dyn, ctrl, BoxError([0.0, 0.0, 0.0]), grid, failure, T_on, accuracy=cfg.accuracy,
@@ -711,13 +712,13 @@ def lights_policy(cfg: RoverConfig, dyn, ctrl, err, grid, cs, out=None, name="ct
                    progress=False, saved_slices=2, outside=OUTSIDE)
     # the lights-on BRT is the new failure set, inflated by the grid's numerical error (one
     # cell diagonal x |grad V|, the margin of the soundness reports): err towards "unsafe"
-    from ..value import node_gradient
+    from ...value import node_gradient
 
     v_on = np.asarray(on.value.values[-1])
     margin = float(np.linalg.norm(grid.spacing)) * np.linalg.norm(node_gradient(grid, v_on), axis=-1)
     l_off = v_on - margin
-    from .. import parallel
-    from ..verification import from_arrays
+    from ... import parallel
+    from ...verification import from_arrays
 
     units = [parallel.Unit(f"lights-{name}-tau{tau:g}", {"tau": float(tau)}) for tau in cfg.lights_taus]
     key = cache.key("rover-lights", name, _fingerprint(ctrl), cfg.error_rate, cfg.grid, cfg.accuracy, cfg.time_slices,

@@ -49,7 +49,7 @@ import numpy as np
 import jax
 import jax.numpy as jnp
 
-from .programs import program
+from ...programs import program
 
 __all__ = ["inclusion_reach", "inclusion_path", "gap_attribution"]
 
@@ -62,8 +62,8 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     end (the RK4 stages' forward times). ``piece`` is the scan body over (idx row, k_cs row,
     t_k, h_k): carry (x, alive), output (l(x_new) while inside, else inf; x_new; u at the
     piece's start)."""
-    from .dynamics import piece_schedule
-    from .rollout import saved_slice_indices, worst_disturbance
+    from ...dynamics import piece_schedule
+    from ...rollout import saved_slice_indices, worst_disturbance
 
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
@@ -162,7 +162,7 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     A trajectory that leaves the grid on a non-periodic axis stops counting there (the
     control set is not defined outside); its minimum is over the part inside.
     """
-    from .falsify import _bar, _padded
+    from ...falsify import _bar, _padded
 
     dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece = _model(verification, failure, dt, box,
                                                                           "inclusion_reach")
@@ -217,9 +217,9 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
     ``max_excess`` over the steps to the minimum (what the path to its lowest l used that the
     closed loop cannot do there).
     """
-    from .bounds import table as tb
-    from .controllers.tabulated import TabulatedController
-    from .errors import error_bound, error_sup
+    from ...bounds import table as tb
+    from ...controllers.tabulated import TabulatedController
+    from ...perception import error_bound, error_sup
 
     if controller is not None and not isinstance(controller, TabulatedController):
         raise ValueError("inclusion_path checks a path against the controller's exact range only for a "

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .grid import Grid
+from ...grid import Grid
 
 __all__ = ["relu_layers", "obstacle_partition", "reach_boxes", "rasterise", "require_immrax"]
 
@@ -181,7 +181,7 @@ def reach_boxes(dynamics, net, ebar, lo, hi, horizon: float, dt: float, *, batch
     P, n = lo.shape
     out_lo = np.empty((P, K + 1, n), np.float32)
     out_hi = np.empty((P, K + 1, n), np.float32)
-    from .falsify import _bar
+    from ...falsify import _bar
 
     bar = _bar((P + batch - 1) // batch, progress, "immrax reachability")
     for s in range(0, P, batch):

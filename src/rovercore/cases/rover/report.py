@@ -11,7 +11,7 @@ import os
 
 import numpy as np
 
-from . import cache
+from .. import cache
 
 __all__ = ["figure_nn", "figure_mc", "figure_lights", "write_results", "write_html"]
 
@@ -198,7 +198,7 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
     """
     import json
 
-    from ..value import grid_dataset, save_dataset
+    from ...value import grid_dataset, save_dataset
 
     saved = {}
     for (name, T), ver in vers.items():

@@ -66,7 +66,7 @@ def available() -> bool:
 
 
 def _is_dubins(dynamics) -> bool:
-    from . import systems
+    from ... import systems
 
     return (getattr(dynamics, "f0", None) is systems._dubins_f0 and getattr(dynamics, "G", None) is systems._dubins_G
             and isinstance(getattr(dynamics, "params", None), dict) and "v" in dynamics.params)
@@ -75,8 +75,8 @@ def _is_dubins(dynamics) -> bool:
 def unsupported_reason(dynamics, controller, failure, dt) -> str | None:
     """None when the kernel implements this problem with pieces of length dt (s; a float or a
     (K,) array of piece lengths), else why not (for errors)."""
-    from .controllers.tabulated import TabulatedController
-    from .failure_sets import Discs
+    from ...controllers.tabulated import TabulatedController
+    from ...failure_sets import Discs
 
     if not _is_dubins(dynamics) or dynamics.Gd is not None:
         return "the dynamics is not the Dubins car (rovercore.systems.dubins_car)"
@@ -372,7 +372,7 @@ _LOCK = threading.Lock()
 def _table(controller) -> np.ndarray:
     """The controller's periodic-padded table (x, y, theta), float32 as stored (read as float64
     in the kernel), kept per controller (``programs.program``'s per-object store)."""
-    from .programs import program
+    from ...programs import program
 
     return program("cpu_rollouts_table", (controller,), (),
                    lambda: np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))

@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass, replace
 import jax.numpy as jnp
 import numpy as np
 
-from . import cache
+from .. import cache
 
 __all__ = ["SetComparisonConfig", "run", "quick", "PUBLISHED", "METHODS"]
 
@@ -98,7 +98,7 @@ def _failure(cfg):
 
 def training_data(cfg: SetComparisonConfig):
     """n_train uniform random states and the single-obstacle MPC's first control (cached)."""
-    from ..controllers.mpc import RoverMPC
+    from ...rover.mpc import RoverMPC
 
     mpc = RoverMPC(obstacles=(tuple(cfg.obstacle),), goal=tuple(cfg.goal), margin=cfg.mpc_margin)
     k = cache.key("set-comparison-data", asdict(mpc), cfg.n_train, cfg.seed, cfg.lo, cfg.hi)
@@ -117,8 +117,8 @@ def network(cfg: SetComparisonConfig, data):
     """The pure ReLU 3-128-128-1 imitation net on the raw state (cached), and its training report."""
     import json
 
-    from ..controllers import MLPController
-    from ..controllers.training import fit_mlp
+    from ...controllers import MLPController
+    from ...controllers.training import fit_mlp
 
     k = cache.key("set-comparison-nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(data["X"]),
                   np.asarray(data["Y"]))
@@ -138,7 +138,7 @@ def network(cfg: SetComparisonConfig, data):
 
 def immrax_masks(cfg, grid, dyn, net, horizons):
     """Rasterised set-based BRTs, one bool mask per horizon, and the partition used."""
-    from .. import setbased
+    from . import setbased
 
     lo0, hi0 = setbased.obstacle_partition(cfg.obstacle[:2], cfg.obstacle[2], cfg.immrax_xy, cfg.immrax_theta,
                                            cfg.lo[2], cfg.hi[2])
@@ -162,10 +162,10 @@ def immrax_masks(cfg, grid, dyn, net, horizons):
 
 def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None) -> dict:
     import rovercore as rc
-    from .. import falsify
-    from ..errors import BoxError
-    from ..grid import Grid
-    from ..systems import dubins_car
+    from ... import falsify
+    from ...perception import BoxError
+    from ...grid import Grid
+    from ...systems import dubins_car
 
     cfg.validate()
     t_all = time.perf_counter()
@@ -290,7 +290,7 @@ def run(cfg: SetComparisonConfig = SetComparisonConfig(), out: str | None = None
 def _save_masks(out, grid, horizons, masks, summary):
     import xarray as xr
 
-    from ..value import save_dataset
+    from ...value import save_dataset
 
     names = ("p_x", "p_y", "theta")
     coords = {"T": np.asarray(horizons)} | {nm: ax for nm, ax in zip(names, grid.axes)}
