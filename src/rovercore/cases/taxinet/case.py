@@ -28,15 +28,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import parallel
-from ..closed_loop import closed_loop_hamiltonian
-from ..parallel import Unit
-from ..verification import from_arrays
-from ..controllers import AnalyticController
-from ..perception import BoxError, ErrorSamples
-from ..grid import Grid
-from ..hj.solve import SolverSettings, solve_values
-from ..systems import taxiing_aircraft, taxiing_aircraft_2d
+from ... import parallel
+from ...closed_loop import closed_loop_hamiltonian
+from ...parallel import Unit
+from ...verification import from_arrays
+from ...controllers import AnalyticController
+from ...perception import BoxError, ErrorSamples
+from ...grid import Grid
+from ...hj.solve import SolverSettings, solve_values
+from ...systems import taxiing_aircraft, taxiing_aircraft_2d
 
 __all__ = ["TaxiNetConfig", "run", "taxi_law", "taxi_law_2d", "problem", "synthetic_errors", "load_errors"]
 
@@ -143,7 +143,7 @@ def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
     truncation, not part of the problem): the boundary nodes where the loop can flow out
     are marked with the traced gains' corner range over the traced bound
     (``verification.outside_failure``)."""
-    from ..verification import outside_failure
+    from ...verification import outside_failure
 
     dyn, ctrl, grid, failure, x0 = problem(config, grid_shape=grid_shape)
     settings = SolverSettings.with_accuracy(config.accuracy)
@@ -214,7 +214,7 @@ def max_safe_coverage(samples: ErrorSamples, v_of_bound, lo: float, hi: float, t
 
 def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict:
     """Run the taxiing study; write a run directory when ``out`` is given. Returns the summary."""
-    from ..verification import verify
+    from ...verification import verify
 
     timings = {}
     t_all = time.perf_counter()
@@ -313,7 +313,7 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict
 
 
 def _scale(config, dyn, ctrl, grid, fail, x0, bound):
-    from ..verification import max_safe_scale
+    from ...verification import max_safe_scale
 
     res = max_safe_scale(dyn, ctrl, error_box(config, grid.ndim, bound), grid, fail, config.horizon, x0,
                          accuracy=config.accuracy)
@@ -344,7 +344,7 @@ def design_unit(config: TaxiNetConfig, bound, gains) -> dict:
 
 def coverage_unit(config: TaxiNetConfig, bound) -> dict:
     """One unit of the coverage sweep: the verification at one error bound, as arrays."""
-    from ..verification import to_arrays, verify
+    from ...verification import to_arrays, verify
 
     dyn, ctrl, grid, _, _ = problem(config)
     return to_arrays(verify(dyn, ctrl, error_box(config, grid.ndim, bound), grid, failure_fn(config),
@@ -394,8 +394,8 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
 
 def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
     """Worst-case true and perceived trajectories from x0 for four controllers."""
-    from ..rollout import confirm, rollout
-    from ..verification import verify
+    from ...rollout import confirm, rollout
+    from ...verification import verify
 
     a_hi = float(min(design["a"]))  # most negative: the highest crosstrack gain
     b_hi = float(min(design["b"]))
@@ -444,7 +444,7 @@ def _default(o):
 
 
 def write_run(out, config, summary, verifications, samples, x0):
-    from . import taxinet_report
+    from . import report as taxinet_report
 
     os.makedirs(out, exist_ok=True)
     saved = {}
