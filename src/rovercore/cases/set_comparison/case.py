@@ -98,7 +98,7 @@ def _failure(cfg):
 
 def training_data(cfg: SetComparisonConfig):
     """n_train uniform random states and the single-obstacle MPC's first control (cached)."""
-    from ...rover.mpc import RoverMPC
+    from ..rover.mpc import RoverMPC
 
     mpc = RoverMPC(obstacles=(tuple(cfg.obstacle),), goal=tuple(cfg.goal), margin=cfg.mpc_margin)
     k = cache.key("set-comparison-data", asdict(mpc), cfg.n_train, cfg.seed, cfg.lo, cfg.hi)
