@@ -27,13 +27,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from .hj.hamiltonian import Hamiltonian
+from .perception import as_error, error_bound, error_inf
 
 __all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4", "PieceSchedule", "piece_schedule",
-           "admissible_bounds", "loop_step"]
+           "admissible_bounds", "loop_step", "disturbance_count", "zero_disturbance"]
 
 
 def rk4(f, x, dt):
-    """One classical Runge-Kutta step of x' = f(x) (NumPy or JAX arrays)."""
+    """One classical Runge-Kutta step of x' = f(x) over dt (s): x of any shape, f(x) of the
+    same shape (NumPy or JAX arrays); returns x(t + dt), same shape."""
     k1 = f(x)
     k2 = f(x + 0.5 * dt * k1)
     k3 = f(x + 0.5 * dt * k2)
@@ -56,6 +58,7 @@ class PieceSchedule:
 
     @property
     def K(self) -> int:
+        """The number of pieces."""
         return len(self.starts)
 
     @property
@@ -70,8 +73,8 @@ class PieceSchedule:
 
 
 def piece_schedule(horizon: float, dt: float) -> PieceSchedule:
-    """K = ceil(T / dt) pieces of [0, T] (a relative slack of 1e-9, so T = 5, dt = 0.01 is
-    500 pieces, not 501), starting at k dt; the last ends at T."""
+    """K = ceil(T / dt) pieces of [0, T] (``horizon`` T and ``dt`` in s; a relative slack of
+    1e-9, so T = 5, dt = 0.01 is 500 pieces, not 501), starting at k dt; the last ends at T."""
     T, dt = float(horizon), float(dt)
     if not (np.isfinite(T) and np.isfinite(dt)) or T <= 0 or dt <= 0:
         raise ValueError(f"the horizon and dt must be finite and > 0, got {horizon} and {dt}")
@@ -82,11 +85,10 @@ def piece_schedule(horizon: float, dt: float) -> PieceSchedule:
 
 
 def admissible_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
-    """The half-widths (K, n), float32, an error held over piece k may use:
-    ``errors.error_inf`` over [t_k, t_{k+1}] rounded down to float32, so |e_k| <= this box
-    is admissible at every instant of the piece (float32 signals included)."""
-    from .perception import as_error, error_bound, error_inf
-
+    """The half-widths (K, n), float32, in state units, an error held over piece k may use:
+    ``perception.error_inf`` over [t_k, t_{k+1}] rounded down to float32, so |e_k| <= this
+    box is admissible at every instant of the piece (float32 signals included). ``error``:
+    any bound ``perception.as_error`` accepts; ``n``: the state dimension."""
     err = as_error(error)
     if err.time_invariant:
         b = np.broadcast_to(error_bound(err, 0.0, n), (schedule.K, n))
@@ -118,8 +120,22 @@ def loop_step(dynamics: "ControlAffineDynamics", control: Callable, x, t, h, e, 
     return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+def disturbance_count(dynamics: "ControlAffineDynamics") -> int:
+    """k, the number of disturbance inputs (the length of ``d_lo``); 0 without ``Gd``."""
+    return 0 if dynamics.Gd is None else int(np.asarray(dynamics.d_lo).shape[0])
+
+
+def zero_disturbance(dynamics: "ControlAffineDynamics"):
+    """The disturbance of a loop that is given none: d = 0 clipped into [d_lo, d_hi], (k,)
+    float32 (a JAX array, traceable), or None without ``Gd``."""
+    if dynamics.Gd is None:
+        return None
+    return jnp.clip(jnp.zeros_like(jnp.asarray(dynamics.d_lo, jnp.float32)), dynamics.d_lo, dynamics.d_hi)
+
+
 def depends_on_time(fn: Callable, n: int, params=None) -> bool:
-    """Whether ``fn(x, t[, params])`` structurally depends on t (a sound over-approximation).
+    """Whether ``fn(x, t[, params])`` (x (n,), t a scalar in s) structurally depends on t (a
+    sound over-approximation: False only when no output can depend on t).
 
     Walks the jaxpr: an output depends on t if any equation on a path from t to it
     consumes it. Higher-order primitives count as depending on all their inputs.
@@ -136,7 +152,8 @@ def depends_on_time(fn: Callable, n: int, params=None) -> bool:
 
 
 def box_support(c, lo, hi, mode: str):
-    """max (mode "max") or min (mode "min") of c * u over u in [lo, hi], elementwise."""
+    """max (mode "max") or min (mode "min") of c * u over u in [lo, hi], elementwise: c, lo and
+    hi broadcast together (scalars or node arrays); the result has their broadcast shape."""
     a, b = c * lo, c * hi
     return jnp.maximum(a, b) if mode == "max" else jnp.minimum(a, b)
 
@@ -207,7 +224,8 @@ class ControlAffineDynamics:
         return () if self.params is None else (self.params,)
 
     def __call__(self, x, u, t=0.0, d=None):
-        """x' for one state, control and (optional) disturbance."""
+        """x' (n,) for one state x (n,), control u (m,), forward time t (s) and optional
+        disturbance d (k,) (ignored without ``Gd``)."""
         out = self.f0(x, t, *self._args()) + self.G(x, t, *self._args()) @ u
         if self.Gd is not None and d is not None:
             out = out + self.Gd(x, t, *self._args()) @ d
@@ -223,6 +241,7 @@ class ControlAffineDynamics:
         return rk4(lambda y: self(y, u, 0.0, d), x, dt)
 
     def with_params(self, params) -> "ControlAffineDynamics":
+        """A copy with ``params`` (the pytree passed to f0, G and Gd) replaced."""
         return replace(self, params=params)
 
     def on_grid(self, fn, x, t):
@@ -233,6 +252,7 @@ class ControlAffineDynamics:
         return out.reshape(out.shape[:-1] + shape)
 
     def time_invariant(self, n: int) -> bool:
+        """Whether none of f0, G, Gd can depend on t (``depends_on_time``), for state dimension n."""
         fns = [self.f0, self.G] + ([self.Gd] if self.Gd is not None else [])
         return not any(depends_on_time(f, n, self.params) for f in fns)
 
