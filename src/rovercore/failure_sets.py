@@ -3,7 +3,7 @@
 ``Discs``: obstacles in the plane, l(x) = min_i (|p - c_i| - r_i) with p = x[:2] (m).
 Outside the discs this is the distance to the nearest one; it is 1-Lipschitz in p
 everywhere (a minimum of 1-Lipschitz functions), which is what lets a rollout that moves
-at speed v stop as soon as l > v * (time left) (``cpu_rollouts``).
+at speed v stop as soon as l > v * (time left) (a Monte Carlo kernel may use this).
 """
 
 from __future__ import annotations
@@ -18,8 +18,14 @@ __all__ = ["Discs"]
 
 @dataclass(frozen=True)
 class Discs:
-    """Disc obstacles ((c_x, c_y, r), ...) in metres; calling it gives l(x) for one state (n >= 2,)
-    (traceable, float32)."""
+    """Disc obstacles in the plane.
+
+    Attributes:
+        discs: ((c_x, c_y, r), ...), centres and radii in m (radii > 0, at least one disc).
+
+    Calling it gives l(x) (m, float32, traceable) for one state x of shape (n,), n >= 2, whose
+    first two components are the position (m); l <= 0 inside a disc.
+    """
 
     discs: tuple[tuple[float, float, float], ...]
 
@@ -39,6 +45,7 @@ class Discs:
         return np.asarray(self.discs, dtype=float)
 
     def __call__(self, x):
+        """l(x) = min_i (|x[:2] - c_i| - r_i) (m), a scalar for one state x (n,)."""
         obs = jnp.asarray(self.discs, jnp.float32)
         # sqrt of the squares: XLA's overflow-safe hypot costs twice as much, for nothing at these scales
         return jnp.min(jnp.sqrt(jnp.square(x[0] - obs[:, 0]) + jnp.square(x[1] - obs[:, 1])) - obs[:, 2])

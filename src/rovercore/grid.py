@@ -82,13 +82,16 @@ class Grid:
     # ------------------------------------------------------------------ geometry
     @property
     def ndim(self) -> int:
+        """Number of axes (the state dimension n)."""
         return len(self.shape)
 
     @property
     def size(self) -> int:
+        """Number of nodes, the product of ``shape``."""
         return int(np.prod(self.shape))
 
     def is_periodic(self, axis: int) -> bool:
+        """Whether axis ``axis`` wraps (hi is the image of lo)."""
         return axis in self.periodic_dims
 
     def wrap(self, x) -> jax.Array:
@@ -131,10 +134,11 @@ class Grid:
             for i, a in enumerate(self.axes))
 
     def with_shape(self, shape: Sequence[int]) -> "Grid":
+        """The same domain and periodic axes with ``shape`` nodes per axis."""
         return Grid(self.lo, self.hi, shape, self.periodic_dims)
 
     def describe(self) -> dict:
-        """JSON-ready description."""
+        """JSON-ready description: lo, hi, shape, periodic_dims and spacing (state units)."""
         return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape),
                 "periodic_dims": list(self.periodic_dims), "spacing": list(self.spacing)}
 

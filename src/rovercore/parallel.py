@@ -12,9 +12,8 @@ A job is a pure function ``fn(**params) -> dict of arrays`` and a list of ``Unit
   when fewer than ``min_cluster_units`` units are left (or the machine has one core),
   else a local cluster. Callers set ``min_cluster_units`` by the weight of a unit: a
   cluster costs a few seconds to start, a compile per worker and the transfer of the
-  shared inputs, which pays off for many heavy units (the 21 x 21 taxiing design sweep
-  ran 1.22x faster on a 2-worker local cluster than in-process on 2 cores, see
-  benchmarks/dask_design_sweep.py) and not for a handful of light ones.
+  shared inputs, which pays off for many heavy units and not for a handful of light ones
+  (docs/results/scale_out.md measures a design sweep both ways).
 
 Whatever runs them, every unit goes through the same ``fn`` and the results are
 written by the calling process, each to ``<run_dir>/units/<name>.npz`` through a
@@ -31,8 +30,10 @@ results across runs.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
+import logging
 import os
 import re
 import time
@@ -40,6 +41,7 @@ import traceback
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm.auto import tqdm
 
 __all__ = ["Unit", "UnitsResult", "UnitFailed", "run_units", "job_key", "describe_scheduler"]
 
@@ -60,7 +62,16 @@ class Unit:
 
 @dataclass(frozen=True)
 class UnitsResult:
-    """``results[name]``: the unit's arrays; ``failed[name]``: {params, error, traceback}."""
+    """What ``run_units`` returns.
+
+    Attributes:
+        results: unit name -> the unit's arrays (dict of numpy arrays), in the units' order.
+        failed: unit name -> {"params", "error", "traceback"} for units that raised after retries.
+        computed: names of the units computed in this run.
+        resumed: names of the units loaded from their files (``resume=True``).
+        timings: total_s, setup_s, compute_sum_s, slowest_unit_s (s) and slowest_unit.
+        scheduler: what ran them ("inprocess", "local" or the scheduler's address).
+    """
 
     results: dict
     failed: dict
@@ -70,13 +81,16 @@ class UnitsResult:
     scheduler: str
 
     def ok(self) -> bool:
+        """True when no unit failed."""
         return not self.failed
 
     def raise_failed(self):
+        """Raise ``UnitFailed`` (naming every failed unit and its parameters) if any failed."""
         if self.failed:
             raise UnitFailed(self.failed)
 
     def report(self) -> dict:
+        """JSON-ready counts, failures (parameters and error text) and timings."""
         return {"units": len(self.results) + len(self.failed), "computed": len(self.computed),
                 "resumed": len(self.resumed), "failed": {k: {"params": _jsonable(v["params"]), "error": v["error"]}
                                                          for k, v in self.failed.items()},
@@ -84,6 +98,8 @@ class UnitsResult:
 
 
 class UnitFailed(RuntimeError):
+    """Units failed after their retries; ``failed`` as in ``UnitsResult.failed``."""
+
     def __init__(self, failed: dict):
         self.failed = failed
         lines = [f"{k} (params {_jsonable(v['params'])}): {v['error']}" for k, v in failed.items()]
@@ -92,8 +108,6 @@ class UnitFailed(RuntimeError):
 
 def _jsonable(obj):
     """Parameters as JSON (arrays as lists, other objects by their repr) for reports and keys."""
-    import dataclasses
-
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return {"__type__": type(obj).__name__, **_jsonable(dataclasses.asdict(obj))}
     if isinstance(obj, dict):
@@ -150,6 +164,8 @@ def _call(fn, params, shared=None):
 
 
 def describe_scheduler(scheduler: str | None) -> str:
+    """The scheduler ``run_units`` would be asked for: ``DASK_SCHEDULER_ADDRESS`` when
+    ``scheduler`` is "auto" (or None) and the variable is set, else ``scheduler`` itself."""
     s = "auto" if scheduler is None else scheduler
     if s == "auto" and os.environ.get("DASK_SCHEDULER_ADDRESS"):
         return os.environ["DASK_SCHEDULER_ADDRESS"]
@@ -157,8 +173,7 @@ def describe_scheduler(scheduler: str | None) -> str:
 
 
 def _client(scheduler, n_workers):
-    import logging
-
+    # deferred: dask.distributed takes seconds to import and only cluster runs need it
     from dask.distributed import Client, LocalCluster
 
     # distributed logs every connection at INFO in this process; keep the terminal for our progress
@@ -195,8 +210,6 @@ def run_units(fn, units, run_dir: str | None = None, *, key: str = "", shared: d
     Returns:
         UnitsResult (failed units do not raise; call ``raise_failed()`` to make them).
     """
-    from tqdm.auto import tqdm
-
     units = list(units)
     names = [u.name for u in units]
     if len(set(names)) != len(names):
@@ -255,6 +268,7 @@ def run_units(fn, units, run_dir: str | None = None, *, key: str = "", shared: d
                 break
             bar.update(1)
     elif todo:
+        # deferred: dask.distributed takes seconds to import and only cluster runs need it
         from dask.distributed import as_completed
 
         client, cluster = _client(sched, n_workers or os.cpu_count() or 1)

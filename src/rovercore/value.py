@@ -9,16 +9,20 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
+import xarray as xr
 
 from .grid import Grid
 
-__all__ = ["ValueFunction", "node_gradient", "atomic_write_dir", "atomic_path"]
+__all__ = ["ValueFunction", "node_gradient", "grid_dataset", "save_dataset", "open_dataset",
+           "load_value_function", "atomic_write_dir", "atomic_path"]
 
 
 def node_gradient(grid: Grid, values) -> np.ndarray:
@@ -60,8 +64,6 @@ class ValueFunction:
         """grad V at every saved slice, (len(times), *grid.shape, ndim) float32 (JAX array),
         by ``node_gradient``; computed once per ValueFunction (the falsifiers, rollouts and
         consistency checks all steer by it)."""
-        import jax.numpy as jnp
-
         return jnp.asarray(np.stack([node_gradient(self.grid, v) for v in self.values]), jnp.float32)
 
     def _slice(self, t) -> Any:
@@ -101,12 +103,15 @@ class ValueFunction:
 
     # ---------------------------------------------------------------- storage
     def to_xarray(self, name: str = "value"):
+        """The values as an ``xarray.Dataset`` (dims time, x0 .. x{n-1}; grid and metadata as JSON
+        attributes), the layout ``save`` writes and ``from_xarray`` reads."""
         ds = grid_dataset(self.grid, {name: np.asarray(self.values)}, time=np.asarray(self.times, float))
         ds.attrs["metadata"] = json.dumps(self.metadata, default=_json_default)
         return ds
 
     @classmethod
     def from_xarray(cls, ds, name: str = "value") -> "ValueFunction":
+        """The ValueFunction held in a dataset written by ``to_xarray``."""
         g = json.loads(ds.attrs["grid"])
         grid = Grid(g["lo"], g["hi"], g["shape"], g["periodic_dims"])
         return cls(np.asarray(ds[name].values), np.asarray(ds["time"].values), grid,
@@ -119,9 +124,16 @@ class ValueFunction:
 
 def grid_dataset(grid: Grid, arrays: dict, time=None):
     """An xarray Dataset of arrays on ``grid`` (dims x0 .. x{n-1}, preceded by "time" when
-    ``time`` (S,) is given), with the grid's description in its attributes."""
-    import xarray as xr
+    ``time`` (S,) is given), with the grid's description in its attributes.
 
+    Args:
+        grid: the Grid the arrays live on.
+        arrays: name -> array of shape (*grid.shape,), or (S, *grid.shape) with ``time``.
+        time: (S,) times (s) of the leading axis, or None for arrays without one.
+
+    Returns:
+        an ``xarray.Dataset`` ready for ``save_dataset``.
+    """
     dims = (() if time is None else ("time",)) + tuple(f"x{i}" for i in range(grid.ndim))
     coords = {} if time is None else {"time": time}
     coords.update({f"x{i}": a for i, a in enumerate(grid.axes)})
@@ -131,6 +143,7 @@ def grid_dataset(grid: Grid, arrays: dict, time=None):
 
 
 def load_value_function(path) -> ValueFunction:
+    """Read a ValueFunction written by ``ValueFunction.save`` (.nc or .zarr)."""
     return ValueFunction.from_xarray(open_dataset(path))
 
 
@@ -154,8 +167,8 @@ def atomic_path(path: str | os.PathLike) -> tuple[str, str]:
 
 
 def atomic_write_dir(tmp: str, final: str) -> None:
-    import shutil
-
+    """Move the finished file or folder ``tmp`` onto ``final``, replacing what was there
+    (a zarr store is a folder, which ``os.replace`` alone cannot put over an existing one)."""
     if os.path.isdir(final):
         shutil.rmtree(final)
     elif os.path.exists(final):
@@ -164,6 +177,8 @@ def atomic_write_dir(tmp: str, final: str) -> None:
 
 
 def save_dataset(ds, path) -> str:
+    """Write an ``xarray.Dataset`` to netCDF (.nc, h5netcdf) or zarr (.zarr) atomically:
+    written under a temporary name beside ``path``, then renamed; returns the final path."""
     final, tmp = atomic_path(path)
     try:
         if final.endswith(".zarr"):
@@ -177,14 +192,13 @@ def save_dataset(ds, path) -> str:
             raise ValueError(f"unknown result format for {final!r}: use a .nc (netCDF) or .zarr path")
     finally:
         if os.path.exists(tmp):
-            import shutil
             shutil.rmtree(tmp, ignore_errors=True) if os.path.isdir(tmp) else os.remove(tmp)
     return final
 
 
 def open_dataset(path):
-    import xarray as xr
-
+    """Load a dataset written by ``save_dataset`` (.nc or .zarr) fully into memory;
+    FileNotFoundError naming the path when there is none."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise FileNotFoundError(f"no saved result at {path!r}")
