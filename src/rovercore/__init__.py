@@ -1,22 +1,60 @@
-"""rovercore: Hamilton-Jacobi verification of perception-based controllers."""
+"""rovercore: Hamilton-Jacobi verification of perception-based controllers.
+
+The public surface: every name below is re-exported from the module that defines it, and the
+subpackages users reach for are attributes of the package. Layers, lowest first (see the docs'
+architecture page): core (grid, dynamics, perception, hj, value, replay, ...), bounds and
+controllers, verification and rollouts, falsify, the case studies, the command line.
+"""
 
 from importlib.metadata import PackageNotFoundError, version as _version
 
-from . import bounds
-from .bounds import ControlSet, control_set
-from .controllers import AnalyticController, MLPController, TabulatedController
-from .dynamics import ControlAffineDynamics
-from .perception import BoxError, ErrorSamples, GrowingBoxError
-from .grid import Grid
-from .hj import Hamiltonian, SolverSettings, solve
-from .value import ValueFunction
-from .verification import Verification, load, max_safe_scale, verify
+from . import bounds as bounds
+from . import controllers as controllers
+from . import dynamics as dynamics
+from . import failure_sets as failure_sets
+from . import falsify as falsify
+from . import hj as hj
+from . import parallel as parallel
+from . import perception as perception
+from . import replay as replay
+from . import rollout as rollout
+from . import systems as systems
+from . import value as value
+from . import verification as verification
+from .bounds import ControlSet as ControlSet
+from .bounds import control_set as control_set
+from .controllers import AnalyticController as AnalyticController
+from .controllers import MLPController as MLPController
+from .controllers import TabulatedController as TabulatedController
+from .dynamics import ControlAffineDynamics as ControlAffineDynamics
+from .grid import Grid as Grid
+from .hj import Hamiltonian as Hamiltonian
+from .hj import SolverSettings as SolverSettings
+from .hj import solve as solve
+from .perception import BoxError as BoxError
+from .perception import ErrorSamples as ErrorSamples
+from .perception import GrowingBoxError as GrowingBoxError
+from .value import ValueFunction as ValueFunction
+from .verification import Verification as Verification
+from .verification import load as load
+from .verification import max_safe_scale as max_safe_scale
+from .verification import verify as verify
 
 try:
     __version__ = _version("rovercore")
-except PackageNotFoundError:  # running from a source tree
+except PackageNotFoundError:  # running from a source tree that was never installed
     __version__ = "0.0.0"
 
-__all__ = ["Grid", "ControlAffineDynamics", "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
-           "BoxError", "GrowingBoxError", "ErrorSamples", "AnalyticController", "TabulatedController", "MLPController", "ControlSet", "control_set",
-           "verify", "max_safe_scale", "load", "Verification", "bounds", "__version__"]
+__all__ = [
+    # problem description
+    "Grid", "ControlAffineDynamics", "BoxError", "GrowingBoxError", "ErrorSamples",
+    # controllers
+    "AnalyticController", "TabulatedController", "MLPController",
+    # control sets, verification, the solver
+    "ControlSet", "control_set", "verify", "max_safe_scale", "load", "Verification",
+    "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
+    # subpackages and modules
+    "bounds", "controllers", "dynamics", "failure_sets", "falsify", "hj", "parallel", "perception",
+    "replay", "rollout", "systems", "value", "verification",
+    "__version__",
+]
