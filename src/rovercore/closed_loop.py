@@ -24,9 +24,11 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .bounds.control_set import ControlSet, corner_range, pair_index
+from .bounds.control_set import ControlSet, pair_index
+from .bounds.range import corner_range
 from .dynamics import ControlAffineDynamics, affine_dissipation, affine_value
 from .hj.hamiltonian import Hamiltonian
+from .perception import as_error
 
 __all__ = ["closed_loop_hamiltonian", "ClosedLoopParams", "SolverBoxes"]
 
@@ -69,9 +71,9 @@ class SolverBoxes:
 class ClosedLoopParams:
     """Traced inputs of the closed-loop Hamiltonian.
 
-    Exactly one of ``control_set`` (precomputed boxes) and ``controller`` (a monotone
-    analytic law whose corners are evaluated in the solve, so gains and error scales
-    stay traced) is used.
+    Exactly one of ``control_set`` (precomputed boxes) and ``controller`` (a law declared
+    monotone whose corners are evaluated in the solve, so gains and error scales stay
+    traced) is used.
     """
 
     dynamics: ControlAffineDynamics
@@ -125,20 +127,29 @@ def _dissipation(c, P: ClosedLoopParams):
     return affine_dissipation(c["fields"], lo, hi, P.dynamics)
 
 
+def _check_pytree(controller) -> None:
+    """Refuse a controller the solve cannot take as a traced argument (not a JAX pytree)."""
+    leaves = jax.tree_util.tree_leaves(controller)
+    if any(leaf is controller for leaf in leaves):
+        raise TypeError(f"{type(controller).__name__} is declared monotone, so its corners are evaluated inside the "
+                        "compiled solve, which needs it as a JAX pytree: register the class (e.g. "
+                        "@jax.tree_util.register_dataclass on a frozen dataclass), or declare monotone=False")
+
+
 def closed_loop_hamiltonian(dynamics: ControlAffineDynamics, horizon, *, control_set: ControlSet | None = None,
                             controller=None, error=None, n: int) -> Hamiltonian:
     """The closed-loop Hamiltonian for a solve over [-horizon, 0] (solver time).
 
-    Give either a precomputed ``control_set`` or a monotone analytic ``controller``
-    with its ``error`` bound (corners evaluated inside the solve, all traced).
+    Give either a precomputed ``control_set`` or a ``controller`` declared monotone (a JAX
+    pytree) with its ``error`` bound (corners evaluated inside the solve, all traced).
     """
     if (control_set is None) == (controller is None):
         raise ValueError("give exactly one of control_set and controller")
     if controller is not None:
-        from .perception import as_error
-        if not getattr(controller, "monotone", False):
-            raise ValueError("only monotone analytic laws have their control set evaluated in the solve; "
+        if not controller.monotone:
+            raise ValueError("only controllers declared monotone have their control set evaluated in the solve; "
                              "compute a ControlSet first for other controllers")
+        _check_pytree(controller)
         error = as_error(error)
         ti_err = bool(error.time_invariant)
     else:

@@ -15,7 +15,11 @@ but equal objects, and a second run of a case with the same config in a new proc
 from __future__ import annotations
 
 import os
+import stat
+import warnings
 from typing import Callable
+
+import jax
 
 _PROGRAMS: dict = {}
 
@@ -55,11 +59,6 @@ def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> 
     environment carries it to processes started after this call (a local Dask cluster's
     workers), which read jax's settings from it.
     """
-    import stat
-    import warnings
-
-    import jax
-
     os.makedirs(path, mode=0o700, exist_ok=True)
     st = os.stat(path)
     uid = os.getuid() if hasattr(os, "getuid") else st.st_uid  # no owners to compare on Windows

@@ -34,7 +34,8 @@ from .dynamics import admissible_bounds, loop_step, piece_schedule
 from .perception import as_error
 from .programs import program
 
-__all__ = ["Rollout", "rollout", "confirm", "counterexample"]
+__all__ = ["Rollout", "rollout", "confirm", "counterexample", "worst_case_scan", "worst_error", "worst_disturbance",
+           "saved_slice_indices", "corner_signs"]
 
 
 @dataclass(frozen=True)
@@ -107,10 +108,10 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         grads = jnp.zeros((1,) + (1,) * n + (n,), jnp.float32)
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
-    search = not getattr(controller, "monotone", False)
+    search = controller.worst_case_search
     # one compiled program per (system, controller, failure, policy, grid)
     run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
-                  lambda: _make_scan(dynamics, controller, failure, policy, grid, n, search))
+                  lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search))
     xs, xh, us, es, ds, ls = run(x0, ebar, ts, hs, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
@@ -148,18 +149,21 @@ def worst_disturbance(dynamics, p, x, t=0.0):
 
 
 def corner_signs(n: int):
+    """The 2^n sign vectors (2^n, n) of a box's corners (itertools.product order)."""
     return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
 
 
-def _make_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=None):
-    """The compiled rollout ``run(x0, ebar (K, n), ts (K,), hs (K,), idx (K,), keys, grads)``
-    -> per piece (x_{k+1}, x_k + e_k, u at the piece start, e_k, d_k, l(x_{k+1})).
-    ``ebar_max`` (n,): for a table controller, the worst case is the exact minimiser over
-    the box's candidates (``bounds.table.box_argmin``, boxes up to ebar_max) instead of
-    corners + search."""
-    from .bounds import table as table_bounds
-    from .controllers.tabulated import TabulatedController
+def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=None):
+    """The compiled rollout ``run(x0 (n,), ebar (K, n), ts (K,), hs (K,), idx (K,), keys (K, 2),
+    grads (n_saved, *grid.shape, n))`` -> per piece (x_{k+1}, x_k + e_k, u at the piece start,
+    e_k, d_k, l(x_{k+1})), each stacked over the K pieces.
 
+    policy: "worst" (from grad V: ``grads`` at slice ``idx[k]`` on ``grid``), "random" or
+    "zero"; n: the state dimension; search: add the projected-gradient search to the corners.
+    ``ebar_max`` (n,): where ``controller.worst_error_program(ebar_max, u_lo, u_hi)`` gives an
+    exact minimiser over boxes up to ebar_max (tables: ``bounds.table.box_argmin``), the worst
+    case uses it instead of corners + search.
+    """
     args = dynamics._args()
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
     pi = lambda xh: jnp.clip(controller.one(xh), u_lo, u_hi)
@@ -168,10 +172,7 @@ def _make_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=
     # the state lives on the grid's state space: periodic components stay in [lo, hi), so a
     # controller that is not periodic in them sees x + e exactly as the control set bounded it
     wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
-    exact_table = ebar_max is not None and isinstance(controller, TabulatedController)
-    if exact_table:
-        widths = table_bounds.box_widths(controller.grid, ebar_max)
-        table2 = table_bounds.padded_table(controller)
+    exact = None if ebar_max is None else controller.worst_error_program(ebar_max, u_lo, u_hi)
 
     @jax.jit
     def run(x0, ebar, ts, hs, idx, keys, grads):
@@ -181,9 +182,8 @@ def _make_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=
             if policy == "worst":
                 p = grid.interpolate(grads[k], x, out_of_bounds="nan")
                 p = jnp.where(jnp.isfinite(p), p, 0.0)
-                if exact_table:
-                    c = p @ dynamics.G(x, t, *args)
-                    e = table_bounds.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
+                if exact is not None:
+                    e = exact(x, eb, p @ dynamics.G(x, t, *args))
                 else:
                     e = worst_error(dynamics, pi, p, x, eb, signs, search, t)
                 if kd:
@@ -205,16 +205,18 @@ def _make_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=
     return run
 
 
+_make_scan = worst_case_scan  # the earlier private name
+
+
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
             verification=None, dt: float = 0.01, seed: int = 0, fast: bool = False) -> Rollout:
     """Simulate from x0 for ``horizon`` s; see the module docstring for the policies.
 
-    For tables the worst case also tries the extreme table nodes (a Python loop);
+    Where the controller gives errors beyond the corners (``controller.extreme_errors``:
+    a table's exact extremes over the box) the worst case also tries them (a Python loop);
     ``fast=True`` uses the compiled corners + gradient search instead. Both step the
     loop with ``dynamics.loop_step``, as the falsifiers do.
     """
-    from .controllers.tabulated import TabulatedController
-
     err = as_error(error)
     if policy == "worst" and verification is None:
         raise ValueError("policy='worst' needs the Verification whose value function defines it")
@@ -222,13 +224,17 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
                          "cannot be evaluated along a trajectory)")
     sched = piece_schedule(horizon, dt)
-    if isinstance(policy, str) and policy in ("worst", "random", "zero") and not (
-            policy == "worst" and isinstance(controller, TabulatedController) and not fast):
+    x = jnp.asarray(x0, jnp.float32)
+    n = x.shape[0]
+    ebars = admissible_bounds(err, sched, n).astype(float)
+    ebar_max = ebars.max(0)  # sizes one compiled extreme search for the whole rollout
+    # the Python loop where the controller has errors beyond the corners to try
+    extremes = policy == "worst" and not fast and bool(
+        controller.extreme_errors(np.asarray(x, float), ebars[0], ebar_max))
+    if isinstance(policy, str) and policy in ("worst", "random", "zero") and not extremes:
         return _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed)
     if isinstance(policy, str) and policy != "worst":
         raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
-    x = jnp.asarray(x0, jnp.float32)
-    n = x.shape[0]
     pi = lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi)
     grid = verification.value.grid if verification is not None else None
     wrap = grid.wrap if grid is not None and grid.periodic_dims else (lambda y: y)
@@ -238,7 +244,6 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     pi_j = jax.jit(pi)
     G = jax.jit(lambda s, t: dynamics.G(s, t, *dynamics._args()))
     Gd = None if not kd else jax.jit(lambda s, t: dynamics.Gd(s, t, *dynamics._args()))
-    ebars = admissible_bounds(err, sched, n).astype(float)
     grads = None
     if policy == "worst":
         vf = verification.value
@@ -248,11 +253,6 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
         grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
         # per piece, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
         slice_of = saved_slice_indices(vf.times, sched.starts, verification.horizon)
-    widths = None
-    if policy == "worst" and isinstance(controller, TabulatedController):
-        from .bounds.table import box_widths
-
-        widths = box_widths(controller.grid, ebars.max(0))  # one compiled search for the whole rollout
     d0 = np.zeros(0) if not kd else np.asarray(_zero_disturbance(dynamics), float)
     xs, xhs, us, es, ds, ls = [np.asarray(x, float)], [], [], [], [], [float(failure(x))]
     for k in range(sched.K):
@@ -266,7 +266,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                 p = np.zeros(n)  # outside the grid: no gradient information; hold e = 0
             Gx = np.asarray(G(x, t), float)
             best, e = np.inf, np.zeros(n)
-            for cand in _candidate_errors(controller, xf, ebar, widths):
+            for cand in _candidate_errors(controller, xf, ebar, ebar_max):
                 val = float(p @ Gx @ np.asarray(pi_j(jnp.asarray(xf + cand, jnp.float32))))
                 if val < best - 1e-12:
                     best, e = val, cand
@@ -297,20 +297,14 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                    policy if isinstance(policy, str) else "user", np.array(ds) if kd else np.empty((0,)))
 
 
-def _candidate_errors(controller, x, ebar, widths=None):
-    """Errors to try for the worst case: the box corners, and for tables the points of the
-    box where each control component of the interpolant is smallest and largest (exact;
-    ``widths``: the largest box's, see ``bounds.table.interpolant_extreme_error``)."""
-    from .controllers.tabulated import TabulatedController
-
+def _candidate_errors(controller, x, ebar, ebar_max):
+    """Errors to try for the worst case: the box corners, then the controller's own
+    (``controller.extreme_errors``: for tables the points of the box where each control
+    component of the interpolant is smallest and largest); ``ebar_max``: the rollout's
+    largest box."""
     n = len(x)
     cands = [np.asarray(sg) * ebar for sg in itertools.product((-1.0, 1.0), repeat=n)]
-    if isinstance(controller, TabulatedController):
-        from .bounds.table import interpolant_extreme_error
-
-        cands += [interpolant_extreme_error(controller, x, ebar, j, which, widths)
-                  for j in range(controller.m) for which in ("lo", "hi")]
-    return cands
+    return cands + [np.asarray(e, float) for e in controller.extreme_errors(x, ebar, ebar_max)]
 
 
 def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, controller=None, error=None,

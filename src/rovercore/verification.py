@@ -18,16 +18,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .bounds.control_set import ControlSet
-from .bounds.control_set import check_controller, check_provenance
+from .bounds.control_set import (MONOTONE_NOTE, ControlSet, check_controller, check_monotone_claim, check_provenance,
+                                 control_limits)
 from .bounds.control_set import control_set as compute_control_set
-from .bounds.control_set import corner_range
+from .bounds.range import corner_range
 from .closed_loop import closed_loop_hamiltonian
 from .dynamics import box_support
 from .perception import as_error, describe_error, error_bound, error_sup
 from .grid import Grid
 from .hj.solve import FailureBoundary, SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset
+from . import rollout
 
 __all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid", "outside_failure",
            "OUTSIDE_RULES"]
@@ -258,10 +259,9 @@ class Verification:
         return save_dataset(ds, path)
 
     def counterexample(self, x0, **kwargs):
-        """A worst-case rollout from x0 that really enters the failure set, or None."""
-        from .rollout import counterexample
-
-        return counterexample(self, x0, **kwargs)
+        """A worst-case rollout from x0 that really enters the failure set, or None
+        (``rollout.counterexample``)."""
+        return rollout.counterexample(self, x0, **kwargs)
 
 
 def to_arrays(ver: Verification) -> dict:
@@ -310,30 +310,33 @@ def _monotone_boxes(err, T, n):
     return np.stack([error_bound(err, t, n) for t in np.linspace(0.0, T, 5)])
 
 
+def _corners_in_solve(dynamics, controller, err, grid, T, stacklevel: int):
+    """(controller, m, in_solve): a controller declared monotone whose claim the samples at a
+    few times (``_monotone_boxes``) do not refute has its corners evaluated in the solve;
+    refuted, it comes back ``without_monotone()`` (warned) and a control set is computed."""
+    m = check_controller(controller, grid, dynamics)
+    if not controller.monotone:
+        return controller, m, False
+    u_lo, u_hi = control_limits(dynamics, m)
+    controller, claim = check_monotone_claim(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi,
+                                             stacklevel=stacklevel + 1)
+    return controller, m, bool(claim)
+
+
 def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
-    import dataclasses
-
-    from .bounds.control_set import MONOTONE_NOTE, _refuted_warning, refute_monotone
-    from .bounds.control_set import _limits
-    from .controllers.analytic import AnalyticController
-
+    if controller is None:
+        raise ValueError("verify needs a controller, or a control_set (with controller=None: the set is the model)")
     err = as_error(error)
     if method not in ("auto", "corners", "control_set"):
         raise ValueError(f"method must be 'auto', 'corners' or 'control_set', got {method!r}")
     cs_times = _check_cs_times(cs_times, T)
-    in_solve = isinstance(controller, AnalyticController) and controller.monotone and method in ("auto", "corners")
-    if method == "corners" and not in_solve:
-        raise ValueError("method='corners' needs an AnalyticController declared monotone")
-    if in_solve:
-        u_lo, u_hi = _limits(dynamics, controller, grid)
-        found = refute_monotone(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi)
-        if found is not None:
-            warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=3)
-            controller = dataclasses.replace(controller, monotone=False)
-            in_solve = False
+    if method == "corners" and not controller.monotone:
+        raise ValueError("method='corners' needs a controller declared monotone")
+    in_solve = False
+    if method in ("auto", "corners"):
+        controller, m, in_solve = _corners_in_solve(dynamics, controller, err, grid, T, stacklevel=3)
     if in_solve:
         ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err, n=grid.ndim)
-        m = int(np.asarray(controller(jnp.zeros((1, grid.ndim), jnp.float32))).shape[-1])
         return ham, None, m == 1, f"corners of the error box at each time, in the solve ({MONOTONE_NOTE})"
     if cs_times is None and not err.time_invariant:
         cs_times = np.linspace(0.0, T, 101)
@@ -406,7 +409,7 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
                    else f"conservative (sound over-approximation of the BRT; {rule})"),
         "outside": boundary,
         "grid": grid.describe(), "scheme": vf.metadata["scheme"], "accuracy": accuracy,
-        "error": describe_error(error), "controller": getattr(controller, "describe", lambda: str(controller))(),
+        "error": describe_error(error), "controller": str(controller) if controller is None else controller.describe(),
         "method": how, "horizon_s": T, "forward_times_s": fwd.tolist(),
         "control_set": None if cs is None else cs.describe(), "seconds": time.perf_counter() - t0,
         "stability": stability,
@@ -495,8 +498,6 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
     (the boundary marking is redone at every scale). Returns ``scale``, the bracket
     ``[safe, unsafe]`` and V(x0) at both ends.
     """
-    from .controllers.analytic import AnalyticController
-
     T = _check_horizon(horizon)
     check_outside(outside)
     err = as_error(error)
@@ -508,18 +509,9 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
     times = jnp.asarray([0.0, -T], jnp.float32)
     x0j = jnp.asarray(x0, jnp.float32)
 
-    check_controller(controller, grid, dynamics)
-    if isinstance(controller, AnalyticController) and controller.monotone:
-        import dataclasses
-
-        from .bounds.control_set import _limits, _refuted_warning, refute_monotone
-
-        u_lo, u_hi = _limits(dynamics, controller, grid)
-        found = refute_monotone(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi)
-        if found is not None:  # corners would be unsound: the interval inclusion instead
-            warnings.warn(_refuted_warning(controller, found), UserWarning, stacklevel=2)
-            controller = dataclasses.replace(controller, monotone=False)
-    if isinstance(controller, AnalyticController) and controller.monotone:
+    # refuted, the corners would be unsound: the control set (interval inclusion) instead
+    controller, _, in_solve = _corners_in_solve(dynamics, controller, err, grid, T, stacklevel=2)
+    if in_solve:
         ebar_sup = jnp.asarray(error_sup(err, 0.0, T, grid.ndim), jnp.float32)
 
         @jax.jit

@@ -14,13 +14,19 @@ whole error box, kept for comparison.
 
 from __future__ import annotations
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 
+from .. import parallel
 from ..grid import Grid
-from .control_set import windowed_bounds
+from . import lirpa, nn
+from .range import RangeBounds
+from .window import windowed_bounds
 
-__all__ = ["nn_control_slices", "cell_axis", "box_control_slices"]
+__all__ = ["nn_control_slices", "cell_axis", "box_control_slices", "network_range_bounds", "METHODS", "ENGINES"]
+
+METHODS = ("cells", "box", "cells+box")
+ENGINES = ("crown", "crown_ibp", "ibp", "auto_lirpa")
 
 
 def cell_axis(grid: Grid, k: int, emax: float, subdivision: int = 1, wrap: bool | None = None):
@@ -154,8 +160,6 @@ def nn_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: st
 
 
 def _engine(name: str):
-    from . import lirpa, nn
-
     engines = {"crown": nn.crown, "crown_ibp": nn.crown_ibp, "ibp": nn.ibp, "auto_lirpa": lirpa.crown_auto_lirpa}
     if name not in engines:
         raise ValueError(f"bound engine must be one of {sorted(engines)}, got {name!r}")
@@ -174,8 +178,6 @@ def _bound_in_chunks(engine: str, ctrl, lo, hi, progress, chunk: int = 65536, pa
     """Bounds of many boxes as tiles of ``chunk`` boxes, each a unit of
     ``rovercore.parallel.run_units`` (in-process unless parallel_options say otherwise:
     {"scheduler", "run_dir", "resume", "tile_cells", "min_cluster_units"})."""
-    from .. import parallel
-
     opts = {"scheduler": "inprocess", "run_dir": None, "resume": False, **(parallel_options or {})}
     chunk = int(opts.get("tile_cells", chunk))
     lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
@@ -207,3 +209,37 @@ def box_control_slices(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, bound: s
         los.append(jnp.clip(a, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
         his.append(jnp.clip(b, u_lo, u_hi).reshape(grid.shape + (ctrl.m,)))
     return jnp.stack(los), jnp.stack(his)
+
+
+def network_range_bounds(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, method: str = "cells",
+                         bound: str = "crown", subdivision=1, progress: bool = True,
+                         parallel_options: dict | None = None) -> RangeBounds:
+    """Sound bounds of a network's clamped output over the boxes ``ebars`` (n_boxes, n) at every
+    node of ``grid`` (RangeBounds, ``exact`` False; provenance {"stats": ...}).
+
+    ``method``: "cells" (bound every grid cell once, then window), "box" (one bound call per
+    node on its whole error box) or "cells+box" (the intersection of both, each sound);
+    ``bound``: the engine ("crown", "crown_ibp", "ibp", "auto_lirpa"); ``subdivision``: the
+    cells' split (``nn_control_slices``); ``parallel_options``: where the tiles run.
+    """
+    if method not in METHODS or bound not in ENGINES:
+        raise ValueError(f"nn_method must be 'cells', 'box' or 'cells+box' and nn_bound 'crown', 'crown_ibp', "
+                         f"'ibp' or 'auto_lirpa', got {method!r}, {bound!r}")
+    if ctrl.n_inputs != grid.ndim:
+        raise ValueError(f"the network takes {ctrl.n_inputs} inputs, the grid has {grid.ndim} axes")
+    if method in ("cells", "cells+box"):
+        lo, hi, stats = nn_control_slices(ctrl, grid, ebars, u_lo, u_hi, bound, progress, parallel_options,
+                                          subdivision=subdivision)
+        split = stats["cell_subdivision"]
+        how = (f"{bound.upper()} bound of every grid cell" + (f" (split {'x'.join(map(str, split))})"
+                                                              if any(v > 1 for v in split) else "")
+               + ", then window min/max over touched cells")
+        if method == "cells+box":
+            blo, bhi = box_control_slices(ctrl, grid, ebars, u_lo, u_hi, bound, progress, parallel_options)
+            stats = dict(stats, box_tighter_fraction=float(jnp.mean((blo > lo) | (bhi < hi))))
+            lo, hi = jnp.maximum(lo, blo), jnp.minimum(hi, bhi)
+            how += f", intersected with one {bound.upper()} call per node on the whole error box"
+    else:
+        lo, hi = box_control_slices(ctrl, grid, ebars, u_lo, u_hi, bound, progress, parallel_options)
+        stats, how = {}, f"one {bound.upper()} call per node on the whole error box"
+    return RangeBounds(lo, hi, exact=False, method=how + " (conservative)", provenance={"stats": stats})

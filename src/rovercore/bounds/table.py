@@ -15,8 +15,8 @@ happen before the minimum over any axis (a minimum does not commute with a blend
 another axis), which the recursion guarantees.
 
 This is the range over the box itself, tighter than the min/max over the nodes of the
-touched cells (``control_set``'s default for tables), which reaches up to one cell past
-the box on every axis. Hand-written because no installed package computes exact ranges
+touched cells (``touched_range_bounds``, the tables' default), which reaches up to one
+cell past the box on every axis. Hand-written because no installed package computes exact ranges
 of multilinear interpolants over boxes (scipy's filters work on nodes, not on the
 interpolant, and are NumPy-only).
 """
@@ -25,17 +25,25 @@ from __future__ import annotations
 
 import functools
 import itertools
+from dataclasses import dataclass
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from ..grid import Grid
-from ..programs import program
+from .range import RangeBounds
+from .window import axis_windows, windowed_bounds
 
 __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "residue_classes", "interpolant_extreme_estimate",
-           "interpolant_extreme_error",
-           "plan_widths", "box_widths", "padded_table", "box_argmin"]
+           "interpolant_extreme_error", "plan_widths", "box_widths", "padded_table", "box_argmin",
+           "table_windows", "table_range", "table_extreme_estimate", "TableProvenance", "touched_range_bounds",
+           "exact_range_bounds", "TOUCHED_METHOD", "EXACT_METHOD"]
+
+TOUCHED_METHOD = "table: min/max over the nodes of the touched cells (sound for the interpolant)"
+EXACT_METHOD = "table: exact range of the interpolant over the box"
 
 # a box edge within this fraction of a cell of a node is taken to lie on it (float32 error
 # bounds carry that much round-off); the node is then a candidate too, which is harmless
@@ -141,9 +149,9 @@ def _pad(v, axis: int, width: int, periodic: bool):
     return jnp.concatenate([v] + [last] * (width + 1), axis=axis)
 
 
-def plan_widths(tg: Grid, grid: Grid, ebars) -> tuple[int, ...]:
+def plan_widths(table_grid: Grid, grid: Grid, ebars) -> tuple[int, ...]:
     """The largest interior width per axis over the slices ``ebars`` (n_times, n)."""
-    return tuple(max(p.width for p in ps) for ps in zip(*(_plans(tg, grid, e) for e in ebars)))
+    return tuple(max(p.width for p in ps) for ps in zip(*(_plans(table_grid, grid, e) for e in ebars)))
 
 
 def _read(v, j, nq, axis, run):
@@ -193,17 +201,19 @@ def _range(table, plans, periodic, runs, widths):
     return rec(table, 0)
 
 
-def _plans(tg: Grid, grid: Grid, ebar, widths=None):
-    if tg.ndim != grid.ndim:
-        raise ValueError(f"the table has {tg.ndim} axes, the verification grid {grid.ndim}")
+def _plans(table_grid: Grid, grid: Grid, ebar, widths=None):
+    if table_grid.ndim != grid.ndim:
+        raise ValueError(f"the table has {table_grid.ndim} axes, the verification grid {grid.ndim}")
     plans = []
     for k in range(grid.ndim):
-        if grid.is_periodic(k) != tg.is_periodic(k):
+        if grid.is_periodic(k) != table_grid.is_periodic(k):
             raise ValueError(f"axis {k} is periodic on one grid and not on the other")
-        if tg.is_periodic(k) and not np.isclose(tg.hi[k] - tg.lo[k], grid.hi[k] - grid.lo[k]):
+        if table_grid.is_periodic(k) and not np.isclose(table_grid.hi[k] - table_grid.lo[k],
+                                                        grid.hi[k] - grid.lo[k]):
             raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
-        plans.append(axis_plan(grid.axes[k], tg.lo[k], tg.spacing[k], tg.shape[k], float(ebar[k]),
-                               tg.is_periodic(k), k, None if widths is None else widths[k]))
+        plans.append(axis_plan(grid.axes[k], table_grid.lo[k], table_grid.spacing[k], table_grid.shape[k],
+                               float(ebar[k]),
+                               table_grid.is_periodic(k), k, None if widths is None else widths[k]))
     return plans
 
 
@@ -213,9 +223,9 @@ def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
 
     ``widths``: per-axis interior widths to pad to (see ``axis_plan``; one compiled program
     for all slices when they are the largest over the slices)."""
-    tg = controller.grid
-    plans = _plans(tg, grid, np.asarray(ebar, float), widths)
-    periodic = tuple(tg.is_periodic(k) for k in range(tg.ndim))
+    table_grid = controller.grid
+    plans = _plans(table_grid, grid, np.asarray(ebar, float), widths)
+    periodic = tuple(table_grid.is_periodic(k) for k in range(table_grid.ndim))
     widths = tuple(p.width for p in plans)
 
     def one(ps):
@@ -259,14 +269,17 @@ def interpolant_extreme_error(controller, x, ebar, component: int = 0, which: st
     widths = need if widths is None else tuple(widths)
     if any(w < k for w, k in zip(widths, need)):
         raise ValueError(f"widths {widths} are smaller than this box needs ({need})")
-    def build():  # compiled once per controller and box size
-        t2 = padded_table(controller)
-        return jax.jit(lambda x, e, c: box_argmin(controller, t2, x, e, c, widths))
-
-    search = program("box_argmin", (controller,), widths, build)
     c = np.zeros(controller.m, np.float32)
     c[component] = 1.0 if which == "lo" else -1.0
-    return np.asarray(search(jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32), jnp.asarray(c)), float)
+    return np.asarray(_extreme_search(controller, jnp.asarray(x, jnp.float32), jnp.asarray(ebar, jnp.float32),
+                                      jnp.asarray(c), widths), float)
+
+
+@functools.partial(jax.jit, static_argnames=("widths",))
+def _extreme_search(controller, x, ebar, c, widths):
+    """``box_argmin`` of a table controller (a pytree argument: one program per grid, table
+    shape and box widths, whatever the table's numbers)."""
+    return box_argmin(controller, padded_table(controller), x, ebar, c, widths)
 
 
 def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo",
@@ -276,9 +289,10 @@ def interpolant_extreme_estimate(controller, x, ebar, component: int = 0, which:
     return np.asarray(x, float) + interpolant_extreme_error(controller, x, ebar, component, which, widths)
 
 
-def box_widths(tg: Grid, ebar_max) -> tuple[int, ...]:
+def box_widths(table_grid: Grid, ebar_max) -> tuple[int, ...]:
     """Per axis, the most table nodes a box of half-widths ``ebar_max`` (n,) holds inside."""
-    return tuple(int(np.floor(2 * float(ebar_max[k]) / tg.spacing[k] + 2 * _SNAP)) + 1 for k in range(tg.ndim))
+    return tuple(int(np.floor(2 * float(ebar_max[k]) / table_grid.spacing[k] + 2 * _SNAP)) + 1
+                 for k in range(table_grid.ndim))
 
 
 def padded_table(controller):
@@ -298,16 +312,17 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
     ``widths``: ``box_widths`` of the largest ebar it will see; ``c``: (m,).
     Candidates off a non-periodic table axis are skipped (e = 0 if none is left).
     """
-    tg = controller.grid
-    n = tg.ndim
+    table_grid = controller.grid
+    n = table_grid.ndim
     # a periodic axis never needs more than its N nodes inside (a box wider than the period
     # holds them all, and its edges then add nothing); on other axes the block of nodes read
     # is at most the whole table
-    widths = tuple(min(w, tg.shape[k]) if tg.is_periodic(k) else w for k, w in enumerate(widths))
-    sizes = tuple(widths[k] + 2 if tg.is_periodic(k) else min(widths[k] + 2, tg.shape[k]) for k in range(n))
+    widths = tuple(min(w, table_grid.shape[k]) if table_grid.is_periodic(k) else w for k, w in enumerate(widths))
+    sizes = tuple(widths[k] + 2 if table_grid.is_periodic(k) else min(widths[k] + 2, table_grid.shape[k])
+                  for k in range(n))
     block_start, weights, pos, valid = [], [], [], []
     for k in range(n):
-        h, lo0, N = tg.spacing[k], tg.lo[k], tg.shape[k]
+        h, lo0, N = table_grid.spacing[k], table_grid.lo[k], table_grid.shape[k]
         L = sizes[k]
         s_x = (x[k] - lo0) / h
         s_lo, s_hi = s_x - ebar[k] / h, s_x + ebar[k] / h
@@ -318,7 +333,7 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
         pos.append(p - s_x)  # the errors they stand for (in cells), before any shift by periods
         ok = jnp.concatenate([jnp.ones(1, bool), jnp.arange(widths[k]) < count, jnp.ones(1, bool)])
         base = jnp.floor(s_lo + _SNAP)
-        if tg.is_periodic(k):
+        if table_grid.is_periodic(k):
             wrapped = jnp.mod(base, N)
             p = p - (base - wrapped)  # the same points, whole periods over
             base = wrapped
@@ -348,5 +363,117 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
     score = jnp.where(mask, score, jnp.inf)
     flat = jnp.argmin(score.reshape(-1))
     idx = jnp.unravel_index(flat, score.shape)
-    e = jnp.stack([jnp.clip(pos[k][idx[k]] * tg.spacing[k], -ebar[k], ebar[k]) for k in range(n)])
+    e = jnp.stack([jnp.clip(pos[k][idx[k]] * table_grid.spacing[k], -ebar[k], ebar[k]) for k in range(n)])
     return jnp.where(jnp.isfinite(score.reshape(-1)[flat]), e, jnp.zeros_like(e))
+
+
+# ---------------------------------------------------------------- touched cells
+def table_windows(table_grid: Grid, grid: Grid, ebar):
+    """Per-axis window starts (table indices, numpy (grid.shape[k],)) and lengths (a tuple of
+    ints) for the boxes x +- ebar (ebar (n,)) around ``grid``'s nodes on the table's grid."""
+    if table_grid.ndim != grid.ndim:
+        raise ValueError(f"the table has {table_grid.ndim} axes, the verification grid {grid.ndim}")
+    starts, lengths = [], []
+    for k in range(grid.ndim):
+        if grid.is_periodic(k) != table_grid.is_periodic(k):
+            raise ValueError(f"axis {k} is periodic on one grid and not on the other")
+        if table_grid.is_periodic(k) and not np.isclose(table_grid.hi[k] - table_grid.lo[k],
+                                                        grid.hi[k] - grid.lo[k]):
+            raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
+        st, L = axis_windows(grid.axes[k], table_grid.lo[k], table_grid.spacing[k], table_grid.shape[k],
+                             float(ebar[k]), table_grid.is_periodic(k), k)
+        if table_grid.is_periodic(k) and L >= table_grid.shape[k]:
+            st, L = np.zeros_like(st), table_grid.shape[k]  # a window as wide as the period sees every node
+        starts.append(st)
+        lengths.append(int(L))
+    return starts, tuple(lengths)
+
+
+def table_range(controller, starts, lengths, u_lo, u_hi):
+    """Bounds lo, hi (*grid.shape, m) of a table's interpolant over the error boxes given by
+    windows (``table_windows``), clamped to [u_lo, u_hi] (m,)."""
+    table_grid = controller.grid
+    return windowed_bounds(controller.table, controller.table, starts, lengths,
+                           tuple(table_grid.is_periodic(k) for k in range(table_grid.ndim)), u_lo, u_hi)
+
+
+def touched_range_bounds(controller, grid: Grid, ebars, u_lo, u_hi) -> RangeBounds:
+    """Min/max over the nodes of every table cell each box x +- ebar touches, for the boxes
+    ``ebars`` (n_boxes, n) at every node of ``grid``: sound for the interpolant, up to one
+    cell wider than the box (``exact`` False); provenance a ``TableProvenance``."""
+    cache = {}  # slices with the same windows share one computation
+    los, his = [], []
+    for e in ebars:
+        starts, lengths = table_windows(controller.grid, grid, e)
+        key = (tuple(s.tobytes() for s in starts), lengths)
+        if key not in cache:
+            cache[key] = table_range(controller, starts, lengths, u_lo, u_hi)
+        los.append(cache[key][0])
+        his.append(cache[key][1])
+    return RangeBounds(jnp.stack(los), jnp.stack(his), exact=False, method=TOUCHED_METHOD,
+                       provenance=TableProvenance(controller, grid, np.asarray(ebars, float)))
+
+
+def exact_range_bounds(controller, grid: Grid, ebars, u_lo, u_hi, progress: bool = True) -> RangeBounds:
+    """The exact range of the table's interpolant over each box of ``ebars`` (n_boxes, n) at
+    every node of ``grid`` (``interpolant_range``; ``exact`` True); provenance a
+    ``TableProvenance`` searching the box exactly."""
+    widths = plan_widths(controller.grid, grid, ebars)  # one compiled program for all slices
+    cache = {}
+    los, his = [], []
+    for e in tqdm(ebars, desc="exact table range (time slices)", delay=2.0, leave=False, disable=not progress):
+        k = np.asarray(e, np.float64).tobytes()
+        if k not in cache:
+            cache[k] = interpolant_range(controller, grid, e, u_lo, u_hi, widths)
+        los.append(cache[k][0])
+        his.append(cache[k][1])
+    return RangeBounds(jnp.stack(los), jnp.stack(his), exact=True, method=EXACT_METHOD,
+                       provenance=TableProvenance(controller, grid, np.asarray(ebars, float), exact=True))
+
+
+@dataclass(frozen=True)
+class TableProvenance:
+    """Which table node (which estimate x_hat) attains each extreme, found on demand.
+
+    The windows are recomputed for one node and searched exactly, so storing a full
+    argmin array for every slice is not needed.
+
+    Attributes:
+        controller: the TabulatedController.
+        grid: the verification grid.
+        ebars: (n_times, n) the error boxes of the slices (state units).
+        exact: the extremes of the interpolant over the box, not the touched nodes.
+    """
+
+    controller: Any
+    grid: Grid
+    ebars: np.ndarray
+    exact: bool = False
+
+    def estimate(self, node, slice_index: int, component: int = 0, which: str = "lo") -> np.ndarray:
+        """The estimate x_hat (n,) holding the min ("lo") or max ("hi") for a grid node index:
+        a table node of a touched cell, or with ``exact`` the extreme point in the box."""
+        x = np.array([self.grid.axes[k][i] for k, i in enumerate(node)])
+        if self.exact:
+            # the largest slice's box sizes the search: one compiled program for every call
+            widths = box_widths(self.controller.grid, np.asarray(self.ebars).max(0))
+            return interpolant_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which,
+                                                widths)
+        return table_extreme_estimate(self.controller, x, self.ebars[slice_index], component, which)
+
+
+def table_extreme_estimate(controller, x, ebar, component: int = 0, which: str = "lo") -> np.ndarray:
+    """The table node x_hat (n,) of a touched cell of x +- ebar (x, ebar (n,)) holding the min
+    ("lo") or max ("hi") of the table's component ``component``."""
+    table_grid = controller.grid
+    idx = []
+    for k in range(table_grid.ndim):
+        st, L = axis_windows(np.asarray(x[k:k + 1], float), table_grid.lo[k], table_grid.spacing[k],
+                             table_grid.shape[k], float(ebar[k]), table_grid.is_periodic(k), k)
+        periodic = table_grid.is_periodic(k)
+        js = st[0] + np.arange(min(L, table_grid.shape[k]) if periodic else L)
+        idx.append(np.mod(js, table_grid.shape[k]) if periodic else js)
+    block = np.asarray(controller.table)[np.ix_(*idx)][..., component]
+    flat = int(block.argmin() if which == "lo" else block.argmax())
+    local = np.unravel_index(flat, block.shape)
+    return np.array([table_grid.axes[k][idx[k][local[k]]] for k in range(len(idx))])

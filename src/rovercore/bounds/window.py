@@ -11,11 +11,13 @@ periodic wrap; scipy.ndimage.minimum_filter is NumPy-only and has no argmin.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows"]
+__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows", "windowed_bounds"]
 
 
 def _cum(x, axis, reverse, op):
@@ -110,3 +112,39 @@ def axis_windows(query_axis: np.ndarray, table_lo: float, table_dx: float, n_tab
                 "tabulate the controller on a larger grid (a margin of at least the largest error) "
                 "or verify on a smaller one")
     return j_lo, length
+
+
+def windowed_bounds(lo_table, hi_table, starts, lengths, periodic, u_lo, u_hi):
+    """min of ``lo_table`` and max of ``hi_table`` (*T, m) over per-axis windows, clamped to
+    [u_lo, u_hi] (m,): arrays (*query shape, m).
+
+    starts[k]: (n_query_k,) first table index of each window on axis k (numpy ints);
+    lengths[k]: the window length on axis k; periodic[k]: whether axis k wraps.
+    """
+    spans = tuple(int(st.max() - st.min() + L) for st, L in zip(starts, lengths))
+    lo, hi = _extremes(lo_table, hi_table, tuple(jnp.asarray(s, jnp.int32) for s in starts),
+                       tuple(int(s.min()) for s in starts), tuple(lengths), spans, tuple(periodic))
+    return jnp.clip(lo, u_lo, u_hi), jnp.clip(hi, u_lo, u_hi)
+
+
+@functools.partial(jax.jit, static_argnames=("first", "lengths", "spans", "periodic"))
+def _extremes(lo_table, hi_table, starts, first, lengths, spans, periodic):
+    """min of ``lo_table`` and max of ``hi_table`` (*T, m) over per-axis windows, one
+    separable pass per axis.
+
+    starts[k]: (n_query_k,) first table index of each window on axis k (the smallest is
+    ``first[k]``); lengths[k]: the window length; spans[k]: table nodes needed on axis k.
+    Periodic axes wrap by indexing modulo the table size.
+    """
+    T = lo_table.shape[:-1]
+    out = []
+    for kind, table in (("min", lo_table), ("max", hi_table)):
+        v = table
+        for axis in range(len(T)):
+            need = first[axis] + jnp.arange(spans[axis])
+            if periodic[axis]:
+                need = jnp.mod(need, T[axis])
+            v = window_extreme_1d(jnp.take(v, need, axis=axis), lengths[axis], axis, kind)
+            v = jnp.take(v, starts[axis] - first[axis], axis=axis)
+        out.append(v)
+    return out[0], out[1]

@@ -1,7 +1,12 @@
-"""Fixed controllers u = pi(x_hat): analytic laws (tables, MPC and NNs come later)."""
+"""Fixed controllers u = pi(x_hat): the protocol every controller provides (``Controller``),
+analytic laws, tables on a grid and feed-forward networks, with their bound settings."""
 
-from .analytic import AnalyticController
-from .mlp import MLPController
-from .tabulated import TabulatedController
+from .analytic import AnalyticController as AnalyticController
+from .base import Controller as Controller
+from .mlp import MLPController as MLPController
+from .mlp import NetworkBounds as NetworkBounds
+from .tabulated import TableBounds as TableBounds
+from .tabulated import TabulatedController as TabulatedController
 
-__all__ = ["AnalyticController", "TabulatedController", "MLPController"]
+__all__ = ["Controller", "AnalyticController", "TabulatedController", "MLPController", "NetworkBounds",
+           "TableBounds"]

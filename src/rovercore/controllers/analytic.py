@@ -8,7 +8,9 @@ the declaration is violated.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
+import types
 import warnings
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
@@ -17,12 +19,48 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._util import digest
+from .base import Controller
+
 __all__ = ["AnalyticController"]
+
+
+def _code_digest(code) -> str:
+    """Byte code, names and constants of a code object, nested code objects by their own
+    digest (their repr holds a memory address)."""
+    consts = [_code_digest(c) if isinstance(c, types.CodeType) else repr(c) for c in code.co_consts]
+    text = "|".join([code.co_code.hex(), repr(code.co_names), *consts])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _function_digest(fn) -> str:
+    """Module, qualified name, byte code and simple closure values of a Python function."""
+    code = getattr(fn, "__code__", None)
+    parts = [getattr(fn, "__module__", ""), getattr(fn, "__qualname__", repr(type(fn)))]
+    if code is not None:
+        parts += [_code_digest(code)]
+    for cell in getattr(fn, "__closure__", None) or ():
+        try:
+            v = cell.cell_contents
+        except ValueError:
+            continue
+        if isinstance(v, (int, float, complex, str, bool)):
+            parts.append(repr(v))
+        elif hasattr(v, "shape"):
+            try:
+                parts.append(digest(v))
+            except (TypeError, ValueError):
+                parts.append(type(v).__name__)
+        elif callable(v):
+            parts.append(_function_digest(v))
+        else:
+            parts.append(type(v).__name__)
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:16]
 
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class AnalyticController:
+class AnalyticController(Controller):
     """u = fn(x_hat) (or fn(x_hat, params)); x_hat (n,), u (m,) or a scalar.
 
     Args:
@@ -42,23 +80,30 @@ class AnalyticController:
     name: str = field(default="analytic", metadata=dict(static=True))
 
     def one(self, xhat):
+        """u at one estimate (n,) -> (m,)."""
         u = self.fn(xhat) if self.params is None else self.fn(xhat, self.params)
         return jnp.atleast_1d(u)
 
-    def __call__(self, xhat):
-        """pi for a batch of estimates (..., n) -> (..., m)."""
-        xhat = jnp.asarray(xhat)
-        flat = xhat.reshape(-1, xhat.shape[-1])
-        out = jax.vmap(self.one)(flat)
-        return out.reshape(xhat.shape[:-1] + out.shape[-1:])
-
     def with_params(self, params) -> "AnalyticController":
+        """A copy with other parameters (same pytree structure: no recompilation)."""
         return replace(self, params=params)
 
+    def without_monotone(self) -> "AnalyticController":
+        """A copy with monotone False."""
+        return replace(self, monotone=False) if self.monotone else self
+
     def describe(self) -> dict:
+        """Type, name, monotone declaration and parameters (as lists)."""
         return {"type": "AnalyticController", "name": self.name, "monotone": self.monotone,
                 "params": None if self.params is None else jax.tree_util.tree_map(
                     lambda a: np.asarray(a).tolist(), self.params)}
+
+    def fingerprint(self) -> dict:
+        """The law's function (module, qualified name, byte code, simple closure values) and
+        its parameters by digest; not the monotonicity declaration."""
+        leaves = jax.tree_util.tree_leaves(self.params)
+        return {"type": "AnalyticController", "fn": getattr(self.fn, "__qualname__", repr(self.fn)),
+                "fn_digest": _function_digest(self.fn), "params_digest": digest(*leaves)}
 
     def corner_offsets(self, ebar) -> np.ndarray:
         """The distinct corners of the box |e| <= ebar, shape (K, n) (zero components collapse)."""

@@ -19,14 +19,21 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["MLPController", "ACTIVATIONS"]
+from .._util import digest
+from ..bounds.nn_control_set import ENGINES, METHODS, network_range_bounds
+from ..bounds.range import RangeBounds
+from ..grid import Grid
+from .base import Controller, check_control_count
+from .onnx_io import read_onnx, write_onnx
+
+__all__ = ["MLPController", "NetworkBounds", "ACTIVATIONS"]
 
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "sigmoid", "identity")
 
@@ -45,6 +52,47 @@ def activate(name: str, z, slope: float = 0.01):
     raise ValueError(f"unknown activation {name!r}; use one of {ACTIVATIONS}")
 
 
+@dataclass(frozen=True)
+class NetworkBounds:
+    """How a network's control set is bounded (``MLPController.bounds``).
+
+    Args:
+        method: "cells" (bound every grid cell once, then the window min/max over the cells
+            each error box touches; default), "box" (one bound call per node on its whole
+            error box, the paper's way) or "cells+box" (the intersection of both: each is
+            sound, so their intersection is, and it is the tighter of the two wherever the
+            cells are coarse next to the box; one extra bound call per node and slice).
+        bound: the engine, "crown" (default), "crown_ibp", "ibp" or "auto_lirpa" (optional
+            backend, if installed).
+        cell_subdivision: for "cells": split each grid cell this many times per axis (an
+            int >= 1, one int per axis, or "auto") so the touched cells reach less past the
+            error box; costs that factor more cell bounds.
+    """
+
+    method: str = "cells"
+    bound: str = "crown"
+    cell_subdivision: Any = 1
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"NetworkBounds method must be one of {METHODS}, got {self.method!r}")
+        if self.bound not in ENGINES:
+            raise ValueError(f"NetworkBounds bound must be one of {ENGINES}, got {self.bound!r}")
+        sub = self.cell_subdivision
+        if isinstance(sub, str):
+            if sub != "auto":
+                raise ValueError(f"cell_subdivision must be an int, one int per axis or 'auto', got {sub!r}")
+            return
+        values = np.atleast_1d(np.asarray(sub))
+        if values.ndim != 1 or values.size == 0 or not np.issubdtype(values.dtype, np.number) or np.any(
+                values < 1) or not np.all(values == np.round(values)):
+            raise ValueError(f"cell_subdivision must be positive integers (an int, one per axis) or 'auto', "
+                             f"got {sub!r}")
+        # hashable (the settings are static metadata of the controller's pytree)
+        object.__setattr__(self, "cell_subdivision", int(values[0]) if np.ndim(sub) == 0 else
+                           tuple(int(v) for v in values))
+
+
 def _vec(v, n, name, default):
     if v is None:
         return np.full(n, default, np.float32)
@@ -58,7 +106,7 @@ def _vec(v, n, name, default):
 
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
-class MLPController:
+class MLPController(Controller):
     """A feed-forward network controller (see the module docstring).
 
     Args:
@@ -71,6 +119,8 @@ class MLPController:
         out_scale, out_offset: u = out_scale * y + out_offset.
         u_lo, u_hi: actuator clamp (infinite by default; the dynamics' limits apply too).
         leaky_slope: slope of leaky_relu for negative inputs.
+        name: a label for reports.
+        bounds: how its control set is bounded (``NetworkBounds``; ``with_bounds``).
     """
 
     weights: Any
@@ -87,6 +137,7 @@ class MLPController:
     u_hi: Any = None
     leaky_slope: float = field(default=0.01, metadata=dict(static=True))
     name: str = field(default="mlp", metadata=dict(static=True))
+    bounds: NetworkBounds = field(default=NetworkBounds(), metadata=dict(static=True))
 
     def __post_init__(self):
         w = self.weights
@@ -136,10 +187,12 @@ class MLPController:
 
     @property
     def m(self) -> int:
+        """Number of outputs (controls)."""
         return int(self.weights[-1][0].shape[0])
 
     @property
     def shapes(self) -> list[int]:
+        """Widths of the layers, input features first."""
         return [self.n_features] + [int(W.shape[0]) for W, _ in self.weights]
 
     def embed(self, x):
@@ -153,10 +206,12 @@ class MLPController:
         return jnp.concatenate(parts, axis=-1)
 
     def features(self, x):
+        """Raw inputs (..., n) -> normalised features (..., n_features)."""
         x = jnp.clip(x, self.in_min, self.in_max)
         return (self.embed(x) - self.in_mean) / self.in_std
 
     def network(self, z):
+        """The affine layers and activations on features (..., n_features) -> (..., m)."""
         for (W, b), a in zip(self.weights, self.activations):
             z = activate(a, z @ W.T + b, self.leaky_slope)
         return z
@@ -170,11 +225,40 @@ class MLPController:
         return jnp.clip(y * self.out_scale + self.out_offset, self.u_lo, self.u_hi)
 
     def one(self, xhat):
+        """u at one estimate (n,) -> (m,)."""
         return self(xhat[None])[0]
 
     def describe(self) -> dict:
+        """Type, name, layer widths, activations and periodic inputs."""
         return {"type": "MLPController", "name": self.name, "layers": self.shapes,
                 "activations": list(self.activations), "periodic_inputs": list(self.periodic_inputs)}
+
+    def fingerprint(self) -> dict:
+        """``describe()`` and the weights' and input clip's digests (not the bound settings)."""
+        arrays = [a for W, b in self.weights for a in (W, b)]
+        return {"type": "MLPController", "describe": self.describe(), "weights_digest": digest(*arrays),
+                "scaling_digest": digest(self.in_min, self.in_max)}
+
+    # ------------------------------------------------------------ the protocol
+    def with_bounds(self, **settings) -> "MLPController":
+        """A copy whose control sets use other ``NetworkBounds`` settings (method=, bound=,
+        cell_subdivision=); the others stay."""
+        return replace(self, bounds=replace(self.bounds, **settings))
+
+    def check(self, grid: Grid, dynamics=None) -> int:
+        """m, after refusing a grid whose axis count differs from the network's inputs or
+        dynamics with another control count."""
+        if self.n_inputs != grid.ndim:
+            raise ValueError(f"the network takes {self.n_inputs} inputs, the grid has {grid.ndim} axes")
+        return check_control_count(self.name, self.m, dynamics)
+
+    def range_bounds(self, grid: Grid, ebars, u_lo, u_hi, *, progress: bool = True,
+                     parallel: dict | None = None) -> RangeBounds:
+        """Sound bounds (n_boxes, *grid.shape, m) over the error boxes ebars (n_boxes, n) by the
+        ``bounds`` settings (``bounds.nn_control_set.network_range_bounds``): conservative."""
+        b = self.bounds
+        return network_range_bounds(self, grid, np.asarray(ebars), u_lo, u_hi, b.method, b.bound,
+                                    b.cell_subdivision, progress, parallel)
 
     # --------------------------------------------------------------- our format
     def save(self, path) -> str:
@@ -195,6 +279,7 @@ class MLPController:
 
     @classmethod
     def load(cls, path) -> "MLPController":
+        """Read a file written by ``save``."""
         with np.load(os.fspath(path), allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())
             if header.get("format") != "rovercore-mlp-1":
@@ -242,13 +327,11 @@ class MLPController:
     # -------------------------------------------------------------------- ONNX
     @classmethod
     def from_onnx(cls, path) -> "MLPController":
-        from .onnx_io import read_onnx
-
+        """Read an ONNX feed-forward network (``onnx_io.read_onnx``; onnx optional)."""
         return read_onnx(cls, path)
 
     def to_onnx(self, path) -> str:
-        from .onnx_io import write_onnx
-
+        """Write the network as ONNX (``onnx_io.write_onnx``; onnx optional)."""
         return write_onnx(self, path)
 
     # ------------------------------------------------------------------- torch
