@@ -23,8 +23,12 @@ from . import value as value
 from . import verification as verification
 from .bounds import ControlSet as ControlSet
 from .bounds import control_set as control_set
+from .bounds.range import RangeBounds as RangeBounds
 from .controllers import AnalyticController as AnalyticController
+from .controllers import Controller as Controller
 from .controllers import MLPController as MLPController
+from .controllers import NetworkBounds as NetworkBounds
+from .controllers import TableBounds as TableBounds
 from .controllers import TabulatedController as TabulatedController
 from .dynamics import ControlAffineDynamics as ControlAffineDynamics
 from .grid import Grid as Grid
@@ -48,8 +52,9 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 __all__ = [
     # problem description
     "Grid", "ControlAffineDynamics", "BoxError", "GrowingBoxError", "ErrorSamples",
-    # controllers
-    "AnalyticController", "TabulatedController", "MLPController",
+    # controllers: the protocol, the three kinds, their bound settings and what a range bound returns
+    "Controller", "AnalyticController", "TabulatedController", "MLPController", "NetworkBounds",
+    "TableBounds", "RangeBounds",
     # control sets, verification, the solver
     "ControlSet", "control_set", "verify", "max_safe_scale", "load", "Verification",
     "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
