@@ -2,7 +2,7 @@
 
 * ``BoxError(bound)``: a constant box (0 = that component is perceived exactly).
 * ``GrowingBoxError(rate, start=0.0)``: ebar(t) = rate * max(t - start, 0), t the
-  time since the error was last reset (a rover driving with its lights off).
+  time since the error was last reset (e.g. dead reckoning since the last position fix).
 * any callable ``bound(t) -> (n,)`` (written in JAX if it is to be traced).
 * ``ErrorSamples(errors)``: observed errors (N, n); ``bound(coverage)`` gives a box.
 
@@ -56,16 +56,20 @@ class BoxError:
             object.__setattr__(self, "bound", jnp.asarray(_vector(self.bound, "BoxError bound"), jnp.float32))
 
     def __call__(self, t):
+        """ebar(t) (n,): the bound, at every forward time t (s)."""
         return self.bound
 
     @property
     def time_invariant(self) -> bool:
+        """True: the box does not depend on t."""
         return True
 
     def scaled(self, s) -> "BoxError":
+        """The box times the scalar s."""
         return BoxError(jnp.asarray(self.bound) * s)
 
     def describe(self) -> dict:
+        """Type and bound, as JSON."""
         return {"type": "BoxError", "bound": np.asarray(self.bound).tolist()}
 
 
@@ -84,16 +88,20 @@ class GrowingBoxError:
             raise ValueError(f"GrowingBoxError start must be finite, got {self.start}")
 
     def __call__(self, t):
+        """ebar(t) (n,) at forward time t (s), in state units."""
         return self.rate * jnp.maximum(t - self.start, 0.0)
 
     @property
     def time_invariant(self) -> bool:
+        """False: the box grows with t."""
         return False
 
     def scaled(self, s) -> "GrowingBoxError":
+        """The rate times the scalar s (same start)."""
         return GrowingBoxError(jnp.asarray(self.rate) * s, self.start)
 
     def describe(self) -> dict:
+        """Type, rate and start, as JSON."""
         return {"type": "GrowingBoxError", "rate": np.asarray(self.rate).tolist(),
                 "start": float(np.asarray(self.start))}
 
@@ -124,7 +132,9 @@ class CallableError:
 
 
 def as_error(error):
-    """Normalise a user's error specification to an object with __call__(t)."""
+    """Normalise a user's error specification to a bound object with ``__call__(t) -> (n,)``
+    (t in s): a BoxError, GrowingBoxError or CallableError as it is, a callable wrapped in a
+    CallableError, anything else (an (n,) array of half-widths) as a BoxError."""
     if isinstance(error, (BoxError, GrowingBoxError, CallableError)):
         return error
     if isinstance(error, ErrorSamples):
@@ -135,7 +145,8 @@ def as_error(error):
 
 
 def error_bound(error, t, n: int | None = None) -> np.ndarray:
-    """Concrete ebar(t) (n,), validated (finite, >= 0, right length)."""
+    """Concrete ebar(t) (n,) float64 at forward time t (s), in state units, validated (finite,
+    >= 0, and of length ``n`` when given)."""
     e = as_error(error)
     b = np.atleast_1d(np.asarray(e(t), dtype=float))
     if n is not None and b.shape != (n,):
@@ -185,8 +196,8 @@ def _callable_enclosure(err, t0: float, t1: float, n: int | None):
 
 
 def error_sup(error, t0, t1, n: int | None = None) -> np.ndarray:
-    """A sound upper bound (n,) of sup over t in [t0, t1] of ebar(t), componentwise (exact for
-    BoxError and GrowingBoxError; the interval inclusion of a callable)."""
+    """A sound upper bound (n,) of sup over t in [t0, t1] (s) of ebar(t), componentwise, in
+    state units (exact for BoxError and GrowingBoxError; the interval inclusion of a callable)."""
     t0, t1 = _interval_check(t0, t1)
     e = as_error(error)
     end = error_bound(e, t1, n)  # validates shape, finiteness and sign
@@ -200,8 +211,9 @@ def error_sup(error, t0, t1, n: int | None = None) -> np.ndarray:
 
 
 def error_inf(error, t0, t1, n: int | None = None) -> np.ndarray:
-    """A sound lower bound (n,) of inf over t in [t0, t1] of ebar(t), componentwise, >= 0: an
-    error held over [t0, t1] inside this box is admissible at every instant of it."""
+    """A sound lower bound (n,) of inf over t in [t0, t1] (s) of ebar(t), componentwise, in
+    state units, >= 0: an error held over [t0, t1] inside this box is admissible at every
+    instant of it."""
     t0, t1 = _interval_check(t0, t1)
     e = as_error(error)
     start = error_bound(e, t0, n)
@@ -214,6 +226,8 @@ def error_inf(error, t0, t1, n: int | None = None) -> np.ndarray:
 
 
 def describe_error(error) -> dict:
+    """The bound as JSON for reports: its type and parameters (lists), e.g.
+    ``{"type": "BoxError", "bound": [...]}``."""
     return as_error(error).describe()
 
 
@@ -245,6 +259,7 @@ class ErrorSamples:
 
     @property
     def n(self) -> int:
+        """The number of state components."""
         return self.errors.shape[1]
 
     @classmethod

@@ -12,8 +12,7 @@ from .._util import pad_indices, progress_bar
 from ..dynamics import admissible_bounds, disturbance_count
 from ..perception import as_error
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates
-from ..rollout import _make_scan as worst_case_scan
-from ..rollout import saved_slice_indices
+from ..rollout import saved_slice_indices, worst_case_scan
 from .result import Falsification
 from .simulate import piece_arrays
 

@@ -33,18 +33,20 @@ import contextlib
 import functools
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from ..grid import Grid
+from ..value import ValueFunction
 from . import boundary as bc
 from .hamiltonian import Hamiltonian, global_alpha, lax_friedrichs
 from .upwind import MIN_NODES, SCHEMES
 
-__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form", "FailureBoundary"]
+__all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form", "FailureBoundary", "FixedTerms"]
 
 ACCURACY = {
     "low": ("first_order", 1),
@@ -78,10 +80,9 @@ class SolverSettings:
             characteristic moves less than one cell per step, so the exact solution
             obeys this bound; the high-order stencils (ENO2 and up) can break it where
             the Hamiltonian jumps between neighbouring nodes (a table control set that
-            switches from "turn left" to "turn right"), and there the broken bound fed
-            on itself: V fell exponentially, to -1e7 within 3 s on the rover case. Off by
-            default: at smooth extrema it clips the true O(dx^2) overshoot of every step
-            (the Dubins-wall closed form's error at T = 2 s grows from < 0.01 to 0.026).
+            switches from "turn left" to "turn right"), and there the broken bound can feed
+            on itself (V falls exponentially). Off by default: at smooth extrema it clips
+            the true O(dx^2) overshoot of every step, which makes the error there first order.
     """
 
     upwind: str = "weno5"
@@ -150,6 +151,34 @@ class SolverSettings:
 
 
 # --------------------------------------------------------------------------- core
+@dataclass(frozen=True)
+class FixedTerms:
+    """What a solve computes once, before its time loop, and ``advance`` reuses at every step.
+
+    ``time_invariant`` (``FixedTerms.every_term``): all of the numerical Hamiltonian's terms
+    are fixed: ``coeffs`` (``Hamiltonian.coefficients`` at every node), ``alpha`` (per axis,
+    the dissipation (*grid.shape), value units per state unit) and ``max_step`` (the CFL
+    step, s). Otherwise (``FixedTerms.state_only``) only ``pre`` (``Hamiltonian.precompute``:
+    the state-only part, or None); the rest is recomputed at each stage's time.
+    """
+
+    coeffs: Any = None
+    alpha: Any = None
+    max_step: Any = None
+    pre: Any = None
+    time_invariant: bool = False
+
+    @classmethod
+    def every_term(cls, coeffs, alpha, max_step) -> "FixedTerms":
+        """The terms of a time-invariant Hamiltonian, computed once for the whole solve."""
+        return cls(coeffs, alpha, max_step, None, True)
+
+    @classmethod
+    def state_only(cls, pre) -> "FixedTerms":
+        """Only the state-only precomputation ``pre`` of a time-varying Hamiltonian."""
+        return cls(pre=pre)
+
+
 def tube_form(settings: SolverSettings, time_invariant: bool) -> str | None:
     """How a solve under these settings forms the BRT (see the module docstring)."""
     if settings.mode != "brt":
@@ -254,8 +283,9 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
 
     ``target``: l of the BRT's variational inequality (V <- min(V, l) after every step),
     given for time-varying Hamiltonians in "brt" mode; without it "brt" restricts the rate.
-    ``fixed`` is (coeffs, alpha, max_step) precomputed for time-invariant
-    Hamiltonians, or (None, None, None, pre) with the state-only precomputation; ``progress`` reports each step to the open progress bar.
+    ``fixed``: the ``FixedTerms`` precomputed by the caller (all terms for a time-invariant
+    Hamiltonian, the state-only ``pre`` otherwise), or None (everything computed at every
+    stage); ``progress`` reports each step to the open progress bar.
     ``span``: the whole solve's |T| when [t0, t1] is one of its output intervals (sets the
     default step cap of time-varying Hamiltonians; default |t1 - t0|).
     ``failure_boundary``: a FailureBoundary (see ``solve``) or None.
@@ -264,13 +294,12 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
     direction = jnp.sign(t1 - t0).astype(values.dtype)
     rk = settings.rk_order
 
-    pre = None
-    if fixed is not None and len(fixed) == 4:
-        pre, fixed = fixed[3], None
+    invariant = fixed is not None and fixed.time_invariant
+    pre = None if fixed is None else fixed.pre
 
     def terms(t):
-        if fixed is not None:
-            return fixed
+        if invariant:
+            return fixed.coeffs, fixed.alpha, fixed.max_step
         coeffs = ham.coefficients(t, x, ham.params, pre)
         alpha = _alpha(settings, ham, coeffs)
         return coeffs, alpha, _max_step(grid, alpha, settings.cfl)
@@ -283,7 +312,7 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
 
     if settings.max_step is not None:
         cap = jnp.asarray(settings.max_step, values.dtype)
-    elif fixed is None:
+    elif not invariant:
         cap = (jnp.abs(t1 - t0) if span is None else jnp.asarray(span, values.dtype)) / 50.0
     else:
         cap = jnp.asarray(jnp.inf, values.dtype)
@@ -297,14 +326,14 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
 
     # The limiter's neighbourhood extrema (concatenates along the axes) are computed from
     # the step's start values and applied at the start of the next iteration (and after
-    # the loop): fused into the last RK stage they kept XLA's CPU backend from vectorising
-    # that whole loop (a 100^3 WENO5 step of the rover took 1.8x longer).
+    # the loop): fused into the last RK stage they keep XLA's CPU backend from vectorising
+    # that whole loop.
     def body(carry):
         t, raw, lo, hi, k = carry
         v = settle(raw, lo, hi)
         _, _, dt_max = terms(t)
         h = jnp.minimum(jnp.minimum(dt_max, cap), jnp.abs(t1 - t))  # step length, >= 0
-        if fixed is None:
+        if not invariant:
             # time-varying: the CFL step must also hold at the end of the step
             _, _, dt_end = terms(t + direction * h)
             h = jnp.minimum(h, dt_end)
@@ -354,9 +383,9 @@ def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial
     if ham.time_invariant:
         coeffs = ham.coefficients(times[0], x, ham.params, pre)
         alpha = _alpha(settings, ham, coeffs)
-        fixed = (coeffs, alpha, _max_step(grid, alpha, settings.cfl))
+        fixed = FixedTerms.every_term(coeffs, alpha, _max_step(grid, alpha, settings.cfl))
     else:
-        fixed = (None, None, None, pre)  # only the state-only part is fixed
+        fixed = FixedTerms.state_only(pre)
     obst = None if obstacle is None else jnp.asarray(obstacle, dtype)
     if obst is not None:
         values = jnp.maximum(values, obst)
@@ -403,8 +432,6 @@ def progress_bar(t0: float, t1: float, enabled: bool, desc: str = "HJ solve"):
     if not enabled:
         yield False
         return
-    from tqdm.auto import tqdm
-
     total = abs(t1 - t0)
     bar = tqdm(total=total, desc=desc, unit="s", delay=2.0, leave=False,
                bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.3f}/{total:.3f} s simulated "
@@ -452,8 +479,6 @@ def solve(dynamics, grid: Grid, initial_values, times: Sequence[float], mode: st
     Returns:
         ValueFunction with values (len(times), *grid.shape).
     """
-    from ..value import ValueFunction
-
     if not isinstance(grid, Grid):
         raise TypeError(f"grid must be a rovercore.Grid, got {type(grid).__name__}")
     if settings is None:

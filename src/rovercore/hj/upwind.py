@@ -31,6 +31,8 @@ def _differences(values, spacing, axis, boundary, width):
 
 
 def first_order(values, spacing, axis, boundary):
+    """(D^-, D^+) of ``values`` (*shape) along ``axis`` at node spacing ``spacing`` (state units):
+    the one-sided first differences, first order; ``boundary`` pads the axis (``hj.boundary``)."""
     n = values.shape[axis]
     d, _ = _differences(values, spacing, axis, boundary, 1)
     return take(d, 0, n, axis), take(d, 1, n + 1, axis)
@@ -42,6 +44,8 @@ def _minmod_select(a, b):
 
 
 def eno2(values, spacing, axis, boundary):
+    """(D^-, D^+) of ``values`` (*shape) along ``axis``, second-order ENO: each side adds half
+    the second difference of smaller magnitude to its first difference."""
     n = values.shape[axis]
     d, _ = _differences(values, spacing, axis, boundary, 2)
     # d has n + 3 entries; node i (original) sits between d[i+1] (left) and d[i+2] (right).
@@ -63,6 +67,8 @@ def _weno3_combine(v1, v2, v3):
 
 
 def weno3(values, spacing, axis, boundary):
+    """(D^-, D^+) of ``values`` (*shape) along ``axis``, third-order WENO: two two-point
+    stencils per side blended by Jiang-Shu smoothness weights."""
     n = values.shape[axis]
     d, _ = _differences(values, spacing, axis, boundary, 2)
     s = [take(d, k, n + k, axis) for k in range(4)]  # D_{i-2}, D_{i-1}, D_i, D_{i+1} (padded indexing)
