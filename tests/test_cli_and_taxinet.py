@@ -38,19 +38,19 @@ def test_taxinet_bad_option_is_a_clear_error():
 
 def test_2d_reduction_agrees_with_3d():
     base = dict(bound=(2.0, 0.1), progress=False, design=False)
-    v2 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 41), **base))["value_x0"][0]
+    v2 = taxinet.run(taxinet.TaxiNetConfig(grid=(51, 41), **base)).value_x0[0]
     # 3-D grid: same p_x, theta resolution; p_y is irrelevant away from its boundary. Leaving
     # the grid counts as failure (every p_y = hi node flows out), so the p_y range reaches
     # well past the 100 m any trajectory from x0 can travel in 20 s and past the scheme's
     # numerical reach on top of that (on [100, 250] the face lowered V(x0) by 0.17)
     cfg3 = taxinet.TaxiNetConfig(grid=(51, 21, 41), lo=(-11.0, 100.0, -0.49), hi=(11.0, 400.0, 0.49), **base)
-    v3 = taxinet.run(cfg3)["value_x0"][0]
+    v3 = taxinet.run(cfg3).value_x0[0]
     assert v3 == pytest.approx(v2, abs=1e-3)
 
 
 def test_larger_error_lowers_value():
     vals = [taxinet.run(taxinet.TaxiNetConfig(grid=(41, 41), bound=(e, e / 20), progress=False,
-                                              design=False))["value_x0"][0] for e in (0.5, 2.0, 6.0)]
+                                              design=False)).value_x0[0] for e in (0.5, 2.0, 6.0)]
     assert vals[0] >= vals[1] >= vals[2]
     assert vals[2] < vals[0]
 
@@ -65,7 +65,7 @@ def quick_run(tmp_path_factory, shared_dir):
     csv = shared_dir / "data" / "taxinet" / "tinytaxinet_xplane_errors.csv"
     cfg = taxinet.quick(taxinet.TaxiNetConfig(errors_csv=str(csv), progress=False, max_safe_scale=True,
                                               coverages=(0.5, 0.7, 0.9, 0.95, 0.99, 1.0)))
-    return cfg, taxinet.run(cfg, out=str(out)), out
+    return cfg, taxinet.run(cfg, out=str(out)).to_json(), out
 
 
 def test_real_data_path_and_keys(quick_run):

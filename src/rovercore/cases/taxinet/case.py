@@ -1,4 +1,4 @@
-"""Aircraft taxiing with TaxiNet perception (paper section 6.1, REFERENCE 2.1).
+"""Aircraft taxiing with TaxiNet perception (paper section 6.1, "Aircraft Taxiing").
 
 State (p_x [m] crosstrack, p_y [m] downtrack, theta [rad] heading error), v = 5 m/s;
 controller u = tan(phi), phi = clip(a p_x_hat + b theta_hat, -phi_max, phi_max) with
@@ -18,45 +18,51 @@ or a seeded *synthetic* TaxiNet-like generator (see ``synthetic_errors``).
 from __future__ import annotations
 
 import functools
-import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ... import parallel
+from ..._util import stage, write_json
 from ...closed_loop import closed_loop_hamiltonian
-from ...parallel import Unit
-from ...verification import from_arrays
 from ...controllers import AnalyticController
-from ...perception import BoxError, ErrorSamples
 from ...grid import Grid
 from ...hj.solve import SolverSettings, solve_values
+from ...parallel import Unit
+from ...perception import BoxError, ErrorSamples
+from ...rollout import confirm, rollout
 from ...systems import taxiing_aircraft, taxiing_aircraft_2d
+from ...verification import from_arrays, max_safe_scale, outside_failure, to_arrays, verify
+from . import report
+from .result import OUTSIDE, CoverageStudy, TaxiNetResult
 
-__all__ = ["TaxiNetConfig", "run", "taxi_law", "taxi_law_2d", "problem", "synthetic_errors", "load_errors"]
+__all__ = ["TaxiNetConfig", "TaxiNetResult", "CoverageStudy", "run", "quick", "taxi_law", "taxi_law_2d", "problem",
+           "failure_fn", "error_box", "value_at_x0_fn", "synthetic_errors", "load_errors", "max_safe_coverage",
+           "verify_given_bound", "coverage_sweep", "largest_safe_coverage", "coverage_unit", "design_unit",
+           "design_units", "design_sweep", "design_trajectories", "write_run", "OUTSIDE"]
 
 DEG = math.pi / 180.0
+"""One degree in radians."""
 
 # The grid's heading (and crosstrack) range is a truncation, not part of the problem: the
 # loop can turn past it, and what it does there is not modelled. So every solve here
 # (verify, max_safe_scale, the design sweep's own solves) counts leaving the grid as
-# failure, verify()'s sound default.
-OUTSIDE = ("failure: leaving the grid (heading beyond its theta range, crosstrack beyond its p_x range) counts as "
-           "failure, in every solve of the study (the range is a truncation of the problem, not one of its rules)")
+# failure, verify()'s sound default (``result.OUTSIDE`` says so in the summary).
 
 
 def taxi_law(xhat, p):
-    """u = tan(clip(a p_x_hat + b theta_hat, +-phi_max)) for (p_x, p_y, theta); p = (a, b, phi_max)."""
+    """u = tan(clip(a p_x_hat + b theta_hat, +-phi_max)) (1/s per m/s: the heading rate over
+    the speed) for the estimate (p_x m, p_y m, theta rad); p = (a rad/m, b, phi_max rad)."""
     return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[2], -p[2], p[2]))
 
 
 def taxi_law_2d(xhat, p):
-    """The same law on the reduced state (p_x, theta)."""
+    """The same law on the reduced estimate (p_x m, theta rad); p = (a rad/m, b, phi_max rad)."""
     return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[1], -p[2], p[2]))
 
 
@@ -105,7 +111,11 @@ def quick(config: TaxiNetConfig) -> TaxiNetConfig:
 
 # ------------------------------------------------------------------ the problem
 def problem(config: TaxiNetConfig, gains=None, grid_shape=None):
-    """(dynamics, controller, grid, failure l on the grid, x0 in the grid's coordinates)."""
+    """(dynamics, controller, grid, failure l on the grid (grid.shape, m), x0 in the grid's
+    coordinates ((p_x, theta) or (p_x, p_y, theta), m and rad)).
+
+    ``gains`` (a, b) and ``grid_shape`` (2 or 3 sizes) override the config's; ValueError for
+    another number of sizes."""
     a, b = config.gains if gains is None else gains
     params = jnp.asarray([a, b, config.phi_max], jnp.float32)
     shape = tuple(config.grid if grid_shape is None else grid_shape)
@@ -127,11 +137,14 @@ def problem(config: TaxiNetConfig, gains=None, grid_shape=None):
 
 
 def failure_fn(config: TaxiNetConfig):
+    """l(x) = half_width - |p_x| (m) for one state x (n,): negative off the runway."""
     hw = config.half_width
     return lambda x: hw - jnp.abs(x[0])
 
 
 def error_box(config: TaxiNetConfig, ndim: int, bound=None) -> BoxError:
+    """The error box of ``bound`` (e_px m, e_theta rad; default ``config.bound``) on a grid of
+    ``ndim`` 2 (p_x, theta) or 3 (p_x, p_y, theta; p_y is perceived exactly)."""
     e_px, e_th = config.bound if bound is None else bound
     return BoxError([e_px, e_th] if ndim == 2 else [e_px, 0.0, e_th])
 
@@ -143,8 +156,6 @@ def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
     truncation, not part of the problem): the boundary nodes where the loop can flow out
     are marked with the traced gains' corner range over the traced bound
     (``verification.outside_failure``)."""
-    from ...verification import outside_failure
-
     dyn, ctrl, grid, failure, x0 = problem(config, grid_shape=grid_shape)
     settings = SolverSettings.with_accuracy(config.accuracy)
     l = jnp.asarray(failure, jnp.float32)
@@ -212,111 +223,110 @@ def max_safe_coverage(samples: ErrorSamples, v_of_bound, lo: float, hi: float, t
     return lo, hi
 
 
-def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> dict:
-    """Run the taxiing study; write a run directory when ``out`` is given. Returns the summary."""
-    from ...verification import verify
+def verify_given_bound(config: TaxiNetConfig, timings: dict):
+    """Verify ``config.bound`` (m, rad) on the config's grid, and with ``config.max_safe_scale``
+    find the largest safe multiple of it. Returns (Verification, V(x0) in m, max-safe-scale
+    result or None)."""
+    dyn, ctrl, grid, _, x0 = problem(config)
+    with stage(timings, "verify"):
+        ver = verify(dyn, ctrl, error_box(config, grid.ndim), grid, failure_fn(config), config.horizon,
+                     accuracy=config.accuracy, progress=config.progress)
+        value = float(ver.at(x0))
+    scale = None
+    if config.max_safe_scale:
+        with stage(timings, "max_safe_scale"):
+            scale = _scale(config, config.bound)
+    return ver, value, scale
 
-    timings = {}
-    t_all = time.perf_counter()
-    dyn, ctrl, grid, failure, x0 = problem(config)
-    fail = failure_fn(config)
-    summary = {"x0": list(config.x0), "gains": list(config.gains), "grid": grid.describe(),
-               "reduction": "2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
-               "accuracy": config.accuracy, "horizon_s": config.horizon, "outside": OUTSIDE}
+
+def coverage_sweep(config: TaxiNetConfig, samples: ErrorSamples, run_dir: str | None):
+    """Verify the bound of each coverage of ``config.coverages`` (one unit each,
+    ``parallel.run_units``). Returns (coverages increasing, bounds [e_px (m), e_theta (rad)] per
+    coverage, coverage -> Verification, the units' report)."""
+    coverages = sorted(config.coverages)
+    bounds = [samples.bound(c) for c in coverages]
+    job = _job_config(config)
+    units = [Unit(f"coverage-{c:g}", {"config": job, "bound": [float(v) for v in b]})
+             for c, b in zip(coverages, bounds)]
+    res = parallel.run_units(coverage_unit, units, run_dir, key=parallel.job_key("taxinet-coverage", job),
+                             scheduler=config.scheduler, resume=config.resume, min_cluster_units=8,
+                             progress=config.progress, desc="coverages")
+    res.raise_failed()
+    verifications = {c: from_arrays(res.results[f"coverage-{c:g}"]) for c in coverages}
+    return coverages, [[float(b[0]), float(b[1])] for b in bounds], verifications, res.report()
+
+
+def largest_safe_coverage(config: TaxiNetConfig, samples: ErrorSamples, coverages: list[float],
+                          safe: list[bool], units: dict) -> CoverageStudy:
+    """The largest safe coverage: bisected (``max_safe_coverage``) between the last safe and the
+    first unsafe of the verified ``coverages``, or noted when all or none are safe."""
+    if all(safe):
+        return CoverageStudy(coverages, units, coverages[-1], note="safe at every listed coverage (lower bound)")
+    if not safe[0]:
+        return CoverageStudy(coverages, units, None, note="unsafe already at the smallest listed coverage")
     v_fn = value_at_x0_fn(config)
     gains = jnp.asarray(config.gains, jnp.float32)
-    v_of_bound = lambda b: float(v_fn(jnp.asarray(b, jnp.float32), gains))
-    verifications = {}
+    k = safe.index(False)
+    lo, hi = max_safe_coverage(samples, lambda b: float(v_fn(jnp.asarray(b, jnp.float32), gains)),
+                               coverages[k - 1], coverages[k])
+    return CoverageStudy(coverages, units, lo, bracket=[lo, hi])
 
-    if config.bound is not None:
-        t0 = time.perf_counter()
-        ver = verify(dyn, ctrl, error_box(config, grid.ndim), grid, fail, config.horizon,
-                     accuracy=config.accuracy, progress=config.progress)
-        v = float(ver.at(x0))
-        summary.update({"bounds": [list(config.bound)], "value_x0": [v], "safe": [v > 0],
-                        "error_source": "given bound"})
-        verifications["bound"] = ver
-        timings["verify_s"] = time.perf_counter() - t0
-        if config.max_safe_scale:
-            t0 = time.perf_counter()
-            summary["max_safe_scale"] = _scale(config, dyn, ctrl, grid, fail, x0, config.bound)
-            timings["max_safe_scale_s"] = time.perf_counter() - t0
-        samples = None
-    else:
-        t0 = time.perf_counter()
-        samples, source = load_errors(config)
-        covs = sorted(config.coverages)
-        bounds = [samples.bound(c) for c in covs]
-        summary.update({"error_source": source, "coverages": covs,
-                        "coverage_definition": "componentwise: smallest b_i with P(|e_i| <= b_i) >= coverage",
-                        "bounds": [[float(b[0]), float(b[1])] for b in bounds]})
-        res = parallel.run_units(coverage_unit, [Unit(f"coverage-{c:g}", {"config": _job_config(config),
-                                                                          "bound": [float(v) for v in b]})
-                                                 for c, b in zip(covs, bounds)],
-                                 out, key=parallel.job_key("taxinet-coverage", _job_config(config)),
-                                 scheduler=config.scheduler, resume=config.resume, min_cluster_units=8,
-                                 progress=config.progress, desc="coverages")
-        res.raise_failed()
-        for c in covs:
-            verifications[c] = from_arrays(res.results[f"coverage-{c:g}"])
-        summary["coverage_units"] = res.report()
-        vals = [float(verifications[c].at(x0)) for c in covs]
-        summary["value_x0"] = vals
-        summary["safe"] = [v > 0 for v in vals]
-        timings["coverages_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        safe = summary["safe"]
-        if all(safe):
-            summary["max_safe_coverage"] = covs[-1]
-            summary["max_safe_coverage_note"] = "safe at every listed coverage (lower bound)"
-        elif not safe[0]:
-            summary["max_safe_coverage"] = None
-            summary["max_safe_coverage_note"] = "unsafe already at the smallest listed coverage"
-        else:
-            k = safe.index(False)
-            lo, hi = max_safe_coverage(samples, v_of_bound, covs[k - 1], covs[k])
-            summary["max_safe_coverage"] = lo
-            summary["max_safe_coverage_bracket"] = [lo, hi]
-        timings["max_safe_coverage_s"] = time.perf_counter() - t0
-        if config.max_safe_scale:
-            t0 = time.perf_counter()
-            b = samples.bound(config.scale_coverage)
-            summary["max_safe_scale"] = _scale(config, dyn, ctrl, grid, fail, x0, b)
-            summary["max_safe_scale"]["coverage"] = config.scale_coverage
-            timings["max_safe_scale_s"] = time.perf_counter() - t0
 
-    # the label is the verifications' own (verify() checks the declared monotonicity on the
-    # grid's boxes and labels a refuted law conservative), never assumed by the case
+def _answer(verifications: dict) -> tuple[bool, str]:
+    """(every verification exact, their distinct answers joined). The label is the
+    verifications' own (verify() checks the declared monotonicity on the grid's boxes and
+    labels a refuted law conservative), never assumed by the case."""
     labels = [v.exact for v in verifications.values()]
-    summary["exact"] = bool(labels) and all(labels)
-    summary["answer"] = ("; ".join(dict.fromkeys(v.description["answer"] for v in verifications.values()))
-                         if verifications else "no verification run")
+    answer = ("; ".join(dict.fromkeys(v.description["answer"] for v in verifications.values()))
+              if verifications else "no verification run")
+    return bool(labels) and all(labels), answer
+
+
+def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> TaxiNetResult:
+    """Run the taxiing study; write a run directory when ``out`` is given (``write_run``)."""
+    timings = {}
+    t_all = time.perf_counter()
+    _, _, grid, _, x0 = problem(config)
+    samples, coverage, scale = None, None, None
+    if config.bound is not None:
+        ver, value, scale = verify_given_bound(config, timings)
+        verifications = {"bound": ver}
+        source, bounds, values = "given bound", [list(config.bound)], [value]
+    else:
+        with stage(timings, "coverages"):
+            samples, source = load_errors(config)
+            coverages, bounds, verifications, units = coverage_sweep(config, samples, out)
+            values = [float(verifications[c].at(x0)) for c in coverages]
+        with stage(timings, "max_safe_coverage"):
+            coverage = largest_safe_coverage(config, samples, coverages, [v > 0 for v in values], units)
+        if config.max_safe_scale:
+            with stage(timings, "max_safe_scale"):
+                scale = _scale(config, samples.bound(config.scale_coverage))
+                scale["coverage"] = config.scale_coverage
+    exact, answer = _answer(verifications)
+    design, trajectories = None, None
     if config.design:
-        t0 = time.perf_counter()
-        dbound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
-        summary["design"] = design_sweep(config, dbound, out)
-        timings["design_s"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        summary["trajectories"] = design_trajectories(config, summary["design"], dbound)
-        timings["trajectories_s"] = time.perf_counter() - t0
-
+        design_bound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
+        with stage(timings, "design"):
+            design = design_sweep(config, design_bound, out)
+        with stage(timings, "trajectories"):
+            trajectories = design_trajectories(config, design, design_bound)
     timings["total_s"] = time.perf_counter() - t_all
-    summary["timings"] = timings
-    summary["config"] = asdict(config)
+    result = TaxiNetResult(config=config, grid=grid.describe(),
+                           reduction="2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
+                           error_source=source, bounds=bounds, value_x0=values, safe=[v > 0 for v in values],
+                           coverage=coverage, max_safe_scale=scale, exact=exact, answer=answer, design=design,
+                           trajectories=trajectories, timings=timings, verifications=verifications)
     if out is not None:
-        t0 = time.perf_counter()
-        write_run(out, config, summary, verifications, samples, x0)
-        summary["timings"]["report_s"] = time.perf_counter() - t0
-        summary["run_dir"] = out
-        _write_json(os.path.join(out, "summary.json"), summary)
-    return summary
+        result = write_run(out, result, samples, x0)
+    return result
 
 
-def _scale(config, dyn, ctrl, grid, fail, x0, bound):
-    from ...verification import max_safe_scale
-
-    res = max_safe_scale(dyn, ctrl, error_box(config, grid.ndim, bound), grid, fail, config.horizon, x0,
-                         accuracy=config.accuracy)
+def _scale(config: TaxiNetConfig, bound) -> dict:
+    """``max_safe_scale`` of the bound (e_px m, e_theta rad) at x0, recording the bound."""
+    dyn, ctrl, grid, _, x0 = problem(config)
+    res = max_safe_scale(dyn, ctrl, error_box(config, grid.ndim, bound), grid, failure_fn(config), config.horizon,
+                         x0, accuracy=config.accuracy)
     res["along_bound"] = [float(bound[0]), float(bound[1])]
     return res
 
@@ -343,9 +353,8 @@ def design_unit(config: TaxiNetConfig, bound, gains) -> dict:
 
 
 def coverage_unit(config: TaxiNetConfig, bound) -> dict:
-    """One unit of the coverage sweep: the verification at one error bound, as arrays."""
-    from ...verification import to_arrays, verify
-
+    """One unit of the coverage sweep: the verification at one error bound (e_px m, e_theta
+    rad), as arrays (``verification.to_arrays``)."""
     dyn, ctrl, grid, _, _ = problem(config)
     return to_arrays(verify(dyn, ctrl, error_box(config, grid.ndim, bound), grid, failure_fn(config),
                             config.horizon, accuracy=config.accuracy, progress=False))
@@ -393,10 +402,9 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
 
 
 def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
-    """Worst-case true and perceived trajectories from x0 for four controllers."""
-    from ...rollout import confirm, rollout
-    from ...verification import verify
-
+    """Worst-case true and perceived trajectories from x0 (t in s, positions in m, headings in
+    rad) for four controllers: the original, the design's safest, a high crosstrack gain and a
+    high heading gain, each with its V(x0) and whether it leaves the runway or the grid."""
     a_hi = float(min(design["a"]))  # most negative: the highest crosstrack gain
     b_hi = float(min(design["b"]))
     picks = {"original": tuple(config.gains), "safest": (design["best"]["a"], design["best"]["b"]),
@@ -409,7 +417,7 @@ def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
                      accuracy=cfg.accuracy, progress=False)
         r = rollout(dyn, ctrl, error_box(cfg, 2, bound), failure_fn(cfg), x0, cfg.horizon, policy="worst",
                     verification=ver, dt=0.02)
-        # leaving the runway counts when the independent replay confirms it (falsify.replay)
+        # leaving the runway counts when the independent replay confirms it (rovercore.replay)
         r = confirm(r, dyn, ctrl, error_box(cfg, 2, bound), failure_fn(cfg), dt=0.02)
         # p_y does not feed back: integrate it along the reduced trajectory
         py = config.x0[1] + np.concatenate([[0.0], np.cumsum(config.v * np.cos(r.x[:-1, 1]) * 0.02)])
@@ -426,14 +434,8 @@ def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
 
 
 # ------------------------------------------------------------------ outputs
-def _write_json(path, obj):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, default=_default)
-    os.replace(tmp, path)
-
-
 def _default(o):
+    """JSON for numpy scalars and arrays; ``str`` for anything else JSON does not know."""
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     if isinstance(o, np.ndarray):
@@ -443,14 +445,19 @@ def _default(o):
     return str(o)
 
 
-def write_run(out, config, summary, verifications, samples, x0):
-    from . import report as taxinet_report
-
+def write_run(out: str, result: TaxiNetResult, samples: ErrorSamples | None, x0) -> TaxiNetResult:
+    """Write the run directory: one netCDF per verification, the figures, report.html and
+    summary.json. Returns the result with the files recorded and ``report_s`` timed."""
+    t0 = time.perf_counter()
     os.makedirs(out, exist_ok=True)
     saved = {}
-    for key, ver in verifications.items():
-        name = f"verification_cov{key}.nc" if key != "bound" else "verification_bound.nc"
-        saved[str(key)] = ver.save(os.path.join(out, name))
-    summary["saved"] = {k: os.path.basename(v) for k, v in saved.items()}
-    summary["figures"] = taxinet_report.figures(out, config, summary, verifications, samples, x0)
-    summary["report"] = taxinet_report.html(out, config, summary)
+    for label, ver in result.verifications.items():
+        name = f"verification_cov{label}.nc" if label != "bound" else "verification_bound.nc"
+        saved[str(label)] = os.path.basename(ver.save(os.path.join(out, name)))
+    result = replace(result, saved=saved)
+    result = replace(result, figures=report.figures(out, result.config, result.to_json(), result.verifications,
+                                                    samples, x0))
+    result = replace(result, report=report.html(out, result.config, result.to_json()))
+    result = replace(result, timings={**result.timings, "report_s": time.perf_counter() - t0}, run_dir=out)
+    write_json(os.path.join(out, "summary.json"), result.to_json(), default=_default)
+    return result

@@ -1,4 +1,5 @@
-"""Figures and the HTML report of the taxiing study."""
+"""Figures and the HTML report of the taxiing study, drawn from its summary
+(``TaxiNetResult.to_json()``)."""
 
 from __future__ import annotations
 
@@ -7,28 +8,33 @@ import os
 
 import numpy as np
 
+from ..._util import write_figure, write_text
+
+__all__ = ["figures", "html"]
+
 DEG = np.pi / 180.0
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # deferred: matplotlib is heavy and only the figures need it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred with matplotlib
 
     return plt
 
 
 def _save(fig, out, name):
-    path = os.path.join(out, name)
-    tmp = path + ".tmp.png"
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-    _plt().close(fig)
+    write_figure(fig, os.path.join(out, name))
     return name
 
 
-def figures(out, config, summary, verifications, samples, x0) -> list[str]:
+def figures(out: str, config, summary: dict, verifications: dict, samples, x0) -> list[str]:
+    """Draw the study's figures into ``out`` and return their file names: the error samples and
+    bound against coverage, the BRT boundaries across coverages (with ``samples``, an
+    ``ErrorSamples`` in m and rad), the design sweep's V(x0) over the gains and the worst-case
+    trajectories (when the summary has them). ``verifications``: coverage -> Verification;
+    ``x0``: the initial state in the grid's coordinates (m, rad)."""
     plt = _plt()
     names = []
     if samples is not None:
@@ -111,7 +117,10 @@ def figures(out, config, summary, verifications, samples, x0) -> list[str]:
     return names
 
 
-def html(out, config, summary) -> str:
+def html(out: str, config, summary: dict) -> str:
+    """Write ``out``/report.html for a summary (the verdict per bound, the largest safe
+    coverage and scale, the design, the figures listed in ``summary["figures"]``); returns
+    its file name."""
     esc = _html.escape
     rows = ""
     if "coverages" in summary:
@@ -162,9 +171,5 @@ accuracy {esc(summary['accuracy'])} (WENO5 + TVD-RK3 for very_high), BRT mode.</
 <table><tr><th>coverage</th><th>e_px (m)</th><th>e_theta (rad)</th><th>V(x0)</th><th>verdict</th></tr>{rows}</table>
 {msc}{design}{figs}
 <p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
-    path = os.path.join(out, "report.html")
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        fh.write(doc)
-    os.replace(tmp, path)
+    write_text(os.path.join(out, "report.html"), doc)
     return "report.html"
