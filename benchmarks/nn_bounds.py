@@ -5,7 +5,7 @@
 2. Tightness: mean control-set width clamped to [-1, 1] for error half-widths
    (0.5, 0.5, 0.1) on a trained 3-128-128-1 net over the rover domain (the paper's
    appendix recipe: 500,000 random states labelled by the single-obstacle MPC): per-cell
-   window (whole grid cells, and cells split by ``cell_subdivision="auto"``) vs one
+   window (whole grid cells, and cells split by ``with_bounds(cell_subdivision="auto")``) vs one
    CROWN call per box vs one CROWN-IBP call per box vs IBP vs a sampled inner estimate.
 3. Control set of the net on a 100^3 grid (10^6 cells) for all 100 time slices of the
    rover error growth (0.1 t, 0.1 t, 0.02 t).
@@ -119,7 +119,7 @@ def main():
     cs = rc.control_set(tnet, rc.BoxError(ebar), grid, progress=False)
     t_cells = time.perf_counter() - t0
     t0 = time.perf_counter()
-    cs_split = rc.control_set(tnet, rc.BoxError(ebar), grid, progress=False, cell_subdivision="auto")
+    cs_split = rc.control_set(tnet.with_bounds(cell_subdivision="auto"), rc.BoxError(ebar), grid, progress=False)
     t_split = time.perf_counter() - t0
     sub = rng.choice(grid.size, 2000, replace=False)
     x = grid.states(np.float32).reshape(-1, 3)[sub]

@@ -45,8 +45,8 @@ def problem():
     ctrl = rc.TabulatedController(tg, table)
     dyn = dubins_car(1.0, 1.0)
     err = rc.GrowingBoxError([0.3, 0.3, 0.06])
-    cs = rc.control_set(ctrl, err, grid, np.linspace(0.0, T, 13), dynamics=dyn, progress=False,
-                        table_bound="exact")
+    cs = rc.control_set(ctrl.with_bounds(range="exact"), err, grid, np.linspace(0.0, T, 13), dynamics=dyn,
+                        progress=False)
     return grid, ctrl, dyn, err, cs
 
 
@@ -116,7 +116,7 @@ def _compare(ours, theirs):
 def test_table_closed_loop_with_a_fixed_box_matches_hj_reachability():
     grid, ctrl, dyn, _, _ = problem()
     err = rc.BoxError([0.2, 0.2, 0.04])
-    cs = rc.control_set(ctrl, err, grid, None, dynamics=dyn, progress=False, table_bound="exact")
+    cs = rc.control_set(ctrl.with_bounds(range="exact"), err, grid, None, dynamics=dyn, progress=False)
     ver = rc.verify(dyn, ctrl, err, grid, failure, T, control_set=cs, accuracy="very_high", progress=False, outside="exit")
     # hj_reachability reads the one slice at every time
     both = rc.ControlSet(jnp.stack([cs.lo[0]] * 2), jnp.stack([cs.hi[0]] * 2), jnp.asarray([0.0, T]), True, "copy")

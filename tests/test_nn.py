@@ -172,7 +172,7 @@ def test_nn_control_set_contains_sampled_outputs_and_beats_one_call_per_box():
         for _ in range(3):
             u = np.asarray(net(x + rng.uniform(-1, 1, x.shape) * eb))[:, 0].reshape(g.shape)
             assert np.all(u >= np.asarray(cs.lo[k, ..., 0])) and np.all(u <= np.asarray(cs.hi[k, ..., 0]))
-    box = rc.control_set(net, err, g, times[-1:], nn_method="box", progress=False)
+    box = rc.control_set(net.with_bounds(method="box"), err, g, times[-1:], progress=False)
     w_cells = float(np.mean(np.asarray(cs.hi[-1] - cs.lo[-1])))
     w_box = float(np.mean(np.asarray(box.hi[0] - box.lo[0])))
     assert w_cells < w_box
@@ -187,8 +187,8 @@ def test_split_cells_are_sound_and_tighter():
     g = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [21, 21, 16], periodic_dims=2)
     err = rc.BoxError([0.5, 0.5, 0.1])
     whole = rc.control_set(net, err, g, progress=False)
-    split = rc.control_set(net, err, g, progress=False, cell_subdivision=(2, 3, 2))
-    auto = rc.control_set(net, err, g, progress=False, cell_subdivision="auto")
+    split = rc.control_set(net.with_bounds(cell_subdivision=(2, 3, 2)), err, g, progress=False)
+    auto = rc.control_set(net.with_bounds(cell_subdivision="auto"), err, g, progress=False)
     rng = np.random.default_rng(0)
     x = g.states().reshape(-1, 3)
     for cs in (split, auto):
@@ -204,7 +204,7 @@ def test_split_cells_are_sound_and_tighter():
         assert covered_fraction([0.5, 0.5, 0.1][k], g.spacing[k] / s[k]) <= covered_fraction([0.5, 0.5, 0.1][k],
                                                                                             g.spacing[k]) + 1e-12
     with pytest.raises(ValueError, match="cell_subdivision"):
-        rc.control_set(net, err, g, progress=False, cell_subdivision=0)
+        net.with_bounds(cell_subdivision=0)
 
 
 def test_imitation_training_is_deterministic_and_fits():

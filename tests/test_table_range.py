@@ -15,6 +15,7 @@ from hypothesis import given, settings, strategies as st
 import rovercore as rc
 from rovercore import falsify
 from rovercore.bounds import table as tb
+from rovercore.controllers import Controller
 
 
 def candidates(tg, x, ebar):
@@ -81,7 +82,7 @@ def test_exact_range_equals_candidate_enumeration(seed, periodic, ndim, aligned,
         else:
             lo.append(a), hi.append(b), shape.append(int(rng.integers(2, 7)))
     grid = rc.Grid(lo, hi, shape, periodic_dims=tg.periodic_dims)
-    cs = rc.control_set(ctrl, rc.BoxError(ebar), grid, table_bound="exact")
+    cs = rc.control_set(ctrl.with_bounds(range="exact"), rc.BoxError(ebar), grid)
     assert cs.exact and "exact range" in cs.method
     touched = rc.control_set(ctrl, rc.BoxError(ebar), grid)
     elo, ehi = np.asarray(cs.lo[0, ..., 0]), np.asarray(cs.hi[0, ..., 0])
@@ -113,7 +114,7 @@ def test_exact_range_is_tighter_where_the_table_switches():
     ctrl = rc.TabulatedController(tg, np.where(tg.axes[0] < 0.55, -1.0, 1.0))
     grid = rc.Grid([0.2], [0.8], [7])
     err = rc.BoxError([0.04])
-    exact = rc.control_set(ctrl, err, grid, table_bound="exact")
+    exact = rc.control_set(ctrl.with_bounds(range="exact"), err, grid)
     touched = rc.control_set(ctrl, err, grid)
     # node 0.4: box [0.36, 0.44], all on the -1 side; its touched cells reach 0.3 .. 0.5
     i = int(np.argmin(np.abs(grid.axes[0] - 0.4)))
@@ -122,10 +123,10 @@ def test_exact_range_is_tighter_where_the_table_switches():
     j = int(np.argmin(np.abs(grid.axes[0] - 0.5)))
     assert float(exact.hi[0, j, 0]) == pytest.approx(-0.2, abs=1e-5)
     assert float(touched.hi[0, j, 0]) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="table_bound must be"):
-        rc.control_set(ctrl, err, grid, table_bound="nodes")
+    with pytest.raises(ValueError, match="range must be"):
+        ctrl.with_bounds(range="nodes")
     with pytest.raises(ValueError, match="leaves the table's domain"):
-        rc.control_set(ctrl, rc.BoxError([0.3]), grid, table_bound="exact")
+        rc.control_set(ctrl.with_bounds(range="exact"), rc.BoxError([0.3]), grid)
 
 
 @settings(max_examples=8, deadline=None)
@@ -156,9 +157,12 @@ def test_value_guided_uses_the_exact_table_extremes():
     tg = rc.Grid([-4.0], [4.0], [801])
     table = rc.TabulatedController(tg, -tg.axes[0] + 0.8 * np.sin(6 * tg.axes[0]))
 
-    class Law:  # the same interpolant, not recognised as a table: corners + gradient search
-        m = 1
-        one = staticmethod(table.one)
+    class Law(Controller):  # the same interpolant, not a table: the default corners + gradient search
+        def one(self, xhat):
+            return table.one(xhat)
+
+        def describe(self):
+            return {"type": "Law"}
 
     g = rc.Grid([-2.5], [2.5], [251])
     fail = lambda x: 1.0 - jnp.abs(x[0])

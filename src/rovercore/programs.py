@@ -1,11 +1,14 @@
 """Compiled programs kept per problem.
 
 ``jax.jit`` caches by function identity, and the falsifiers' and rollouts' programs are
-closures built per call over the dynamics, controller and failure objects, so every call
-would trace and compile again (seconds per program on a CPU, per batch of states). Here
-one program is kept per (site, ids of the objects it closes over, static settings); the
-objects are stored with the entry, so their ids cannot be reused by other objects while it
-lives. jax has no cache keyed by closed-over objects, hence this dict.
+closures built per call over the problem's objects: the failure function l (a Python
+callable, not a pytree), the dynamics (its f0, G and Gd are callables) and a controller
+that need not be a pytree (a user's class), so every call would trace and compile again
+(seconds per program on a CPU, per batch of states). Here one program is kept per (site,
+ids of the objects it closes over, static settings); the objects are stored with the
+entry, so their ids cannot be reused by other objects while it lives. jax has no cache
+keyed by closed-over objects, hence this dict. A program over pytrees alone (a table's
+extreme search, ``bounds.table``) takes them as arguments and needs no entry here.
 
 ``persistent_compilation_cache`` turns on jax's own on-disk cache of compiled XLA
 executables (keyed by the lowered program, so it also catches programs rebuilt for new
@@ -21,11 +24,16 @@ from typing import Callable
 
 import jax
 
+__all__ = ["program", "default_compilation_cache_dir", "persistent_compilation_cache", "prune_cache"]
+
 _PROGRAMS: dict = {}
 
 
 def program(site: str, objects: tuple, settings: tuple, build: Callable[[], Callable]) -> Callable:
-    """``build()`` once per (site, objects by identity, settings); the cached program after."""
+    """``build()`` once per (site, objects by identity, settings); the cached program after.
+
+    ``objects``: what the program closes over (kept alive with it); ``settings``: hashable
+    static values (shapes, step sizes, a Grid)."""
     key = (site, tuple(id(o) for o in objects), settings)
     if key not in _PROGRAMS:
         _PROGRAMS[key] = (build(), objects)

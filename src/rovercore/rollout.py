@@ -23,7 +23,7 @@ e (K, n), d (K, k) (shape (0,) without Gd) and l (K+1,).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import jax
@@ -33,6 +33,7 @@ import numpy as np
 from .dynamics import admissible_bounds, loop_step, piece_schedule
 from .perception import as_error
 from .programs import program
+from .replay import REPLAY_MARGIN, replay
 
 __all__ = ["Rollout", "rollout", "confirm", "counterexample", "worst_case_scan", "worst_error", "worst_disturbance",
            "saved_slice_indices", "corner_signs"]
@@ -57,19 +58,23 @@ class Rollout:
 
     @property
     def collided(self) -> bool:
+        """True when min l <= 0 along the trajectory."""
         # nanmin: a trajectory that later leaves the domain (a table controller is undefined
         # there, l becomes NaN) still counts the collision it had before
         return bool(np.nanmin(self.l) <= 0) if np.any(np.isfinite(self.l)) else False
 
     @property
     def min_l(self) -> float:
+        """The lowest l along the trajectory (NaN where none is finite)."""
         return float(np.nanmin(self.l)) if np.any(np.isfinite(self.l)) else float("nan")
 
     @property
     def left_domain(self) -> bool:
+        """True when the state became non-finite (the controller's domain was left)."""
         return bool(np.any(~np.isfinite(self.x)))
 
     def to_dict(self) -> dict:
+        """JSON-ready arrays (as lists) and verdicts."""
         return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "d", "l")} | {
             "policy": self.policy, "collided": self.collided, "confirmed": self.confirmed,
             "replay_min_l": self.replay_min_l}
@@ -109,7 +114,9 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
     search = controller.worst_case_search
-    # one compiled program per (system, controller, failure, policy, grid)
+    # one compiled program per (system, controller, failure, policy, grid): kept by identity
+    # (``programs.program``) since it closes over the failure callable and a controller that
+    # need not be a pytree
     run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
                   lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search))
     xs, xh, us, es, ds, ls = run(x0, ebar, ts, hs, idx, keys, grads)
@@ -310,7 +317,7 @@ def _candidate_errors(controller, x, ebar, ebar_max):
 def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, controller=None, error=None,
                    failure=None, margin: float | None = None):
     """The worst-case rollout from x0 if it enters the failure set and the independent
-    replay (``falsify.replay``) confirms it, else None. The returned rollout carries the
+    replay (``replay.replay``) confirms it, else None. The returned rollout carries the
     replay's verdict (``confirmed``, ``replay_min_l``).
 
     A verification loaded from disk (``rovercore.load``) has no live problem: pass it back
@@ -332,14 +339,10 @@ def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, control
 
 
 def confirm(r: Rollout, dynamics, controller, error, failure, *, dt: float, margin: float | None = None) -> Rollout:
-    """``r`` with the independent replay's verdict (``falsify.replay`` of its e and d from
+    """``r`` with the independent replay's verdict (``replay.replay`` of its e and d from
     its x0 over its horizon): ``confirmed`` (min l <= -(margin + estimate), every piece
     admissible) and ``replay_min_l``. A rollout that does not collide is replayed too."""
-    from dataclasses import replace
-
-    from . import falsify
-
-    rep = falsify.replay(dynamics, controller, error, failure, np.asarray(r.x[0])[None], np.asarray(r.e)[None],
+    rep = replay(dynamics, controller, error, failure, np.asarray(r.x[0])[None], np.asarray(r.e)[None],
                          dt=dt, horizon=float(r.times[-1]), disturbances=r.d[None] if r.d.size else None,
-                         margin=falsify.REPLAY_MARGIN if margin is None else margin)
+                         margin=REPLAY_MARGIN if margin is None else margin)
     return replace(r, confirmed=bool(rep.confirmed[0]), replay_min_l=float(rep.min_l[0]))

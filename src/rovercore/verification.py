@@ -137,7 +137,7 @@ def outside_failure(dynamics, grid: Grid, l, times, *, control_set: ControlSet |
             which is what the sampling assumes away.
         control_set: the admissible controls are the hull of its boxes over all its
             slices (each slice covers its interval: the hull covers the horizon).
-        controller, ebar: a monotone analytic law and a box (n,) holding the error bound
+        controller, ebar: a law declared monotone and a box (n,) holding the error bound
             at every time of the horizon (e.g. ``errors.error_sup`` over [0, T]): the
             exact corner range over x +- ebar (it contains the range at every time).
         Neither: the actuator limits [u_lo, u_hi] (sound, cruder).
@@ -250,9 +250,12 @@ class Verification:
 
     @property
     def grid(self) -> Grid:
+        """The state grid of the value function."""
         return self.value.grid
 
     def save(self, path) -> str:
+        """Write the value function and this verification's record (netCDF or zarr by the
+        path's extension); ``load`` reads it back, without the live problem."""
         ds = self.value.to_xarray()
         ds.attrs["verification"] = json.dumps({"horizon": self.horizon, "exact": self.exact,
                                                "description": self.description}, default=str)
@@ -353,14 +356,17 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
 
     Args:
         dynamics: ControlAffineDynamics (its control limits clamp the controller).
-        controller: AnalyticController (TabulatedController and NNs: later issues).
+        controller: a Controller (``rovercore.controllers``): an analytic law, a table, a
+            network or a user's subclass; None with a hand-made ``control_set`` (the set
+            is then the model).
         error: BoxError, GrowingBoxError or callable bound(t) -> (n,).
         grid: the state Grid.
         failure: l(x) as a JAX function of one state, or an array on the grid (l <= 0 failure).
         horizon: T in s (> 0).
         times: forward output times in [0, T] (default: 0 only).
         accuracy: solver preset.
-        method: "auto", "corners" (monotone analytic law, exact) or "control_set".
+        method: "auto", "corners" (a law declared monotone: its corners in the solve, exact
+            for a scalar control) or "control_set" (``controller.range_bounds``).
         control_set_times: forward sample times of the control set (time-varying errors).
         control_set: a precomputed ControlSet of this controller and error (reused across
             horizons: its forward times must cover [0, horizon]).
@@ -490,7 +496,7 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
                    outside: str = "failure") -> dict:
     """The largest s with x0 safe under the error bound scaled by s (bisection).
 
-    For a monotone analytic law the scale is a traced parameter of one compiled solve
+    For a law declared monotone the scale is a traced parameter of one compiled solve
     (the corners are evaluated inside it); for other controllers the control set is
     recomputed for each scale and fed to the same compiled solver (its arrays are
     traced too). A declared monotone law is checked by sampling at scale 1 only (larger

@@ -75,6 +75,7 @@ class ControlSet:
 
     @property
     def m(self) -> int:
+        """Number of control components."""
         return self.lo.shape[-1]
 
     def at(self, t):

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .nn import _output, _widen, feature_box
+
 __all__ = ["available", "crown_auto_lirpa"]
 
 
 def available() -> bool:
-    try:
+    """True when auto_LiRPA and torch can be imported."""
+    try:  # auto_LiRPA and torch deferred: optional and heavy, only this engine needs them
         import auto_LiRPA  # noqa: F401
         import torch  # noqa: F401
     except ImportError:
@@ -23,6 +26,7 @@ def available() -> bool:
 
 
 def _to_torch(ctrl):
+    # torch deferred: optional and heavy, only this engine needs it
     import torch
     from torch import nn as tnn
 
@@ -44,10 +48,9 @@ def crown_auto_lirpa(ctrl, lo, hi):
     """auto_LiRPA backward CROWN bounds (lower, upper) (B, m) for boxes (B, n)."""
     if not available():
         raise ImportError("auto_LiRPA (and torch) are not installed; use rovercore.bounds.crown")
+    # torch and auto_LiRPA deferred: optional and heavy, only this engine needs them
     import torch
     from auto_LiRPA import BoundedModule, BoundedTensor, PerturbationLpNorm
-
-    from .nn import _output, _widen, feature_box
 
     zl, zu = (np.asarray(v, np.float32) for v in feature_box(ctrl, np.asarray(lo, np.float32),
                                                               np.asarray(hi, np.float32)))

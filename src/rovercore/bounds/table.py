@@ -69,6 +69,7 @@ class AxisPlan:
 
     @property
     def width(self) -> int:
+        """The interior window width (nodes)."""
         return self.inner.shape[1]
 
     def subset(self, idx) -> "AxisPlan":
@@ -77,6 +78,7 @@ class AxisPlan:
                         self.inner_ok[idx])
 
     def arrays(self):
+        """The plan as JAX arrays for ``_range`` (scalar starts when ``run``: slices)."""
         if self.run:
             return (jnp.int32(self.lo_j[0]), jnp.asarray(self.lo_w, jnp.float32), jnp.int32(self.hi_j[0]),
                     jnp.asarray(self.hi_w, jnp.float32), jnp.int32(self.inner[0, 0]), jnp.asarray(self.inner_ok))

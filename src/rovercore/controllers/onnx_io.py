@@ -13,11 +13,17 @@ import os
 
 import numpy as np
 
+__all__ = ["read_onnx", "write_onnx"]
+
 _ACT = {"Relu": "relu", "Tanh": "tanh", "Sigmoid": "sigmoid", "LeakyRelu": "leaky_relu", "Identity": None}
 _SHAPE = {"Flatten", "Reshape", "Squeeze", "Unsqueeze", "Identity", "Dropout"}
 
 
 def read_onnx(cls, path):
+    """An MLPController (``cls``) from an ONNX file of a feed-forward network (Gemm/MatMul + Add,
+    activations, the normalisation and scaling ``write_onnx`` writes); ValueError naming an
+    unsupported op."""
+    # onnx deferred: a heavy package (protobuf) that only reading and writing files needs
     import onnx
     from onnx import numpy_helper
 
@@ -153,6 +159,7 @@ def write_onnx(ctrl, path) -> str:
     The sin/cos embedding and the input/actuator clips are recorded as metadata (ONNX
     verifiers then see the network on the embedded features, as it is trained).
     """
+    # onnx deferred: a heavy package (protobuf) that only reading and writing files needs
     import onnx
     from onnx import TensorProto, helper, numpy_helper
 

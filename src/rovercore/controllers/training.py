@@ -16,8 +16,10 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
+from tqdm.auto import tqdm
 
-from .mlp import MLPController
+from .mlp import MLPController, activate
 
 __all__ = ["fit_mlp", "dagger", "TrainingReport"]
 
@@ -33,6 +35,7 @@ class TrainingReport:
     n_val: int
 
     def to_dict(self) -> dict:
+        """The report's fields as a dict."""
         return dict(self.__dict__)
 
 
@@ -51,8 +54,6 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
     minibatches run as one compiled scan (per-step dispatch dominated small nets). Returns the
     controller (clamped to [u_lo, u_hi] if given) and a TrainingReport.
     """
-    import optax
-
     X = np.asarray(inputs, np.float32)
     Y = np.asarray(targets, np.float32)
     if Y.ndim == 1:
@@ -96,7 +97,6 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
     else:
         params = [(jnp.asarray(W), jnp.asarray(b)) for W, b in init.weights]
         acts = tuple(init.activations)
-    from .mlp import activate
 
     def forward(p, z):
         for (W, b), a in zip(p, acts):
@@ -131,7 +131,6 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
         return p, s
 
     eval_loss = jax.jit(loss)
-    from tqdm.auto import tqdm
 
     t0 = time.perf_counter()
     best, best_params, best_epoch, bad = np.inf, params, 0, 0
