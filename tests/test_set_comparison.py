@@ -122,7 +122,7 @@ def test_cells_plus_box_control_set_is_the_intersection_and_sound():
     grid = Grid([0.0, -2.0, -np.pi], [4.0, 2.0, np.pi], (11, 11, 10), periodic_dims=2)
     dyn = dubins_car(1.0, 1.0)
     err = BoxError([0.5, 0.5, 0.1])
-    sets = {m: rc.control_set(net, err, grid, dynamics=dyn, nn_method=m, progress=False)
+    sets = {m: rc.control_set(net.with_bounds(method=m), err, grid, dynamics=dyn, progress=False)
             for m in ("cells", "box", "cells+box")}
     both = sets["cells+box"]
     np.testing.assert_allclose(both.lo, np.maximum(sets["cells"].lo, sets["box"].lo))

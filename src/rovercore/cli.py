@@ -1,13 +1,25 @@
-"""The ``rovercore`` command line: a thin layer over the case studies' run()."""
+"""The ``rovercore`` command line: a thin layer over the case studies' run().
+
+Each command parses its flags, builds the case's config, calls its ``run`` and prints the
+result's ``report_lines()`` (or, with ``--json``, its ``to_json()``)."""
 
 from __future__ import annotations
 
 import json
 import logging
 import os
+import time
+from dataclasses import replace
 from typing import Optional
 
 import typer
+
+from . import __version__
+from .cases import rover as rover_case
+from .cases import set_comparison as set_comparison_case
+from .cases import taxinet as taxinet_case
+from .parallel import UnitFailed
+from .programs import default_compilation_cache_dir, persistent_compilation_cache
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Verify perception-based controllers with Hamilton-Jacobi reachability.")
@@ -15,7 +27,6 @@ app = typer.Typer(add_completion=False, no_args_is_help=True,
 
 def _version(value: bool):
     if value:
-        from . import __version__
         typer.echo(f"rovercore {__version__}")
         raise typer.Exit()
 
@@ -36,12 +47,8 @@ RESUME_HELP = "Reuse the finished units in --out (a run that was stopped part-wa
 
 def _run_case(run, cfg, out, compile_cache: bool):
     """Run a case study; bad input and failed units become clear errors (exit 2 / 3)."""
-    from .parallel import UnitFailed
-
     if compile_cache:
-        # compiled programs too: a rerun skips most of its XLA compilation (rover --quick: 154 -> 44 s)
-        from .programs import default_compilation_cache_dir, persistent_compilation_cache
-
+        # compiled programs are cached too: a rerun skips most of its XLA compilation
         path = default_compilation_cache_dir()
         if path is not None:
             persistent_compilation_cache(path)
@@ -57,11 +64,18 @@ def _run_case(run, cfg, out, compile_cache: bool):
 
 
 def _out(out, resume, name):
-    import time as _time
-
     if resume and not out:
         raise typer.BadParameter("--resume needs --out: the run directory of the run to continue")
-    return out or os.path.join("runs", f"{name}-" + _time.strftime("%Y%m%d-%H%M%S"))
+    return out or os.path.join("runs", f"{name}-" + time.strftime("%Y%m%d-%H%M%S"))
+
+
+def _print(result, as_json: bool) -> None:
+    """The result's summary as JSON on stdout, or its report lines."""
+    if as_json:
+        typer.echo(json.dumps(result.to_json(), indent=1, default=str))
+        return
+    for line in result.report_lines():
+        typer.echo(line)
 
 
 def _out_option(name: str):
@@ -74,13 +88,6 @@ _COMPILED_WHERE = "compiled ones are kept in ~/.cache/rovercore/xla, or $ROVERCO
 NO_COMPILE_CACHE_HELP = f"Compile every program afresh ({_COMPILED_WHERE}; 'off' there for never)."
 NO_CACHE_HELP = ("Recompute the cached artefacts (MPC table or labels, the NN) and compile every program "
                  f"afresh ({_COMPILED_WHERE}).")
-
-
-def _units_line(u: dict) -> str:
-    t = u["timings"]
-    return (f"{u['units']} units ({u['resumed']} resumed, {u['computed']} computed) on {u['scheduler']}: "
-            f"{t['total_s']:.1f} s wall, {t['setup_s']:.1f} s cluster start, {t['compute_sum_s']:.1f} s summed over "
-            f"units, slowest {t['slowest_unit']} ({t['slowest_unit_s']:.1f} s)")
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -117,50 +124,22 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             as_json: bool = JSON_OPTION):
     """Aircraft taxiing (TaxiNet): verification across error coverage, error budget, robust design."""
 
-    from .cases import taxinet as case
-
     try:
         shape = tuple(int(s) for s in grid.split(","))
         covs = tuple(float(c) for c in coverages.split(","))
     except ValueError:
         raise typer.BadParameter("grid must be integers and coverages numbers, comma-separated")
-    cfg = case.TaxiNetConfig(gains=_floats(gains, 2, "--gains"), grid=shape, accuracy=accuracy, errors_csv=errors,
-                             cte_column=cte_column, he_column=he_column, coverages=covs,
-                             bound=_floats(bounds, 2, "--bounds") if bounds else None,
-                             max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
-                             he_in_degrees=not he_radians, design=design,
-                             design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
-                             design_coverage=design_coverage, scheduler=scheduler, resume=resume)
+    cfg = taxinet_case.TaxiNetConfig(gains=_floats(gains, 2, "--gains"), grid=shape, accuracy=accuracy,
+                                     errors_csv=errors, cte_column=cte_column, he_column=he_column, coverages=covs,
+                                     bound=_floats(bounds, 2, "--bounds") if bounds else None,
+                                     max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
+                                     he_in_degrees=not he_radians, design=design,
+                                     design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
+                                     design_coverage=design_coverage, scheduler=scheduler, resume=resume)
     if quick:
-        cfg = case.quick(cfg)
+        cfg = taxinet_case.quick(cfg)
     out = _out(out, resume, "taxinet")
-    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
-    if as_json:
-        typer.echo(json.dumps(result, indent=1, default=str))
-        return
-    g = result["grid"]
-    typer.echo(f"taxiing closed loop, u = tan({cfg.gains[0]} p_x_hat + {cfg.gains[1]} theta_hat), "
-               f"horizon {cfg.horizon} s, x0 = {tuple(cfg.x0)}")
-    typer.echo(f"grid {'x'.join(map(str, g['shape']))} ({result['reduction']}), {result['accuracy']}; "
-               f"{result['answer']}")
-    typer.echo(f"errors: {result['error_source']}")
-    labels = result.get("coverages") or ["given"] * len(result["bounds"])
-    for c, b, v, s in zip(labels, result["bounds"], result["value_x0"], result["safe"]):
-        typer.echo(f"  coverage {c!s:>6}: bound ({b[0]:.3f} m, {b[1]:.4f} rad)  V(x0) = {v:8.4f}  "
-                   f"{'safe' if s else 'UNSAFE'}")
-    if "max_safe_coverage" in result:
-        typer.echo(f"max safe coverage: {result['max_safe_coverage']} {result.get('max_safe_coverage_note', '')}")
-    if "max_safe_scale" in result:
-        m = result["max_safe_scale"]
-        typer.echo(f"max safe scale of the bound {m['along_bound']}: {m['scale']:.4f}")
-    if "design" in result:
-        d = result["design"]
-        typer.echo(f"design sweep ({len(d['a'])}x{len(d['b'])} gains at coverage {d['coverage']}): safest "
-                   f"a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, V(x0) = {d['best']['value_x0']:.3f} "
-                   f"(original: {d['original']['value_x0']:.3f})")
-        typer.echo("  " + _units_line(d["units"]))
-    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-    typer.echo(f"results, figures and report: {out}/report.html")
+    _print(_run_case(taxinet_case.run, cfg, out, compile_cache=not no_cache), as_json)
 
 
 @app.command()
@@ -177,41 +156,52 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
           as_json: bool = JSON_OPTION):
     """Rover in the dark: MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines,
     counterexamples, the lights policy."""
-    from dataclasses import replace
-
-    from .cases import rover as case
-
-    cfg = case.RoverConfig(cache_dir=None if no_cache else "runs/cache", scheduler=scheduler,
-                           resume=resume)
+    cfg = rover_case.RoverConfig(cache_dir=None if no_cache else "runs/cache", scheduler=scheduler, resume=resume)
     if quick:
-        cfg = case.quick(cfg)
+        cfg = rover_case.quick(cfg)
     if mc_samples is not None:
         cfg = replace(cfg, mc_samples=mc_samples)
     if mc_states is not None:
         cfg = replace(cfg, mc_states=mc_states)
     out = _out(out, resume, "rover")
-    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
-    if as_json:
-        typer.echo(json.dumps(result, indent=1, default=str))
-        return
-    for name in ("mpc", "nn"):
-        vols = ", ".join(f"T={k}: {v:.1f}" for k, v in result["brt_volume"][name].items())
-        typer.echo(f"{name.upper():>3} BRT volume (m^2 rad): {vols}   [{result['answer'][name]}]")
-    for name in ("mc", "value_guided", "adversarial"):
-        r = result[name]
-        typer.echo(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} outside "
-                   f"the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not falsified")
-    typer.echo(f"worst-case rollouts from the six start states that collide (replay-confirmed): "
-               f"{result['counterexamples']}")
-    for name, L in result.get("lights", {}).items():
-        typer.echo(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights on "
-                   f"{100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s of missions; "
-                   f"ended at {L['missions_ended']}; always on: {L['always_on_collisions']} collisions)")
-    nom = result["nn_nominal"]
-    typer.echo(f"NN validation MSE {result['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 reach the "
-               f"goal, {nom['collisions']}/6 collide; cache {result['cache']}")
-    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-    typer.echo(f"results: {out}/report.html, {out}/summary.json and the PNG figures there")
+    result = _run_case(rover_case.run, cfg, out, compile_cache=not no_cache)
+    if isinstance(result, dict):  # the rover's run() before it returns a RoverResult
+        result = _RoverSummary(result, out)
+    _print(result, as_json)
+
+
+class _RoverSummary:
+    """A rover summary dict behind the results' interface (to_json, report_lines)."""
+
+    def __init__(self, summary: dict, out: str):
+        self.summary, self.out = summary, out
+
+    def to_json(self) -> dict:
+        return self.summary
+
+    def report_lines(self) -> list[str]:
+        result, out, lines = self.summary, self.out, []
+        for name in ("mpc", "nn"):
+            vols = ", ".join(f"T={k}: {v:.1f}" for k, v in result["brt_volume"][name].items())
+            lines.append(f"{name.upper():>3} BRT volume (m^2 rad): {vols}   [{result['answer'][name]}]")
+        for name in ("mc", "value_guided", "adversarial"):
+            r = result[name]
+            lines.append(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} "
+                         f"outside the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not "
+                         "falsified")
+        lines.append(f"worst-case rollouts from the six start states that collide (replay-confirmed): "
+                     f"{result['counterexamples']}")
+        for name, L in result.get("lights", {}).items():
+            lines.append(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights "
+                         f"on {100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s "
+                         f"of missions; ended at {L['missions_ended']}; always on: {L['always_on_collisions']} "
+                         "collisions)")
+        nom = result["nn_nominal"]
+        lines.append(f"NN validation MSE {result['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 "
+                     f"reach the goal, {nom['collisions']}/6 collide; cache {result['cache']}")
+        lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
+        lines.append(f"results: {out}/report.html, {out}/summary.json and the PNG figures there")
+        return lines
 
 
 @app.command()
@@ -221,35 +211,16 @@ def compare(quick: bool = typer.Option(False, "--quick", help="Coarser grid, few
             out: Optional[str] = _out_option("compare"),
             as_json: bool = JSON_OPTION):
     """HJ verification vs set-based verification (immrax) on one network: the paper's appendix table."""
-    from dataclasses import replace
-
-    from .cases import set_comparison as case
-
-    cfg = case.SetComparisonConfig(cache_dir=None if no_cache else "runs/cache")
+    cfg = set_comparison_case.SetComparisonConfig(cache_dir=None if no_cache else "runs/cache")
     if quick:
-        cfg = case.quick(cfg)
+        cfg = set_comparison_case.quick(cfg)
     if horizons:
         try:
             cfg = replace(cfg, horizons=tuple(float(h) for h in horizons.split(",")))
         except ValueError:
             raise typer.BadParameter(f"--horizons must be comma-separated numbers, got {horizons!r}")
     out = _out(out, False, "compare")
-    result = _run_case(case.run, cfg, out, compile_cache=not no_cache)
-    if as_json:
-        typer.echo(json.dumps(result, indent=1, default=str))
-        return
-    typer.echo(f"BRT volumes (m^2 rad), ratio to rovercore in brackets; grid {result['grid']['shape']}, "
-               f"{result['scheme']}")
-    for row in case.table_rows(result):
-        typer.echo(row)
-    typer.echo("published columns: from the paper (REFERENCE 2.3), not recomputed here")
-    bad = {T: [k for k, v in o.items() if not v] for T, o in result["ordering"].items()}
-    bad = {T: v for T, v in bad.items() if v}
-    typer.echo("orderings: " + ("all hold" if not bad else f"failing {bad}"))
-    fo = {T: v["beyond_margin"] for T, v in result["falsified_outside_rovercore"].items()}
-    typer.echo(f"falsified nodes outside the rovercore BRT beyond the grid margin (must be 0): {fo}")
-    typer.echo("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-    typer.echo(f"results: {out}/summary.json, {out}/brts.nc, {out}/brt_boundaries.png, {out}/report.html")
+    _print(_run_case(set_comparison_case.run, cfg, out, compile_cache=not no_cache), as_json)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -25,16 +25,26 @@ not need it, calling ``reach_boxes`` does.
 
 from __future__ import annotations
 
-import numpy as np
+import itertools
 
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax._src.lax import lax as jax_lax  # the ``stack`` primitive immrax 0.3.8 does not know
+
+from ..._util import pad_indices, progress_bar
+from ...controllers import MLPController
+from ...dynamics import ControlAffineDynamics
 from ...grid import Grid
 
 __all__ = ["relu_layers", "obstacle_partition", "reach_boxes", "rasterise", "require_immrax"]
 
 
 def require_immrax():
+    """The ``immrax`` module, with JAX's ``stack`` primitive registered for its natural
+    inclusion; ImportError naming the install command when immrax is missing."""
     try:
-        import immrax
+        import immrax  # deferred: immrax is an optional dependency (rovercore[compare])
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("the set-based peer needs immrax: pip install 'rovercore[compare]' "
                           "(or pip install 'immrax>=0.3.8,<0.4')") from exc
@@ -45,10 +55,9 @@ def require_immrax():
 def _register_stack(immrax):
     """jnp.stack lowers to a ``stack`` primitive in recent JAX, which immrax 0.3.8's
     natural inclusion does not know; stacking acts on lower and upper bounds alike."""
-    from jax._src.lax import lax as _lax
-    from immrax.inclusion import nif
+    from immrax.inclusion import nif  # deferred: immrax is an optional dependency (rovercore[compare])
 
-    stack_p = getattr(_lax, "stack_p", None)
+    stack_p = getattr(jax_lax, "stack_p", None)
     if stack_p is None or stack_p in nif.inclusion_registry:
         return
     Interval = immrax.Interval
@@ -61,7 +70,7 @@ def _register_stack(immrax):
     nif.inclusion_registry[stack_p] = _stack
 
 
-def relu_layers(net) -> list[tuple[np.ndarray, np.ndarray]]:
+def relu_layers(net: MLPController) -> list[tuple[np.ndarray, np.ndarray]]:
     """The affine layers of an ``MLPController`` on the raw state, normalisation and output
     scaling folded in (W (out, in), b (out,)); for pure ReLU nets without embedding.
 
@@ -90,7 +99,8 @@ def obstacle_partition(center, radius: float, n_xy: int, n_theta: int, theta_lo:
                        theta_hi: float = np.pi):
     """Boxes covering the cylinder {|p - center| <= radius} x [theta_lo, theta_hi].
 
-    Returns lo, hi (P, 3): the bounding square split into n_xy x n_xy boxes, those that
+    center (2,) and radius in m, heading range in rad. Returns lo, hi (P, 3) (m, m, rad):
+    the bounding square split into n_xy x n_xy boxes, those that
     meet the disc, times n_theta equal heading slices.
     """
     if n_xy < 1 or n_theta < 1 or radius <= 0:
@@ -112,24 +122,23 @@ def obstacle_partition(center, radius: float, n_xy: int, n_theta: int, theta_lo:
     return np.asarray(lo, np.float64), np.asarray(hi, np.float64)
 
 
-def reach_boxes(dynamics, net, ebar, lo, hi, horizon: float, dt: float, *, batch: int = 512,
-                progress: bool = False):
+def reach_boxes(dynamics: ControlAffineDynamics, net: MLPController, ebar, lo, hi, horizon: float, dt: float, *,
+                batch: int = 512, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Boxes over-approximating the time-reversed closed loop from each initial box.
 
     Args:
         dynamics: ControlAffineDynamics (time-invariant, no disturbance).
         net: MLPController (pure ReLU, raw state).
-        ebar: (n,) error half-widths.
-        lo, hi: (P, n) initial boxes.
+        ebar: (n,) error half-widths, state units.
+        lo, hi: (P, n) initial boxes, state units.
         horizon, dt: s; K = round(horizon / dt) Euler steps.
+        batch: boxes per compiled call (the last chunk is padded to it).
+        progress: show a progress bar over the chunks.
 
     Returns:
         lo, hi of shape (P, K + 1, n): the box at reversed time k dt (k = 0 is the start).
     """
     irx = require_immrax()
-    import jax
-    import jax.numpy as jnp
-
     if dynamics.Gd is not None:
         raise ValueError("the set-based peer handles closed loops without disturbance")
     K = int(round(horizon / dt))
@@ -137,7 +146,6 @@ def reach_boxes(dynamics, net, ebar, lo, hi, horizon: float, dt: float, *, batch
         raise ValueError(f"horizon {horizon} s is shorter than one step dt = {dt} s")
     layers = [(jnp.asarray(W), jnp.asarray(b)) for W, b in relu_layers(net)]
     eb = jnp.asarray(ebar, jnp.float32)
-    args = dynamics._args()
     u_lo = jnp.asarray(dynamics.u_lo, jnp.float32)
     u_hi = jnp.asarray(dynamics.u_hi, jnp.float32)
     n_lo, n_hi = np.asarray(net.u_lo, np.float32), np.asarray(net.u_hi, np.float32)
@@ -151,7 +159,7 @@ def reach_boxes(dynamics, net, ebar, lo, hi, horizon: float, dt: float, *, batch
         return x
 
     def plant(x, u):
-        return -(dynamics.f0(x, 0.0, *args) + dynamics.G(x, 0.0, *args) @ u)
+        return -dynamics(x, u, 0.0)
 
     nn_bounds = irx.crown(network)
     plant_if = irx.natif(plant)
@@ -181,14 +189,11 @@ def reach_boxes(dynamics, net, ebar, lo, hi, horizon: float, dt: float, *, batch
     P, n = lo.shape
     out_lo = np.empty((P, K + 1, n), np.float32)
     out_hi = np.empty((P, K + 1, n), np.float32)
-    from ...falsify import _bar
-
-    bar = _bar((P + batch - 1) // batch, progress, "immrax reachability")
+    bar = progress_bar((P + batch - 1) // batch, progress, "immrax reachability")
     for s in range(0, P, batch):
-        z = np.concatenate([lo[s:s + batch], hi[s:s + batch]], 1)
-        m = z.shape[0]
-        if m < batch:  # keep one compiled shape
-            z = np.concatenate([z, np.repeat(z[-1:], batch - m, 0)], 0)
+        ids = pad_indices(np.arange(s, min(s + batch, P)), batch)  # keep one compiled shape
+        m = min(batch, P - s)
+        z = np.concatenate([lo[ids], hi[ids]], 1)
         r = np.asarray(run(jnp.asarray(z)))[:m]
         out_lo[s:s + m], out_hi[s:s + m] = r[..., :n], r[..., n:]
         bar.update(1)
@@ -211,7 +216,7 @@ def _axis_range(a, b, lo, h, n, periodic):
 def rasterise(grid: Grid, lo, hi) -> np.ndarray:
     """Nodes of ``grid`` whose cells meet any box [lo_b, hi_b]: bool array grid.shape.
 
-    lo, hi: (B, ndim). Periodic axes wrap; a box longer than the period covers the axis.
+    lo, hi: (B, ndim), state units. Periodic axes wrap; a box longer than the period covers the axis.
     Boxes are accumulated in a difference array and summed once per axis, so the cost is
     O(B + grid.size) whatever the boxes' sizes.
     """
@@ -239,7 +244,6 @@ def rasterise(grid: Grid, lo, hi) -> np.ndarray:
             parts.append((np.zeros(wrap.sum(), np.int64), s1[wrap] - n, ids[wrap]))
         segs.append(parts)
     D = np.zeros(tuple(s + 1 for s in grid.shape), np.int64)
-    import itertools
 
     def combos(d, chosen):
         if d == grid.ndim:
