@@ -19,6 +19,10 @@ import resource
 import time
 
 import numpy as np
+from scipy import ndimage
+
+import rovercore as rc
+from _rover_table import smooth_rover_table
 
 
 def main():
@@ -27,9 +31,6 @@ def main():
     ap.add_argument("--slices", type=int, default=100)
     args = ap.parse_args()
 
-    import rovercore as rc
-
-    from _rover_table import smooth_rover_table
 
     n = args.n
     grid, tg, ctrl = smooth_rover_table(n)
@@ -66,7 +67,6 @@ def main():
     agree = np.allclose(ours_lo, np.array(loop_lo))
 
     # peer 2: scipy.ndimage filters (values only)
-    from scipy import ndimage
 
     t0 = time.perf_counter()
     for t in times:

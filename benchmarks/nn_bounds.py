@@ -21,21 +21,26 @@ import resource
 import sys
 import time
 
+import json
+
 import jax
 import numpy as np
 
+import rovercore as rc
+from rovercore.bounds import nn
+from rovercore.cases import cache
+from rovercore.cases.rover.mpc import RoverMPC
+from rovercore.controllers.mlp import MLPController
+from rovercore.controllers.training import fit_mlp
+
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+from test_nn import numpy_crown, random_net  # noqa: E402  (the tests folder, put on the path above)
 
 
 def trained_net(seed=0, n_states=500_000, epochs=150, cache_dir="runs/cache"):
     """A 3-128-128-1 ReLU net on the raw state imitating the single-obstacle MPC of the
     set-comparison case (obstacle (16, 0), radius 1, margin 0.5), as in the paper's appendix
     (500,000 random states; cosine learning-rate decay). Cached by its recipe."""
-    from rovercore.cases import cache
-    from rovercore.controllers.mlp import MLPController
-    from rovercore.cases.rover.mpc import RoverMPC
-    from rovercore.controllers.training import fit_mlp
-
     mpc = RoverMPC(obstacles=((16.0, 0.0, 1.0),), margin=0.5)
     report = {}
 
@@ -53,8 +58,6 @@ def trained_net(seed=0, n_states=500_000, epochs=150, cache_dir="runs/cache"):
         cache.save_json(report, path + ".json")
 
     def load(path):
-        import json
-
         with open(path + ".json") as fh:
             report.update(json.load(fh))
         return MLPController.load(path)
@@ -70,9 +73,6 @@ def main():
     ap.add_argument("--slices", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=7, help="throughput repeats (median reported)")
     args = ap.parse_args()
-    import rovercore as rc
-    from rovercore.bounds import nn
-    from test_nn import numpy_crown, random_net
 
     # 1. throughput
     net = random_net(0, [3, 128, 128, 1], "relu")

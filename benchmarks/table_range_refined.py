@@ -17,6 +17,10 @@ import time
 
 import numpy as np
 
+import rovercore as rc
+from _rover_table import smooth_rover_table
+from rovercore.bounds import table as tb
+
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -25,10 +29,6 @@ def main():
     ap.add_argument("--slices", type=int, default=3)
     args = ap.parse_args()
 
-    import rovercore as rc
-    from rovercore.bounds import table as tb
-
-    from _rover_table import smooth_rover_table
 
     n, r = args.n, args.ratio
     grid, tg, ctrl = smooth_rover_table(n)
