@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import time
 
+import jax
+
 
 def grid_sizes(doc: str) -> list[int]:
     """Nodes per axis from ``--n`` (repeatable; default 61), after printing JAX's devices."""
-    import jax
-
     ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, action="append", help="nodes per axis (repeatable); default 61")
     args = ap.parse_args()
@@ -19,8 +19,6 @@ def grid_sizes(doc: str) -> list[int]:
 
 def timed_twice(solve):
     """(result of the second call, [seconds of the first call (compiles), of the second])."""
-    import jax
-
     times = []
     for _ in range(2):
         t = time.perf_counter()

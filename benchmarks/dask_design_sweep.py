@@ -17,10 +17,11 @@ from dataclasses import replace
 
 import numpy as np
 
+from rovercore import parallel
+from rovercore.cases import taxinet
+
 
 def main():
-    from rovercore.cases import taxinet
-
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=21, help="values of a and of b (n x n controllers)")
     ap.add_argument("--workers", type=int, default=os.cpu_count(), help="local cluster worker processes")
@@ -37,8 +38,6 @@ def main():
             if sched == "local":
                 os.environ.pop("DASK_SCHEDULER_ADDRESS", None)
             t0 = time.perf_counter()
-            from rovercore import parallel
-
             a, b, units = taxinet.design_units(cfg, bound)
             res = parallel.run_units(taxinet.design_unit, units, d, key="bench", scheduler=sched,
                                      n_workers=args.workers, progress=False, min_cluster_units=1)

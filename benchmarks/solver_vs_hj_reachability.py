@@ -1,4 +1,4 @@
-"""rovercore's HJ solver against hj_reachability on the taxiing closed loop (REFERENCE 2.1).
+"""rovercore's HJ solver against hj_reachability on the taxiing closed loop (paper section 6.1).
 
 3-D grid over [-11, 11] x [100, 250] x [-0.49, 0.49], WENO5 + TVD-RK3, CFL 0.75, BRT,
 horizon 20 s, error bound (1 m, 0.05 rad), failure |p_x| >= 10, u = tan(a p_x_hat +
@@ -18,17 +18,23 @@ import jax.numpy as jnp
 import numpy as np
 from _solver_runs import grid_sizes, timed_twice
 
+from rovercore.cases import taxinet
+from rovercore.closed_loop import closed_loop_hamiltonian
+from rovercore.hj import solve
+
 A, B, V, EBAR = -0.013, -0.44, 5.0, (1.0, 0.05)
 LO, HI, T = (-11.0, 100.0, -0.49), (11.0, 250.0, 0.49), 20.0
 X0 = np.array([0.0, 100.0, 0.0])
 
 
 def peak_rss_mb() -> float:
+    """This process's peak resident memory (MB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def run_hj(n: int):
-    import hj_reachability as hj
+    """hj_reachability's BRT on an n^3 grid: (values, V(x0), [first-call s, steady s])."""
+    import hj_reachability as hj  # deferred: hj_reachability is an optional dependency (the oracle)
 
     class TaxiClosedLoop(hj.ControlAndDisturbanceAffineDynamics):
         """The closed loop with the exact corner Hamiltonian, as hj_reachability dynamics."""
@@ -72,13 +78,9 @@ def run_hj(n: int):
 
 
 def run_rovercore(n: int):
-    from rovercore.cases import taxinet
-
+    """rovercore's BRT on an n^3 grid: (values, V(x0), [first-call s, steady s], RK3 steps)."""
     cfg = taxinet.TaxiNetConfig(grid=(n, n, n), bound=EBAR, gains=(A, B), progress=False)
     dyn, ctrl, grid, failure, x0 = taxinet.problem(cfg)
-    from rovercore.closed_loop import closed_loop_hamiltonian
-    from rovercore.hj import solve
-
     ham = closed_loop_hamiltonian(dyn, T, controller=ctrl, error=taxinet.error_box(cfg, 3), n=3)
     vf, times = timed_twice(lambda: solve(ham, grid, failure, [0.0, -T], accuracy="very_high", progress=False))
     return np.asarray(vf.values[-1]), float(vf.at(x0)), times, vf.metadata["steps"]
