@@ -254,3 +254,50 @@ def test_trajectories_reuse_one_program_for_new_network_weights():
     assert len(run) == 1 and run[0]._cache_size() == 1  # one program, compiled once for both networks
     assert not np.allclose(xa, xb)  # and really used its own weights
     np.testing.assert_allclose(xb, falsify.trajectories(dyn, Opaque(b), x0, 1.0, 0.05), atol=1e-5)
+
+
+def test_a_registered_kernel_only_chooses_the_samples(monkeypatch):
+    """A Monte Carlo kernel backend is found through the registry: "auto" takes it for the
+    problems it supports, an unknown name lists the registered ones, and what it returns only
+    picks the samples: min_l is the chosen sample's rollout through ``simulate`` and a state is
+    falsified only when the independent replay confirms it (a kernel that claims every
+    rollout of sample 3 collides falsifies no truly safe state)."""
+    from rovercore.falsify import backends
+
+    monkeypatch.setattr(backends, "_KERNELS", {})
+    dyn, ctrl, fail, _ = scalar_problem()
+    err = rc.BoxError([1.5])
+
+    class Claims:
+        name, lanes, description = "claims", 4, "claiming kernel"
+
+        def available(self):
+            return True
+
+        def unsupported_reason(self, dynamics, controller, failure, dt):
+            return None if failure is fail else "only the scalar problem's failure function"
+
+        def minima(self, dynamics, controller, failure, states, sids, js, seed, ebar, lengths, speed_bound):
+            return np.where(np.asarray(js) == 3, -1.0, 1.0)
+
+    falsify.register_kernel(Claims())
+    other = lambda x: fail(x)
+    assert falsify.choose_kernel("auto", dyn, ctrl, fail, 0.01).name == "claims"
+    assert falsify.choose_kernel("auto", dyn, ctrl, other, 0.01) is None
+    assert falsify.choose_kernel("jax", dyn, ctrl, fail, 0.01) is None
+    with pytest.raises(ValueError, match="backend must be .*'claims'"):
+        falsify.monte_carlo(dyn, ctrl, err, fail, [[0.0]], 1.0, samples=8, backend="gpu", progress=False)
+    with pytest.raises(ValueError, match="only the scalar problem"):
+        falsify.monte_carlo(dyn, ctrl, err, other, [[0.0]], 1.0, samples=8, backend="claims", progress=False)
+    # x' = -(x + e), |e| <= 1.5: from 0, |x(1)| <= 1.5 (1 - 1/e) < 1, safe whatever the signal
+    states = np.array([[0.0], [0.95]])
+    r = falsify.monte_carlo(dyn, ctrl, err, fail, states, 1.0, samples=8, progress=False)
+    assert "claiming kernel" in r.method
+    for i in range(len(states)):
+        m, _ = falsify.simulate(dyn, ctrl, fail, jnp.asarray(states[i], jnp.float32), jnp.asarray(r.errors[i]), 0.01)
+        assert r.min_l[i] == pytest.approx(float(m), abs=1e-6)
+    assert r.min_l[0] > 0 and not r.falsified[0]
+    np.testing.assert_array_equal(r.falsified, (r.min_l <= 0) & r.confirmed)
+    jax_run = falsify.monte_carlo(dyn, ctrl, err, fail, states, 1.0, samples=8, backend="jax", progress=False)
+    assert "(jax)" in jax_run.method
+    assert np.all(jax_run.min_l <= r.min_l + 1e-6)  # the jax path takes the true minimum over the same samples
