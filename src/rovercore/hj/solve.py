@@ -97,12 +97,16 @@ class SolverSettings:
 
     @classmethod
     def with_accuracy(cls, accuracy: str = "very_high", **kwargs) -> "SolverSettings":
+        """Settings with the upwind scheme and Runge-Kutta order of an ``ACCURACY`` preset
+        ("low", "medium", "high", "very_high"); ``kwargs`` set the other fields."""
         if accuracy not in ACCURACY:
             raise ValueError(f"accuracy must be one of {sorted(ACCURACY)}, got {accuracy!r}")
         upwind, rk = ACCURACY[accuracy]
         return cls(upwind=upwind, rk_order=rk, **kwargs)
 
     def validate(self, grid: Grid) -> None:
+        """A ValueError naming the bad setting unless these settings can solve on ``grid``
+        (known names, enough nodes per axis for the stencil, boundaries matching its periodic axes)."""
         if self.upwind not in SCHEMES:
             raise ValueError(f"upwind scheme must be one of {sorted(SCHEMES)}, got {self.upwind!r}")
         if self.rk_order not in (1, 2, 3):
@@ -135,6 +139,7 @@ class SolverSettings:
                                      f"{grid.periodic_dims}")
 
     def boundaries(self, grid: Grid):
+        """The boundary-condition functions (``hj.boundary``), one per axis of ``grid``."""
         if self.boundary is None:
             names = tuple("periodic" if grid.is_periodic(i) else "extrapolate_away_from_zero"
                           for i in range(grid.ndim))
@@ -143,6 +148,7 @@ class SolverSettings:
         return tuple(bc.BOUNDARY_CONDITIONS[b] for b in names)
 
     def describe(self) -> dict:
+        """The settings as JSON for reports."""
         return {"upwind": self.upwind, "time_integrator": f"TVD-RK{self.rk_order}", "cfl": self.cfl,
                 "dissipation": f"{self.dissipation} Lax-Friedrichs", "mode": self.mode, "dtype": self.dtype,
                 "boundary": list(self.boundary) if self.boundary else "periodic / extrapolate_away_from_zero",
