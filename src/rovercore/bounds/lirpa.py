@@ -17,7 +17,8 @@ __all__ = ["available", "crown_auto_lirpa"]
 
 def available() -> bool:
     """True when auto_LiRPA and torch can be imported."""
-    try:  # auto_LiRPA and torch deferred: optional and heavy, only this engine needs them
+    try:
+        # auto_LiRPA and torch deferred: optional and heavy, only this engine needs them
         import auto_LiRPA  # noqa: F401
         import torch  # noqa: F401
     except ImportError:

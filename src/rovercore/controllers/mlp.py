@@ -338,7 +338,8 @@ class MLPController(Controller):
     @classmethod
     def from_torch(cls, module, n_inputs: int | None = None, **kwargs) -> "MLPController":
         """From a torch ``nn.Sequential`` of Linear and activation modules (torch optional)."""
-        try:  # torch deferred: optional and heavy, only this reader needs it
+        try:
+            # torch deferred: optional and heavy, only this reader needs it
             import torch  # noqa: F401
             from torch import nn
         except ImportError as exc:  # pragma: no cover - depends on the environment
