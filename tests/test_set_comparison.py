@@ -136,6 +136,56 @@ def test_cells_plus_box_control_set_is_the_intersection_and_sound():
         assert np.all(u >= lo - 1e-5) and np.all(u <= hi + 1e-5)
 
 
+def _nested_masks(grid, horizons, radii):
+    """method -> T -> the nodes within radii[method] + T of the obstacle's centre (16, 0)."""
+    x, y = np.meshgrid(grid.axes[0], grid.axes[1], indexing="ij")
+    d = np.hypot(x - 16.0, y)[..., None] * np.ones(grid.shape)
+    return {m: {T: d <= r + T for T in horizons} for m, r in radii.items()}
+
+
+def test_result_volumes_orderings_and_run_directory(tmp_path):
+    """The result layer on hand-made BRT masks (no solve): volumes are node counts x cell
+    volume, an ordering that fails is reported, and the run directory holds what the summary says."""
+    from rovercore.cases import set_comparison
+    from rovercore.cases.set_comparison import case, report
+
+    cfg = set_comparison.quick(set_comparison.SetComparisonConfig(progress=False))
+    grid = Grid(cfg.lo, cfg.hi, (21, 11, 8), periodic_dims=2)
+    horizons = (0.5, 1.0)
+    radii = {"falsified": 1.0, "rovercore": 1.5, "box_crown": 1.6, "box_crown_ibp": 2.0, "box_ibp": 2.5,
+             "immrax": 1.2}  # immrax inside rovercore: the one ordering that must be reported as failing
+    masks = _nested_masks(grid, horizons, radii)
+    volume, ratio, ordering = case.volumes(masks, horizons, grid.cell_volume)
+    for m in set_comparison.METHODS:
+        assert volume[m] == [float(masks[m][T].sum() * grid.cell_volume) for T in horizons]
+        assert ratio[m] == pytest.approx([v / r for v, r in zip(volume[m], volume["rovercore"])])
+    outside = {f"{T:g}": {"beyond_margin": 0, "without_margin": 0, "margin": 0.1} for T in horizons}
+    res = set_comparison.SetComparisonResult(
+        config=cfg, horizons=horizons, volume=volume, ratio_to_rovercore=ratio, ordering=ordering,
+        falsified_outside_rovercore=outside, rovercore_nodes_outside_box_crown={"0.5": 0, "1": 0},
+        falsifier={"candidates_tried": 0}, grid=grid.describe(), cell_volume=grid.cell_volume, scheme="test scheme",
+        answers={m: "test" for m in set_comparison.METHODS}, immrax={}, nn_training={},
+        cache={"mpc_labels": "hit", "nn": "hit"}, timings={"total_s": 1.0}, masks=masks)
+    assert res.failing_orderings() == {"0.5": ["rovercore<=immrax"], "1": ["rovercore<=immrax"]}
+    report.write_run(str(tmp_path), res, grid)
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s == json.loads(json.dumps(res.to_json(), default=str)) and "run_dir" not in s
+    assert s["T"] == [0.5, 1.0] and s["obstacle_cylinder_volume"] == pytest.approx(2 * np.pi ** 2)
+    assert s["published"]["nnv"][0] == 50.9 and "NOT recomputed" in s["published"]["note"]
+    for f in ("summary.json", "brts.nc", "brt_boundaries.png", "volumes.png", "report.html"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    import xarray as xr
+
+    ds = xr.open_dataset(tmp_path / "brts.nc", engine="h5netcdf")
+    for m in set_comparison.METHODS:
+        np.testing.assert_allclose(ds[m].sum(("p_x", "p_y", "theta")).values * s["cell_volume"], volume[m])
+    lines = res.report_lines()
+    assert len(set_comparison.table_rows(s)) == 1 + len(horizons)
+    assert any("failing" in line and "rovercore<=immrax" in line for line in lines)
+    assert any(line.startswith("   0.5 ") and "27.4" in line for line in lines)  # the published column
+
+
+@pytest.mark.slow
 def test_compare_quick_end_to_end(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
