@@ -188,15 +188,15 @@ def hj_brts(cfg: SetComparisonConfig, grid: Grid, dynamics: ControlAffineDynamic
     for name, (how, bound) in PIPELINES.items():
         controller = net.with_bounds(method=how, bound=bound)
         with stage(timings, f"control_set_{name}"):
-            cs = control_set(controller, error, grid, dynamics=dynamics, progress=cfg.progress)
+            controls = control_set(controller, error, grid, dynamics=dynamics, progress=cfg.progress)
         with stage(timings, f"hj_{name}"):
-            ver = verify(dynamics, controller, error, grid, failure, T_max, times=forward, control_set=cs,
+            ver = verify(dynamics, controller, error, grid, failure, T_max, times=forward, control_set=controls,
                          accuracy=cfg.accuracy,
                          saved_slices=int(round(T_max / 0.25)) + 1 if name == "rovercore" else 2,
                          progress=cfg.progress, outside="exit")
         masks[name] = {T: np.asarray(ver.brt(T_max - T)) for T in horizons}
         verifications[name] = ver
-        answers[name] = ver.description["answer"] + f"; control set: {cs.method}"
+        answers[name] = ver.description["answer"] + f"; control set: {controls.method}"
     return masks, verifications, answers
 
 

@@ -160,18 +160,19 @@ def value_at_x0_fn(config: TaxiNetConfig, grid_shape=None):
     settings = SolverSettings.with_accuracy(config.accuracy)
     l = jnp.asarray(failure, jnp.float32)
     times = jnp.asarray([0.0, -config.horizon], jnp.float32)
-    x0j = jnp.asarray(x0, jnp.float32)
-    nd = grid.ndim
+    x0_f32 = jnp.asarray(x0, jnp.float32)
+    ndim = grid.ndim
 
     @jax.jit
     def v(bound, gains):
-        e = jnp.stack([bound[0], bound[1]]) if nd == 2 else jnp.stack([bound[0], 0.0 * bound[0], bound[1]])
-        c = ctrl.with_params(jnp.stack([gains[0], gains[1], jnp.float32(config.phi_max)]))
-        ham = closed_loop_hamiltonian(dyn, config.horizon, controller=c, error=BoxError(e), n=nd)
+        ebar = jnp.stack([bound[0], bound[1]]) if ndim == 2 else jnp.stack([bound[0], 0.0 * bound[0], bound[1]])
+        controller = ctrl.with_params(jnp.stack([gains[0], gains[1], jnp.float32(config.phi_max)]))
+        ham = closed_loop_hamiltonian(dyn, config.horizon, controller=controller, error=BoxError(ebar), n=ndim)
         # the bound is constant in time and the dynamics time-invariant: one time suffices
-        l_aug, fb = outside_failure(dyn, grid, l, [0.0], controller=c, ebar=e)
-        vals, _ = solve_values(settings, grid, ham, l_aug, times, failure_boundary=fb)
-        return grid.interpolate(vals[-1], x0j, out_of_bounds="nan")
+        l_marked, failure_boundary = outside_failure(dyn, grid, l, [0.0], controller=controller,
+                                                      ebar=ebar)
+        vals, _ = solve_values(settings, grid, ham, l_marked, times, failure_boundary=failure_boundary)
+        return grid.interpolate(vals[-1], x0_f32, out_of_bounds="nan")
 
     return v
 
@@ -381,14 +382,14 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
     res.raise_failed()
     out = np.concatenate([res.results[u.name]["value_x0"] for u in units])
     v_fn = _design_fns(_job_config(config))[0]
-    bj = jnp.asarray(bound, jnp.float32)
+    bound_f32 = jnp.asarray(bound, jnp.float32)
     V = out.reshape(len(a_vals), len(b_vals))
     # A zero gain ignores that estimate; (0, 0) is open loop and "safe" from the aligned
     # x0 only because nothing ever turns it. The safest controller is chosen among
     # those that feed back both estimates.
     feedback = (a_vals[:, None] != 0) & (b_vals[None, :] != 0)
     i, j = np.unravel_index(np.nanargmax(np.where(feedback, V, -np.inf)), V.shape)
-    v_orig = float(v_fn(bj, jnp.asarray(config.gains, jnp.float32)))
+    v_orig = float(v_fn(bound_f32, jnp.asarray(config.gains, jnp.float32)))
     best = {"a": float(a_vals[i]), "b": float(b_vals[j]), "value_x0": float(V[i, j])}
     if not V[i, j] > 0:
         best["note"] = "no feedback controller of the sweep is safe at this bound (the largest V(x0) is <= 0)"

@@ -146,13 +146,13 @@ def html(out: str, config, summary: dict) -> str:
             grid_note = "; it leaves the grid's state range" if r.get("leaves_grid") else ""
             design += (f"<p>{esc(name)} (a = {r['a']:.4f}, b = {r['b']:.3f}): V(x0) = {r['value_x0']:.3f}; worst-case "
                        f"rollout {'leaves the runway' if r['leaves_runway'] else 'stays on the runway'}{grid_note}.</p>")
-    msc = ""
+    safe_limits = ""
     if "max_safe_coverage" in summary:
-        msc = f"<p>Largest safe coverage: <b>{summary['max_safe_coverage']}</b> "
-        msc += esc(summary.get("max_safe_coverage_note", "")) + " (the paper finds 0.9968 with its data).</p>"
+        safe_limits = f"<p>Largest safe coverage: <b>{summary['max_safe_coverage']}</b> "
+        safe_limits += esc(summary.get("max_safe_coverage_note", "")) + " (the paper finds 0.9968 with its data).</p>"
     if "max_safe_scale" in summary:
         m = summary["max_safe_scale"]
-        msc += f"<p>Error budget: x0 stays safe up to {m['scale']:.4f} x the bound {m['along_bound']}.</p>"
+        safe_limits += f"<p>Error budget: x0 stays safe up to {m['scale']:.4f} x the bound {m['along_bound']}.</p>"
     synthetic = "SYNTHETIC" in summary.get("error_source", "")
     warn = ("<p style='color:#a00'><b>The perception errors are synthetic</b> (a seeded TaxiNet-like generator "
             "calibrated to published TinyTaxiNet statistics); pass --errors FILE.csv for real data.</p>"
@@ -169,7 +169,7 @@ accuracy {esc(summary['accuracy'])} (WENO5 + TVD-RK3 for very_high), BRT mode.</
 <p>Errors: {esc(summary.get('error_source', ''))}. Coverage definition: {esc(summary.get('coverage_definition', 'n/a'))}.</p>
 {warn}
 <table><tr><th>coverage</th><th>e_px (m)</th><th>e_theta (rad)</th><th>V(x0)</th><th>verdict</th></tr>{rows}</table>
-{msc}{design}{figs}
+{safe_limits}{design}{figs}
 <p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
     write_text(os.path.join(out, "report.html"), doc)
     return "report.html"
