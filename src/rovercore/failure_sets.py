@@ -47,5 +47,5 @@ class Discs:
     def __call__(self, x):
         """l(x) = min_i (|x[:2] - c_i| - r_i) (m), a scalar for one state x (n,)."""
         obs = jnp.asarray(self.discs, jnp.float32)
-        # sqrt of the squares: XLA's overflow-safe hypot costs twice as much, for nothing at these scales
+        # sqrt of the squares: XLA's overflow-safe hypot costs more, for nothing at these scales
         return jnp.min(jnp.sqrt(jnp.square(x[0] - obs[:, 0]) + jnp.square(x[1] - obs[:, 1])) - obs[:, 2])

@@ -214,8 +214,7 @@ class Grid:
         inside = jnp.bool_(True)
         for i, n in enumerate(self.shape):
             if self.is_periodic(i):
-                # one component at a time: a where over the whole vector ran at a third of the
-                # speed inside vmapped rollouts
+                # one component at a time: a where over the whole vector is slower in vmapped rollouts
                 pos = pos.at[i].set(pos[i] - n * jnp.floor(pos[i] / n))
             else:
                 inside = inside & (x[i] >= self.lo[i]) & (x[i] <= self.hi[i])
@@ -232,7 +231,14 @@ class Grid:
 
         The same interpolant as ``interpolate(..., out_of_bounds="nan")``, read as one
         2^ndim block (a dynamic slice; under vmap one block gather instead of 2^ndim point
-        gathers): about 3x faster inside the falsifiers' closed-loop rollouts on a CPU.
+        gathers), the form the falsifiers' closed-loop rollouts use.
+
+        Args:
+            padded: ``pad_periodic(values)``, node values with trailing dims carried along.
+            x: one state (ndim,), state units.
+
+        Returns:
+            the interpolated value, of shape ``padded.shape[ndim:]``.
         """
         v, frac, inside = self._cell(padded, x)
         for i in range(self.ndim):  # blend away the leading axis each time
