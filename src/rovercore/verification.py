@@ -294,14 +294,14 @@ def load(path) -> Verification:
                         meta["description"])
 
 
-def _check_cs_times(cs_times, T):
+def _check_control_set_times(set_times, T):
     """Control-set times as given: they must start at 0 and reach the horizon."""
-    if cs_times is None:
+    if set_times is None:
         return None
-    t = np.atleast_1d(np.asarray(cs_times, dtype=float))
+    t = np.atleast_1d(np.asarray(set_times, dtype=float))
     if t.ndim != 1 or len(t) < 2 or not np.all(np.isfinite(t)):
         raise ValueError(f"control_set_times must be two or more finite forward times from 0 to the horizon {T} s, "
-                         f"got {np.asarray(cs_times).tolist()}")
+                         f"got {np.asarray(set_times).tolist()}")
     if abs(t[0]) > 1e-9 or t[-1] < T - 1e-9:
         raise ValueError(f"control_set_times span [{t[0]}, {t[-1]}] s; they must start at 0 and reach the horizon "
                          f"{T} s (a set is not extrapolated past its last time)")
@@ -326,13 +326,13 @@ def _corners_in_solve(dynamics, controller, err, grid, T, stacklevel: int):
     return controller, m, bool(claim)
 
 
-def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
+def _hamiltonian(dynamics, controller, error, grid, T, set_times, method):
     if controller is None:
         raise ValueError("verify needs a controller, or a control_set (with controller=None: the set is the model)")
     err = as_error(error)
     if method not in ("auto", "corners", "control_set"):
         raise ValueError(f"method must be 'auto', 'corners' or 'control_set', got {method!r}")
-    cs_times = _check_cs_times(cs_times, T)
+    set_times = _check_control_set_times(set_times, T)
     if method == "corners" and not controller.monotone:
         raise ValueError("method='corners' needs a controller declared monotone")
     in_solve = False
@@ -341,9 +341,9 @@ def _hamiltonian(dynamics, controller, error, grid, T, cs_times, method):
     if in_solve:
         ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err, n=grid.ndim)
         return ham, None, m == 1, f"corners of the error box at each time, in the solve ({MONOTONE_NOTE})"
-    if cs_times is None and not err.time_invariant:
-        cs_times = np.linspace(0.0, T, 101)
-    cs = compute_control_set(controller, err, grid, cs_times, dynamics=dynamics)
+    if set_times is None and not err.time_invariant:
+        set_times = np.linspace(0.0, T, 101)
+    cs = compute_control_set(controller, err, grid, set_times, dynamics=dynamics)
     ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
     return ham, cs, cs.exact, cs.method
 
@@ -531,7 +531,7 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
 
         v_x0 = lambda s: float(_v(jnp.float32(s)))
     else:
-        control_set_times = _check_cs_times(control_set_times, T)
+        control_set_times = _check_control_set_times(control_set_times, T)
         if control_set_times is None and not err.time_invariant:
             control_set_times = np.linspace(0.0, T, 101)
 

@@ -47,7 +47,8 @@ _WHAT_TO_DO = ("rewrite the function without it (the primitives with rules: arit
                "the elementary functions, comparisons, where/select, floor/ceil/round, float/int "
                "conversions, lookups in tables, sums/max/min/sort/cumsum, lax.cond), or bound it another "
                "way: a control law that is monotone can be declared monotone=True, one that is not can be "
-               "tabulated (TabulatedController); an error bound can be given as a BoxError or GrowingBoxError")
+               "tabulated (TabulatedController), or a Controller subclass can give its own range_bounds; "
+               "an error bound can be given as a BoxError or GrowingBoxError")
 
 
 class UnsupportedPrimitive(ValueError):

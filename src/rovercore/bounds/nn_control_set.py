@@ -185,10 +185,10 @@ def _bound_in_chunks(engine: str, ctrl, lo, hi, progress, chunk: int = 65536, pa
     units = [parallel.Unit(f"bounds-{engine}-{i:06d}", {"lo": lo[s:s + chunk], "hi": hi[s:s + chunk]})
              for i, s in enumerate(range(0, N, chunk))]
     # the key guards unit files on resume; without a run directory there is nothing to guard
-    wdig = "" if opts["run_dir"] is None else parallel.job_key(
+    tile_key = "" if opts["run_dir"] is None else parallel.job_key(
         [np.asarray(W) for W, _ in ctrl.weights], [np.asarray(b) for _, b in ctrl.weights], ctrl.describe(),
         engine, chunk, lo, hi)
-    res = parallel.run_units(bound_tile, units, opts["run_dir"], key=wdig, shared={"engine": engine, "ctrl": ctrl},
+    res = parallel.run_units(bound_tile, units, opts["run_dir"], key=tile_key, shared={"engine": engine, "ctrl": ctrl},
                              scheduler=opts["scheduler"], resume=opts["resume"], progress=progress,
                              desc="NN cell bounds", min_cluster_units=opts.get("min_cluster_units", 64))
     res.raise_failed()
