@@ -328,3 +328,25 @@ def test_a_cycle_is_found():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert _cycles(graph) == [["a", "b", "c"]]
     assert _cycle_path(graph, ["a", "b", "c"]) == ["a", "b", "c", "a"]
+
+
+def test_the_public_surface_is_explicit():
+    # rovercore/__init__.py re-exports each name as ``from .x import Name as Name`` and lists
+    # exactly those in __all__ (one explicit surface: nothing public by accident)
+    tree = ast.parse(MODULES[PACKAGE].read_text())
+    exported, implicit = set(), []
+    for node in tree.body:
+        if isinstance(node, ast.ImportFrom) and node.level == 1:
+            for alias in node.names:
+                if alias.asname != alias.name:
+                    implicit.append(f"line {node.lineno}: {alias.name} (write `{alias.name} as {alias.name}`)")
+                else:
+                    exported.add(alias.name)
+    listed = set()
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "__all__" for t in node.targets):
+            listed = {elt.value for elt in node.value.elts}
+    assert not implicit, "re-exports without `as`:\n  " + "\n  ".join(implicit)
+    assert listed - {"__version__"} == exported, (
+        f"__all__ and the re-exports differ: only in __all__ {sorted(listed - exported - {'__version__'})}, "
+        f"only imported {sorted(exported - listed)}")
