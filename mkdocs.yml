@@ -1,6 +1,16 @@
 site_name: rovercore
 site_description: Hamilton-Jacobi reachability verification of perception-based controllers
 strict: true
+# every page in the nav, every link and anchor resolved: a warning fails the strict build
+validation:
+  nav:
+    omitted_files: warn
+    not_found: warn
+  links:
+    not_found: warn
+    anchors: warn
+    absolute_links: warn
+    unrecognized_links: warn
 docs_dir: docs
 site_dir: site
 
