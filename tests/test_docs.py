@@ -46,6 +46,14 @@ def test_readme_is_short():
     assert len(lines) <= 150, f"README.md has {len(lines)} lines; move detail to docs/ (at most 150)"
 
 
+def test_readme_links_resolve():
+    # the README is read on its own (not built by mkdocs, which checks the site's links)
+    text = (ROOT / "README.md").read_text()
+    targets = [t for t in re.findall(r"\]\(([^)#\s]+)", text) if "://" not in t]
+    missing = [t for t in targets if not (ROOT / t).exists()]
+    assert targets and not missing, f"README.md links to files that do not exist: {missing}"
+
+
 @pytest.mark.parametrize("page, code", list(_blocks()))
 def test_code_block_runs(page, code, tmp_path, monkeypatch):
     # a block that saves files writes them into a temporary folder, never into the checkout; it
