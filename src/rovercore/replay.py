@@ -30,7 +30,9 @@ from .programs import program
 __all__ = ["Replay", "replay", "REPLAY_MARGIN", "confirm_candidates", "confirm_candidates_into",
            "check_replay_margin"]
 
-REPLAY_MARGIN = 1e-6  # default replay margin, in l's units: confirmed iff replay min l <= -(margin + estimate)
+REPLAY_MARGIN = 1e-6
+"""The default replay margin, in l's units: a witness is confirmed iff the replay's
+min l <= -(margin + its error estimate)."""
 
 
 @dataclass(frozen=True)

@@ -92,3 +92,4 @@ BOUNDARY_CONDITIONS = {
     "extrapolate": extrapolate,
     "extrapolate_away_from_zero": extrapolate_away_from_zero,
 }
+"""The boundary conditions by name (``SolverSettings.boundary``): each ``pad(values, width, axis)``."""

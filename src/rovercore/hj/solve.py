@@ -54,6 +54,8 @@ ACCURACY = {
     "high": ("weno3", 3),
     "very_high": ("weno5", 3),
 }
+"""The accuracy presets of ``solve`` and ``SolverSettings.with_accuracy``: name -> (upwind scheme,
+TVD Runge-Kutta order)."""
 
 
 @dataclass(frozen=True)

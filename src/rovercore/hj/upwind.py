@@ -112,7 +112,10 @@ SCHEMES: dict[str, Callable] = {
     "weno3": weno3,
     "weno5": weno5,
 }
+"""The upwind schemes by name (``SolverSettings.upwind``), each ``scheme(values, spacing, axis,
+boundary) -> (left, right)``."""
 
-# Nodes needed per axis (ghost width drives the minimum grid size).
 STENCIL_WIDTH = {"first_order": 1, "eno2": 2, "weno3": 2, "weno5": 3}
+"""Ghost nodes each scheme needs on either side of an axis."""
+# Nodes needed per axis (the ghost width drives the minimum grid size).
 MIN_NODES = {"first_order": 2, "eno2": 3, "weno3": 3, "weno5": 5}
