@@ -18,6 +18,7 @@ import pytest
 import rovercore as rc
 from rovercore.cases.rover import consistency
 from rovercore.bounds.control_set import ControlSet
+from rovercore.controllers import TabulatedController
 from rovercore.falsify import Falsification
 from rovercore.value import ValueFunction
 
@@ -154,8 +155,6 @@ def test_the_cell_hull_path_uses_controls_the_table_cannot_produce_there():
     # 0.48, 0.475, 0.475 (the cell above: u = -1) and 0.47 (the cell below, whose hull is [1, 1]:
     # u = +1), so its lowest point is 0.48 + dt / 6 (-1 - 2 - 2 + 1) = 0.48 - 0.02 / 3.
     # The interpolated boxes are pi itself (same grid, zero error): that path is realisable.
-    from rovercore.controllers.tabulated import TabulatedController
-
     grid = rc.Grid([-2.5], [4.0], [261])
     table = TabulatedController(grid, np.where(np.asarray(grid.axes[0]) >= 0.5 - 1e-9, -1.0, 1.0))
     dyn = rc.ControlAffineDynamics(_f0, _G, [-1.0], [1.0])
@@ -188,8 +187,6 @@ def test_the_path_is_checked_against_the_box_the_control_set_holds_at_that_time(
     # pi = -x / 2, error growing as 0.2 t, control-set slices every 0.5 s: at a step in
     # [t_k, t_k+1) the solve reads the slices k and k + 1, whose union is the later box 0.2 t_k+1,
     # so the range the path is checked against is -(x -+ 0.2 t_k+1) / 2
-    from rovercore.controllers.tabulated import TabulatedController
-
     grid = rc.Grid([-2.5], [4.0], [261])
     tg = rc.Grid([-3.0], [4.5], [301])  # the same nodes, 0.5 beyond the largest box (0.4)
     table = TabulatedController(tg, -0.5 * np.asarray(tg.axes[0]))

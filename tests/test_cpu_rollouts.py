@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 
 import rovercore as rc
-from rovercore import falsify, perception as errors
-from rovercore.cases.rover import mc_kernel as cpu_rollouts
+from rovercore import falsify, perception
+from rovercore.cases.rover import mc_kernel
+from rovercore.falsify.backends import choose_kernel, registered_kernels
+from rovercore.falsify.monte_carlo import _stream, _uniform_pm1
 from rovercore.failure_sets import Discs
 from rovercore.systems import dubins_car
 
@@ -128,7 +130,7 @@ def random_case(seed):
     ebar = rng.uniform(0.0, 1.0, (K, 3)) * [0.2, 0.2, 0.1]
     dts = np.full(K, 0.01)
     dts[-1] = rng.uniform(0.001, 0.009)  # a horizon that is no whole number of pieces
-    mk = cpu_rollouts.minima(dubins_car(), ctrl, DISCS, x0[sids - 7 * seed], sids, js, seed, ebar, dts,
+    mk = mc_kernel.minima(dubins_car(), ctrl, DISCS, x0[sids - 7 * seed], sids, js, seed, ebar, dts,
                              speed_bound=False)
     mr, speed, alive = ref_minima(ctrl, x0[sids - 7 * seed], sids, js, seed, ebar, dts)
     return mk, mr, speed, alive
@@ -159,7 +161,7 @@ def test_the_reference_would_see_a_held_control():
     dts[-1] = rng.uniform(0.001, 0.009)
     full_last, _, _ = ref_minima(ctrl, x0[sids], sids, js, 0, ebar, np.full(K, 0.01))
     assert np.max(np.abs(full_last - mk)) > 1e-5
-    again = cpu_rollouts.minima(dubins_car(), ctrl, DISCS, x0[sids], sids, js, 0, ebar, dts, speed_bound=False)
+    again = mc_kernel.minima(dubins_car(), ctrl, DISCS, x0[sids], sids, js, 0, ebar, dts, speed_bound=False)
     np.testing.assert_array_equal(again, mk)  # the same problem rebuilt here: the same rollouts
     x = x0[sids].astype(np.float64)
     e = ref_uniforms(0, sids, js, K) * ebar[None]
@@ -181,7 +183,7 @@ def test_the_stream_is_falsify_s():
     """The reference's counter stream is the JAX path's (so the kernel's errors are falsify's)."""
     sids, js = np.array([0, 5, 123456]), np.array([0, 9, 77])
     ref = ref_uniforms(3, sids, js, 6)
-    jx = np.stack([np.stack([np.asarray(falsify._uniform_pm1(falsify._stream(3, s, j), k, 3)) for k in range(6)])
+    jx = np.stack([np.stack([np.asarray(_uniform_pm1(_stream(3, s, j), k, 3)) for k in range(6)])
                    for s, j in zip(sids, js)])
     np.testing.assert_array_equal(ref, jx)
 
@@ -191,9 +193,9 @@ def test_speed_bound_stops_without_changing_which_rollouts_fail():
     x0 = states(120, seed=1)
     S, N, K, dt = len(x0), 32, 400, 0.01
     sids, js = np.repeat(np.arange(S), N), np.tile(np.arange(N), S)
-    eb = np.stack([errors.error_inf(err, k * dt, (k + 1) * dt, 3) for k in range(K)])
-    full = cpu_rollouts.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dt, speed_bound=False)
-    stop = cpu_rollouts.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dt, speed_bound=True)
+    eb = np.stack([perception.error_inf(err, k * dt, (k + 1) * dt, 3) for k in range(K)])
+    full = mc_kernel.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dt, speed_bound=False)
+    stop = mc_kernel.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dt, speed_bound=True)
     assert np.array_equal(full <= 0, stop <= 0)
     assert 0 < (full <= 0).sum() < len(full)
     assert np.all(stop >= full)  # the minimum up to the stop
@@ -203,8 +205,8 @@ def test_speed_bound_stops_without_changing_which_rollouts_fail():
     # a last piece shorter than dt: the time left is the pieces' lengths
     dts = np.full(K, dt)
     dts[-1] = 0.004
-    f2 = cpu_rollouts.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dts, speed_bound=False)
-    s2 = cpu_rollouts.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dts, speed_bound=True)
+    f2 = mc_kernel.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dts, speed_bound=False)
+    s2 = mc_kernel.minima(dyn, ctrl, DISCS, x0[sids], sids, js, 0, eb, dts, speed_bound=True)
     assert np.array_equal(f2 <= 0, s2 <= 0) and np.all(s2 >= f2)
 
 
@@ -245,9 +247,9 @@ def test_monte_carlo_error_schedule_is_admissible_over_each_piece():
         assert np.all(r.errors[:, t0 <= MC_START] == 0)  # no error before the growth starts
         late = t0 > 0.5
         assert np.max(np.abs(r.errors[:, late]) / bound[None, late]) > 0.99
-    # the errors.error_inf the caller uses agrees with the closed form, the short last piece included
+    # the perception.error_inf the caller uses agrees with the closed form, the short last piece included
     ends = np.minimum(t0 + dt, MC_T)
-    np.testing.assert_allclose([errors.error_inf(MC_ERR, t, e, 3) for t, e in zip(t0, ends)], bound, rtol=1e-6,
+    np.testing.assert_allclose([perception.error_inf(MC_ERR, t, e, 3) for t, e in zip(t0, ends)], bound, rtol=1e-6,
                                atol=1e-9)
 
 
@@ -285,21 +287,21 @@ def test_backend_choice_and_errors():
     bad = x0.copy()
     bad[1, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, bad, ids, ids, 0, eb, 0.01)
+        mc_kernel.minima(dyn, ctrl, DISCS, bad, ids, ids, 0, eb, 0.01)
     with pytest.raises(ValueError, match="one row per rollout"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, ids[:-1], ids, 0, eb, 0.01)
+        mc_kernel.minima(dyn, ctrl, DISCS, x0, ids[:-1], ids, 0, eb, 0.01)
     with pytest.raises(ValueError, match=">= 0"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, -eb, 0.01)
+        mc_kernel.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, -eb, 0.01)
     with pytest.raises(ValueError, match="one length per piece"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.full(9, 0.01))
+        mc_kernel.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.full(9, 0.01))
     with pytest.raises(ValueError, match="> 0"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.r_[np.full(9, 0.01), 0.0])
+        mc_kernel.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.r_[np.full(9, 0.01), 0.0])
     with pytest.raises(ValueError, match="smaller dt"):
-        cpu_rollouts.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.r_[np.full(9, 0.01), 0.2])
+        mc_kernel.minima(dyn, ctrl, DISCS, x0, ids, ids, 0, eb, np.r_[np.full(9, 0.01), 0.2])
     g2 = rc.Grid([-1.0, -4.0, -np.pi], [11.0, 4.0, np.pi], [9, 9, 8])  # theta not periodic
     ctrl2 = rc.TabulatedController(g2, np.zeros(g2.shape, np.float32))
-    assert "periodic" in cpu_rollouts.unsupported_reason(dyn, ctrl2, DISCS, 0.01)
-    assert "Dubins" in cpu_rollouts.unsupported_reason(
+    assert "periodic" in mc_kernel.unsupported_reason(dyn, ctrl2, DISCS, 0.01)
+    assert "Dubins" in mc_kernel.unsupported_reason(
         rc.ControlAffineDynamics(lambda x, t: 0 * x, lambda x, t: jnp.ones((3, 1)), [-1.0], [1.0]), ctrl, DISCS, 0.01)
 
 
@@ -331,3 +333,29 @@ def test_kernel_batches_of_states_equal_one_call():
     for k in one.snapshots:
         np.testing.assert_array_equal(one.snapshots[k], parts.snapshots[k])
     assert parts.method == one.method and "numba" in parts.method
+
+
+def test_the_kernel_is_registered_and_chosen_by_what_it_supports():
+    """Importing the rover package registers the numba kernel; "auto" picks it for the rover's
+    kind of problem and not for another, and its protocol attributes are the ones monte_carlo reads."""
+    dyn, ctrl, _ = problem()
+    kernel = mc_kernel.KERNEL
+    assert kernel in registered_kernels() and kernel.name == "numba" and kernel.lanes == mc_kernel.LANES
+    assert "numba" in kernel.description
+    assert kernel.unsupported_reason(dyn, ctrl, DISCS, 0.01) is None
+    assert choose_kernel("numba", dyn, ctrl, DISCS, 0.01) is kernel
+    assert choose_kernel("auto", dyn, ctrl, DISCS, 0.01) is (kernel if kernel.available() else None)
+    assert choose_kernel("jax", dyn, ctrl, DISCS, 0.01) is None
+    plain = lambda x: DISCS(x)
+    assert choose_kernel("auto", dyn, ctrl, plain, 0.01) is None
+    # a system with the car's equations but not built by systems.dubins_car is not recognised
+    look_alike = rc.ControlAffineDynamics(lambda x, t, p: jnp.stack([p["v"] * jnp.cos(x[2]), p["v"] * jnp.sin(x[2]),
+                                                                      0 * x[0]]),
+                                          lambda x, t, p: jnp.array([[0.0], [0.0], [1.0]]), [-1.0], [1.0],
+                                          params={"v": jnp.float32(1.0)})
+    assert "Dubins" in kernel.unsupported_reason(look_alike, ctrl, DISCS, 0.01)
+    with pytest.raises(ValueError, match="Dubins"):
+        choose_kernel("numba", look_alike, ctrl, DISCS, 0.01)
+    # the analytic law of the table is not a table: the kernel says so
+    law = rc.AnalyticController(lambda xh: jnp.sin(xh[:1]))
+    assert "TabulatedController" in kernel.unsupported_reason(dyn, law, DISCS, 0.01)

@@ -1,19 +1,37 @@
-"""Rover case: deterministic MPC, agreement with scipy, `rover --quick` via the CLI (and its cached rerun)."""
+"""Rover case: deterministic MPC, agreement with scipy, a small run end to end through the API (typed
+result, files, report lines, cache) and, slow, `rover --quick` via the CLI with its cached rerun."""
 
+import dataclasses
+import json
+import os
+import re
+from dataclasses import replace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import xarray as xr
+from scipy.optimize import minimize
+from typer.testing import CliRunner
 
 import rovercore as rc
+from rovercore import falsify, verification
 from rovercore.cases import rover
+from rovercore.cases.rover.brts import NN_BOUNDS, controller_control_set
 from rovercore.cases.rover.mpc import RoverMPC
+from rovercore.cli import app
+from rovercore.falsify import trajectories
+from rovercore.systems import dubins_car
+
+# the summary's entries, in order (RoverResult.to_json with a run directory)
+SUMMARY_KEYS = ["grid", "table_grid", "accuracy", "outside", "max_principle", "brt_volume", "nn_mse", "nn_training",
+                "mc", "adversarial", "value_guided", "gap", "exact_range_brt", "solver_path", "counterexamples",
+                "nn_nominal", "rollouts", "lights", "cache", "answer", "unstable_solves", "config", "timings", "saved",
+                "run_dir"]
 
 
 def test_mpc_is_deterministic_across_batchings_and_matches_scipy():
-    from scipy.optimize import minimize
-
     mpc = RoverMPC(obstacles=rover.OBSTACLES)
     rng = np.random.default_rng(0)
     X = rng.uniform([0, -5, -np.pi], [20, 5, np.pi], (300, 3)).astype(np.float32)
@@ -36,8 +54,6 @@ def test_mpc_is_deterministic_across_batchings_and_matches_scipy():
 
 
 def test_mpc_nearest_obstacles_is_exact_and_guarded():
-    from dataclasses import replace
-
     mpc = RoverMPC(obstacles=rover.OBSTACLES)
     rng = np.random.default_rng(1)
     X = rng.uniform([-1, -5.5, -np.pi], [21, 5.5, np.pi], (256, 3)).astype(np.float32)
@@ -57,12 +73,10 @@ def test_mpc_nearest_obstacles_is_exact_and_guarded():
         mpc.table(np.full((4, 3), np.nan), progress=False)
 
 
-def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
+def check_missions(lights: dict, run_dir: str, goal_radius: float, both_ends: bool = True) -> None:
     """The lights runs count the mission only: it ends at the first state within the goal radius
-    (or off the grid, or at the duration), and the fractions and segments cover exactly it."""
-    import json
-    import os
-
+    (or off the grid, or at the duration), and the fractions and segments cover exactly it.
+    With ``both_ends``, runs that reach the goal and runs that last the whole duration both occur."""
     with open(os.path.join(run_dir, "lights_runs.json")) as fh:
         runs = json.load(fh)
     ends = set()
@@ -89,27 +103,19 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
         assert sum(L["missions_ended"].values()) == len(rs)
         assert L["collisions"] == sum(r["collided"] for r in rs)
         assert L["collisions_after_mission"] == sum(r["collided_after_mission"] for r in rs)
-    # both checked branches occur: runs that reach the goal and runs that last the whole duration
-    assert {"goal", "duration"} <= ends, ends
+    if both_ends:  # both checked branches occur: runs that reach the goal and runs that last the whole duration
+        assert {"goal", "duration"} <= ends, ends
 
 
-def check_saved(s: dict, run_dir: str) -> None:
+def check_saved(s: dict, run_dir: str, cfg: rover.RoverConfig) -> None:
     """The run directory's data files reload and agree with the summary; the saved error
     signals, replayed on the MPC table, really drive the rover into an obstacle."""
-    import json
-    import os
-
-    import xarray as xr
-
-    from rovercore import falsify, verification
-    from rovercore.systems import dubins_car
-
     sv = s["saved"]
     for name in ("mpc", "nn"):
-        for T in ("1", "2", "3", "4", "5"):
-            v = verification.load(os.path.join(run_dir, sv[f"brt_{name}_T{T}"]))
-            assert v.horizon == float(T) and not v.exact
-            assert v.volume(0.0) == s["brt_volume"][name][f"{T}.0"]  # the same float32 values
+        for T in cfg.horizons:
+            v = verification.load(os.path.join(run_dir, sv[f"brt_{name}_T{T:g}"]))
+            assert v.horizon == T and not v.exact
+            assert v.volume(0.0) == s["brt_volume"][name][f"{T:.1f}"]  # the same float32 values
     f = np.load(os.path.join(run_dir, sv["falsification"]))  # no pickles: allow_pickle stays False
     assert len(f["states"]) == s["mc"]["states"]
     # falsified: min l <= 0 in the loop and confirmed by the independent replay
@@ -119,9 +125,9 @@ def check_saved(s: dict, run_dir: str) -> None:
         s["mc"]["snapshots_falsified"]["10"]
     assert not np.any(f["confirmed_adversarial"] & (f["min_l_adversarial"] > 0))
     idx, errs = f["falsified_index"], f["errors"]
-    assert len(idx) >= s["adversarial"]["falsified"] and errs.shape[:1] == idx.shape and errs.shape[2] == 3
+    assert len(idx) >= max(s["adversarial"]["falsified"], 1) and errs.shape[:1] == idx.shape and errs.shape[2] == 3
     meta = json.loads(str(f["meta"]))
-    table, hit = rover.mpc_table(rover.quick())
+    table, hit = rover.mpc_table(cfg)
     assert hit
     dyn = dubins_car(1.0, 1.0)
     replay = jax.jit(jax.vmap(lambda x0, e: falsify.simulate(dyn, table, rover.failure, x0, e, meta["dt"])[0]))
@@ -143,23 +149,100 @@ def check_saved(s: dict, run_dir: str) -> None:
         assert np.all(d[v_on <= 0] == 0)  # inside the lights-on BRT no lights-off time is safe
 
 
-# ~3 min on 2 cores: the whole `rover --quick` (the issue's acceptance run) and its cached rerun, in the default suite
+def check_stage_lines(stderr: str) -> None:
+    """Every stage's time is printed as it finishes (on stderr)."""
+    for stage in ("mpc table", "nn training", "monte carlo", "adversarial", "lights"):
+        assert re.search(rf"(?:^|\r)  {stage}: \d+\.\d s$", stderr, re.M), (stage, stderr[-2000:])
+
+
+def check_falsifiers_and_rollouts(s: dict) -> None:
+    """Soundness of the BRT against every falsifier and the start rollouts; the counts agree."""
+    for name in ("mc", "value_guided", "adversarial"):
+        assert s[name]["falsified_outside_brt"] == 0, name  # soundness
+    assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
+    assert s["adversarial"]["falsified"] >= s["value_guided"]["falsified"]
+    assert s["value_guided"]["falsified"] >= max(s["value_guided"]["guides"].values())
+    for g in [s["gap"]] + ([s["exact_range_brt"]["gap"]] if s["exact_range_brt"] else []):
+        assert g["reached_by_solver_model"] + g["not_reached_by_solver_model"] == g["brt_not_falsified"]
+        h = g["cell_hull"]
+        assert h["reached_only_by_cell_hull"] + h["not_reached_by_cell_hull"] == g["not_reached_by_solver_model"]
+    assert set(s["counterexamples"]) == {"mpc", "nn"}
+    for name in ("mpc", "nn"):
+        rs = s["rollouts"][name]
+        assert len(rs) == 6 and s["counterexamples"][name] == sum(r["confirmed"] for r in rs)
+        for r in rs:
+            assert r["collided"] == (r["min_l"] <= 0) and (r["collided"] or not r["confirmed"])
+            # a confirmed collision starts inside the BRT (up to the grid margin)
+            assert not r["confirmed"] or r["value_x0"] <= s["adversarial"]["margin"]
+
+
+# a run small enough for the default suite: every stage once, on a coarse grid, with few programs to
+# compile (their compiles dominate); dt = 0.2 s is past the numba kernel's |w| dt <= 0.1, so Monte
+# Carlo runs on JAX here (the quick run below and test_cpu_rollouts cover the kernel)
+SMALL = dict(grid=(17, 17, 12), time_slices=3, horizons=(1.0, 2.0), accuracy="low", nn_hidden=(8, 8), nn_epochs=1,
+             nn_dagger_rounds=0, dt=0.2, mc_states=12, mc_samples=10, adversarial_iterations=2,
+             exact_range_guide=False, lights_taus=(1.0,), lights_duration=2.0, nominal_duration=2.0)
+
+
+def test_small_run_end_to_end(tmp_path, capfd):
+    """run() composes the stages into a RoverResult whose to_json() is the summary (also in
+    summary.json), whose report_lines() are the CLI's, and whose files reload and agree."""
+    cfg = replace(rover.quick(), **SMALL, cache_dir=str(tmp_path / "cache"), scheduler="inprocess")
+    run_dir = str(tmp_path / "run")
+    result = rover.run(cfg, out=run_dir)
+    check_stage_lines(capfd.readouterr().err)
+    assert isinstance(result, rover.RoverResult) and result.run_dir == run_dir
+    s = result.to_json()
+    assert list(s) == SUMMARY_KEYS and s["run_dir"] == run_dir
+    with open(os.path.join(run_dir, "summary.json")) as fh:
+        on_disk = json.load(fh)
+    assert on_disk == json.loads(json.dumps({k: v for k, v in s.items() if k != "run_dir"}, default=str))
+    assert s["config"] == dataclasses.asdict(cfg) and s["grid"]["shape"] == [17, 17, 12]
+    # the typed stages behind the summary
+    for name in ("mpc", "nn"):
+        vols = s["brt_volume"][name]
+        assert list(vols) == ["1.0", "2.0"] and 0 < vols["1.0"] <= vols["2.0"]
+        assert vols["2.0"] == result.brts[name].verifications[2.0].volume(0.0)
+        assert s["answer"][name] == result.brts[name].control_set.method
+    assert s["unstable_solves"] == []
+    assert s["value_guided"]["guides"].keys() == {"reported_brt"} and s["exact_range_brt"] is None
+    assert s["solver_path"] is None or s["solver_path"]["brt"] == "reported"
+    assert s["mc"]["samples"] == 10 and set(s["mc"]["snapshots_falsified"]) == {"10"}
+    assert s["mc"]["states"] == len(result.falsifiers.states) and "jax" in s["mc"]["method"]
+    check_falsifiers_and_rollouts(s)
+    assert set(s["lights"]) == {"mpc", "nn"} and all(L["taus"] == [1.0] for L in s["lights"].values())
+    check_missions(s["lights"], run_dir, cfg.goal_radius, both_ends=False)
+    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "lights.png",
+              "lights_runs.json", "nn_bounds.png"):
+        assert os.path.isfile(os.path.join(run_dir, f)), f
+    check_saved(s, run_dir, cfg)
+    # what the CLI prints
+    lines = result.report_lines()
+    assert len(lines) == 2 + 3 + 1 + 2 + 3
+    assert lines[0].startswith("MPC BRT volume (m^2 rad): T=1.0: ") and s["answer"]["mpc"] in lines[0]
+    assert lines[3] == (f"mc: {s['mc']['falsified']}/{s['mc']['states']} states falsified, 0 outside the BRT "
+                        f"(margin {s['mc']['margin']:.3f}), {s['mc']['brt_not_falsified']} BRT states not falsified")
+    assert lines[-2].startswith("timings: mpc_table_s ") and "report_s" in lines[-2]
+    assert lines[-1] == f"results: {run_dir}/report.html, {run_dir}/summary.json and the PNG figures there"
+    # the cached artefacts are found again: the table, the network and its control set
+    assert s["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}
+    table, hit = rover.mpc_table(cfg)
+    assert hit and np.array_equal(np.asarray(table.table), np.asarray(result.expert.controller.table))
+    net, report, hit = rover.nn_policy(cfg, table)
+    assert hit and report == s["nn_training"]
+    cs, hit = controller_control_set(cfg, result.problem, "nn", net.with_bounds(**NN_BOUNDS), None, cached=True)
+    assert hit and np.array_equal(np.asarray(cs.lo), np.asarray(result.brts["nn"].control_set.lo))
+
+
+@pytest.mark.slow  # minutes: the whole `rover --quick` (the issue's acceptance run) and its cached rerun
 def test_quick_cli_end_to_end(tmp_path, monkeypatch):
-    import json
-    import os
-    import re
-
-    from typer.testing import CliRunner
-
-    from rovercore.cli import app
-
     monkeypatch.chdir(tmp_path)
     res = CliRunner().invoke(app, ["rover", "--quick", "--json", "--out", "run", "--scheduler", "inprocess"])
     assert res.exit_code == 0, res.output
     s = json.loads(res.stdout)
     # with --json too, every stage's time is printed as it finishes (on stderr)
-    for stage in ("mpc table", "nn training", "monte carlo", "adversarial", "lights"):
-        assert re.search(rf"(?:^|\r)  {stage}: \d+\.\d s$", res.stderr, re.M), (stage, res.stderr[-2000:])
+    check_stage_lines(res.stderr)
+    assert list(s) == SUMMARY_KEYS
     for key in ("brt_volume", "mc", "adversarial", "counterexamples", "lights", "nn_mse", "timings"):
         assert key in s, key
     assert set(s["brt_volume"]) == {"mpc", "nn"} and set(s["brt_volume"]["nn"]) == {"1.0", "2.0", "3.0", "4.0", "5.0"}
@@ -169,7 +252,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for k in ("states", "falsified", "falsified_outside_brt", "brt_not_falsified"):
         assert k in s["mc"] and k in s["adversarial"]
     assert s["mc"]["samples"] == 100 and s["adversarial"]["iterations"] > 0
-    assert "numba" in s["mc"]["method"]  # the rover's Monte Carlo runs on the CPU kernel (cpu_rollouts)
+    assert "numba" in s["mc"]["method"]  # the rover's Monte Carlo runs on the CPU kernel (mc_kernel)
     assert s["mc"]["falsified_outside_brt"] == 0 and s["adversarial"]["falsified_outside_brt"] == 0  # soundness
     assert s["unstable_solves"] == [] and s["max_principle"]  # no solve blew up (the seam limiter is on)
     assert s["adversarial"]["falsified"] >= s["mc"]["falsified"]
@@ -222,7 +305,7 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
     for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "lights.png",
               "lights_runs.json", "nn_bounds.png", "solver_path.png"):
         assert os.path.isfile(os.path.join("run", f)), f
-    check_saved(s, "run")
+    check_saved(s, "run", rover.quick())
     # the rerun with the same config reads the MPC table, the NN and its control set from the
     # cache (runs/cache under the working directory) and gives the same answer
     assert s["cache"] == {"mpc_table": "computed", "nn": "computed", "control_set_nn": "computed"}
@@ -236,9 +319,6 @@ def test_quick_cli_end_to_end(tmp_path, monkeypatch):
 
 @pytest.mark.slow  # ~6 min on 2 cores: the full default MPC table and NN training (with DAgger)
 def test_full_default_nn_reaches_the_goal_without_collision(tmp_path):
-    from rovercore.falsify import trajectories
-    from rovercore.systems import dubins_car
-
     cfg = rover.RoverConfig(cache_dir=str(tmp_path), progress=False)
     table, _ = rover.mpc_table(cfg)
     net, rep, _ = rover.nn_policy(cfg, table)

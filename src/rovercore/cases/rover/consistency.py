@@ -44,12 +44,15 @@ solver's differential inclusion from its control-set arrays, hence this module.
 
 from __future__ import annotations
 
-import numpy as np
-
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ... import _util
+from ...dynamics import piece_schedule
+from ...perception import error_bound, error_sup
 from ...programs import program
+from ...rollout import saved_slice_indices, worst_disturbance
 
 __all__ = ["inclusion_reach", "inclusion_path", "gap_attribution"]
 
@@ -62,9 +65,6 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     end (the RK4 stages' forward times). ``piece`` is the scan body over (idx row, k_cs row,
     t_k, h_k): carry (x, alive), output (l(x_new) while inside, else inf; x_new; u at the
     piece's start)."""
-    from ...dynamics import piece_schedule
-    from ...rollout import saved_slice_indices, worst_disturbance
-
     if box not in ("interpolated", "cell_hull"):
         raise ValueError(f"box must be 'interpolated' or 'cell_hull', got {box!r}")
     cs = verification.control_set
@@ -97,7 +97,7 @@ def _model(verification, failure, dt: float, box: str, caller: str):
     if box == "cell_hull":  # the layout Grid.cell_corners reads
         lo, hi = jax.vmap(grid.pad_periodic)(lo), jax.vmap(grid.pad_periodic)(hi)
 
-    args = dyn._args()
+    args = () if dyn.params is None else (dyn.params,)  # how ControlAffineDynamics passes its params
     per = np.array([grid.is_periodic(i) for i in range(n)])
     glo, ghi = jnp.asarray(grid.lo, jnp.float32), jnp.asarray(grid.hi, jnp.float32)
     wrap = grid.wrap if grid.periodic_dims else (lambda y: y)
@@ -162,8 +162,6 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     A trajectory that leaves the grid on a non-periodic axis stops counting there (the
     control set is not defined outside); its minimum is over the part inside.
     """
-    from ...falsify import _bar, _padded
-
     dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece = _model(verification, failure, dt, box,
                                                                           "inclusion_reach")
     ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
@@ -183,10 +181,10 @@ def inclusion_reach(verification, states, *, failure=None, dt: float = 0.01, box
     run = program("inclusion", (dyn, failure), (float(dt), sched.horizon, grid, sched.K, box), build)
     out = np.empty(states.shape[0], np.float32)
     chunks = range(0, states.shape[0], batch)
-    bar = _bar(len(chunks), progress, "solver-model rollouts")
+    bar = _util.progress_bar(len(chunks), progress, "solver-model rollouts")
     for c in chunks:
         ids = np.arange(c, min(c + batch, states.shape[0]))
-        full = _padded(ids, batch)
+        full = _util.pad_indices(ids, batch)
         out[ids] = np.asarray(run(states[full], grads, lo, hi, idx, k_cs, ts, hs))[:len(ids)]
         bar.update(1)
     bar.close()
@@ -200,34 +198,34 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
 
     Args:
         x0: (n,) start state at forward time 0.
-        controller, error: a TabulatedController and its error bound: then the controller's
-            range over the error box at each state of the path is computed exactly
-            (``bounds.table.box_argmin`` per control component: clipping is monotone, so
-            each end is exact) and compared with the control the model used at the piece's
-            start. The box is the one the control set's slice at that time was computed
-            for (of a time-varying bound, ``errors.error_sup`` over the slice's interval),
+        controller, error: a controller with an exact worst-error program
+            (``Controller.worst_error_program``, e.g. a TabulatedController: the enumeration
+            of its interpolant's candidates) and its error bound: then the controller's range
+            over the error box at each state of the path is computed exactly (the program per
+            control component and sign: clipping is monotone, so each end is exact) and
+            compared with the control the model used at the piece's start. The box is the one the control set's slice at that time was computed
+            for (of a time-varying bound, ``perception.error_sup`` over the slice's interval),
             so the comparison isolates how the boxes are read between the nodes.
         tol: a control counts as outside the range when it is further than this from it.
 
     Returns a dict: ``times`` (K + 1,) s (the piece ends, the last the horizon), ``states``
     (K + 1, n) there, ``u`` (K, m) the model's controls at the pieces' starts (every RK4
-    stage chooses anew), ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``, ``steps_to_min``
+    stage chooses anew), ``l`` (K + 1,) (inf after the path leaves the grid), ``min_l``,
+    ``steps_to_min``
     (the index of the lowest l: the steps taken to get there) and, with a controller,
     ``range_lo`` / ``range_hi`` (K, m), ``outside`` (K,) bool, ``outside_steps`` and
     ``max_excess`` over the steps to the minimum (what the path to its lowest l used that the
     closed loop cannot do there).
     """
-    from ...bounds import table as tb
-    from ...controllers.tabulated import TabulatedController
-    from ...perception import error_bound, error_sup
-
-    if controller is not None and not isinstance(controller, TabulatedController):
-        raise ValueError("inclusion_path checks a path against the controller's exact range only for a "
-                         f"TabulatedController (enumeration of its interpolant), got {type(controller).__name__}")
     if (controller is None) != (error is None):
         raise ValueError("give both the controller and its error bound, or neither")
     dyn, grid, failure, sched, grads, idx, k_cs, lo, hi, piece = _model(verification, failure, dt, box,
                                                                           "inclusion_path")
+    if controller is not None and controller.worst_error_program(np.zeros(grid.ndim, np.float32), dyn.u_lo,
+                                                                 dyn.u_hi) is None:
+        raise ValueError("inclusion_path checks a path against the controller's exact range only for a controller "
+                         "with an exact worst-error program (e.g. a TabulatedController); "
+                         f"{type(controller).__name__}.worst_error_program gives none: pass controller=None")
     ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     x0 = jnp.asarray(x0, jnp.float32)
     if x0.shape != (grid.ndim,):
@@ -253,28 +251,26 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
         times = np.asarray(cs.times, float)
         eb = np.stack([error_sup(error, times[k], times[k + 1], grid.ndim) for k in range(len(times) - 1)])
         ebar = eb[np.asarray(k_cs)[:, 0]]
-    ebar = ebar.astype(np.float32)  # what the search sees; its widths must hold these boxes
-    widths = tb.box_widths(controller.grid, ebar.max(0))
+    ebar = ebar.astype(np.float32)  # what the search sees; its program must hold these boxes
+    u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
+    worst = controller.worst_error_program(ebar.max(0), u_lo, u_hi)
+    m = int(np.asarray(u_lo).size)
 
     def build():
-        u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
-
-        def ends(table2, x, eb):
+        def ends(x, eb):
             def comp(c):
-                e_lo = tb.box_argmin(controller, table2, x, eb, c, widths, u_lo, u_hi)
-                e_hi = tb.box_argmin(controller, table2, x, eb, -c, widths, u_lo, u_hi)
+                e_lo, e_hi = worst(x, eb, c), worst(x, eb, -c)
                 return (jnp.clip(controller.one(x + e_lo), u_lo, u_hi) @ c,
                         jnp.clip(controller.one(x + e_hi), u_lo, u_hi) @ c)
 
-            return jax.vmap(comp)(jnp.eye(controller.m, dtype=jnp.float32))
+            return jax.vmap(comp)(jnp.eye(m, dtype=jnp.float32))
 
-        return jax.jit(jax.vmap(ends, in_axes=(None, 0, 0)))
+        return jax.jit(jax.vmap(ends))
 
-    # one compiled range search per (table, system, box widths): the paths of both readings share it
-    ranges = program("inclusion_path_range", (controller, dyn), (widths,), build)
+    # one compiled range search per (controller, system, largest box): the paths of both readings share it
+    ranges = program("inclusion_path_range", (controller, dyn), (tuple(ebar.max(0).tolist()),), build)
     # the states the controls were used at: x_k for piece k
-    r_lo, r_hi = (np.asarray(a, float) for a in ranges(tb.padded_table(controller), jnp.asarray(X[:-1], jnp.float32),
-                                                        jnp.asarray(ebar)))
+    r_lo, r_hi = (np.asarray(a, float) for a in ranges(jnp.asarray(X[:-1], jnp.float32), jnp.asarray(ebar)))
     excess = np.maximum(r_lo - out["u"], out["u"] - r_hi).max(-1)
     outside = excess > tol
     out.update(range_lo=r_lo, range_hi=r_hi, outside=outside, outside_steps=int(outside[:k_min].sum()),

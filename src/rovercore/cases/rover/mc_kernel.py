@@ -15,8 +15,8 @@ The model is the loop ``verify()`` analyses, as ``falsify.monte_carlo`` simulate
 
 e_k constant over piece k (length dt_k; the last may be shorter so that the pieces end at
 the horizon), drawn from the counter hash (seed, state id, sample j, piece k) of
-``falsify._stream`` / ``falsify._uniform_pm1``: e_k = u * ebar_k, u uniform on [-1, 1),
-ebar_k the caller's admissible bound over the whole piece (``errors.error_inf``). One
+``falsify.monte_carlo``'s stream: e_k = u * ebar_k, u uniform on [-1, 1), ebar_k the
+caller's admissible bound over the whole piece (``perception.error_inf``). One
 classical RK4 step per piece, w re-evaluated at each of its four stages (the control is
 not held over the piece); the Dubins car is time-invariant, so the stages' times do not
 enter. l = min over the discs at the piece ends t_0 .. t_K. The table interpolant is
@@ -39,46 +39,45 @@ drops the discs none of its live, unfailed rollouts can still reach, and stops w
 rollout has failed, can no longer fail, or stopped counting. Whether a rollout fails is
 unchanged; its minimum is then taken up to the stop and over the discs it could still
 reach (>= the full rollout's; the chosen sample is replayed in full).
+
+Importing this module registers ``KERNEL`` (``NumbaKernel``, name "numba") with
+``falsify.backends``; ``falsify.monte_carlo(backend="numba")`` and "auto" then find it.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import threading
 
+import jax
 import numpy as np
 
-__all__ = ["available", "unsupported_reason", "minima", "piece_lengths", "LANES"]
+from ...controllers import TabulatedController
+from ...failure_sets import Discs
+from ...falsify.backends import register_kernel
+from ...programs import program
+from ...systems import is_dubins_car
+
+__all__ = ["available", "unsupported_reason", "minima", "piece_lengths", "LANES", "NumbaKernel", "KERNEL"]
 
 LANES = 32  # rollouts advanced together (one vectorised inner loop)
 _CHECK_EVERY = 8  # pieces between speed-bound checks (a block stops at the first check it passes)
 _MAX_TURN = 0.1  # |w| dt (rad) up to which the kernel's rotation series are exact in float64
 
 
+def _numba_installed() -> bool:
+    return importlib.util.find_spec("numba") is not None
+
+
 def available() -> bool:
     """numba is installed and JAX computes on the CPU (elsewhere the JAX program is the fast one)."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    import jax
-
-    return jax.default_backend() == "cpu"
-
-
-def _is_dubins(dynamics) -> bool:
-    from ... import systems
-
-    return (getattr(dynamics, "f0", None) is systems._dubins_f0 and getattr(dynamics, "G", None) is systems._dubins_G
-            and isinstance(getattr(dynamics, "params", None), dict) and "v" in dynamics.params)
+    return _numba_installed() and jax.default_backend() == "cpu"
 
 
 def unsupported_reason(dynamics, controller, failure, dt) -> str | None:
     """None when the kernel implements this problem with pieces of length dt (s; a float or a
     (K,) array of piece lengths), else why not (for errors)."""
-    from ...controllers.tabulated import TabulatedController
-    from ...failure_sets import Discs
-
-    if not _is_dubins(dynamics) or dynamics.Gd is not None:
+    if not is_dubins_car(dynamics) or dynamics.Gd is not None:
         return "the dynamics is not the Dubins car (rovercore.systems.dubins_car)"
     if not isinstance(controller, TabulatedController) or controller.m != 1 or controller.grid.ndim != 3:
         return "the controller is not a TabulatedController with one control on a 3-D grid"
@@ -111,17 +110,17 @@ _KERNEL = None
 
 
 def _kernel():
-    """Compile on first use (numba is imported only when this path runs)."""
+    """Compile on first use."""
     global _KERNEL
     if _KERNEL is not None:
         return _KERNEL
-    from numba import njit, prange
+    from numba import njit, prange  # deferred: numba is optional and slow to import; only this path needs it
 
     M = np.uint64(0xFFFFFFFF)
 
     @njit(inline="always")
     def h32(h):
-        # falsify._hash32 on 32-bit words held in uint64 (masked after each product)
+        # falsify.monte_carlo's 32-bit mix (lowbias32) on words held in uint64 (masked after each product)
         h = h ^ (h >> np.uint64(16))
         h = (h * np.uint64(0x7FEB352D)) & M
         h = h ^ (h >> np.uint64(15))
@@ -130,7 +129,7 @@ def _kernel():
 
     @njit(inline="always")
     def pm1(word):
-        # falsify._uniform_pm1: the top 24 bits on [-1, 1); exact in float32 and float64 alike
+        # falsify.monte_carlo's uniforms: the top 24 bits on [-1, 1); exact in float32 and float64 alike
         return np.float64(h32(word & M) >> np.uint64(8)) * (2.0 / 16777216.0) - 1.0
 
     @njit(inline="always")
@@ -336,7 +335,7 @@ def minima(dynamics, controller, failure, states, sids, js, seed: int, ebar, dt,
     js[r] of state id sids[r] (R,): (R,) float64.
 
     ``ebar`` (K, 3): per piece, the admissible error half-widths over the whole piece (the
-    caller's ``errors.error_inf`` over [t_k, t_k+1]); ``dt``: the piece lengths (s), a float
+    caller's ``perception.error_inf`` over [t_k, t_k+1]); ``dt``: the piece lengths (s), a float
     or a (K,) array (the last may be shorter). See the module docstring for the model and
     the speed bound."""
     why = unsupported_reason(dynamics, controller, failure, dt)
@@ -370,9 +369,40 @@ _LOCK = threading.Lock()
 
 
 def _table(controller) -> np.ndarray:
-    """The controller's periodic-padded table (x, y, theta), float32 as stored (read as float64
-    in the kernel), kept per controller (``programs.program``'s per-object store)."""
-    from ...programs import program
-
+    """The controller's table (x, y, theta) with theta wrapped by one node (``Grid.pad_periodic``,
+    the layout of ``Grid.interpolate_one``), float32 as stored (read as float64 in the kernel),
+    kept per controller (``programs.program``'s per-object store)."""
     return program("cpu_rollouts_table", (controller,), (),
-                   lambda: np.ascontiguousarray(np.asarray(controller._padded, np.float32)[..., 0]))
+                   lambda: np.ascontiguousarray(
+                       np.asarray(controller.grid.pad_periodic(controller.table), np.float32)[..., 0]))
+
+
+class NumbaKernel:
+    """The numba kernel as a ``falsify.backends.MonteCarloKernel``: a TabulatedController with one
+    control on a theta-periodic 3-D grid, the Dubins car (``systems.dubins_car``) among
+    ``failure_sets.Discs``, |w| dt <= 0.1 rad (module docstring)."""
+
+    name = "numba"
+    lanes = LANES
+    description = "numba CPU kernel"
+
+    def available(self) -> bool:
+        """numba is installed and JAX computes on the CPU."""
+        return available()
+
+    def unsupported_reason(self, dynamics, controller, failure, dt) -> str | None:
+        """Why the kernel cannot run this problem (numba missing included), or None."""
+        why = unsupported_reason(dynamics, controller, failure, dt)
+        if why is None and not _numba_installed():
+            return "numba is not installed (pip install numba)"
+        return why
+
+    def minima(self, dynamics, controller, failure, states, sids, js, seed, ebar, lengths,
+               speed_bound=True) -> np.ndarray:
+        """min l (R,) float64 per rollout (module function ``minima``; ``lengths`` is its ``dt``)."""
+        return minima(dynamics, controller, failure, states, sids, js, seed, ebar, lengths, speed_bound=speed_bound)
+
+
+#: the registered kernel
+KERNEL = NumbaKernel()
+register_kernel(KERNEL)

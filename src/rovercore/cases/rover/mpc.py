@@ -1,4 +1,4 @@
-"""A batched, deterministic MPC expert for the Dubins rover (REFERENCE 2.2), in JAX.
+"""A batched, deterministic MPC expert for the Dubins rover (paper section 6.2), in JAX.
 
 For each state x0 it minimises over the control sequence u_0..u_{K-1} in [-w, w]
 
@@ -10,12 +10,12 @@ sd_i the signed distance to obstacle i. Each state keeps only its ``nearest_obst
 nearest obstacles (by sd at x0): the rollout moves at most K dt v from x0, so the
 dropped terms are bounded by ``truncation_bound(x0)``; ``table()`` computes that bound
 for every state and refuses a table where it exceeds 1e-9 (the rover's 7 obstacles
-with 4 kept: below 1e-13 everywhere, far under float32 resolution). This is most of the
+with 4 kept: far under float32 resolution everywhere). This is most of the
 speed: the obstacle terms dominate the cost. The solver is projected Adam on the
 sequence from several fixed starts (constant -w, 0, w), keeping the best
 final cost: every state is solved on its own with the same fixed iterations, so the
-table does not depend on the order or the batching of the states (the reference
-warm-starts from the previous grid point, which makes its table order-dependent).
+table does not depend on the order or the batching of the states (a solver warm-started
+from the previous grid point would make the table order-dependent).
 """
 
 from __future__ import annotations
@@ -26,6 +26,9 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
+
+from ... import _util
 
 __all__ = ["RoverMPC"]
 
@@ -97,8 +100,6 @@ class RoverMPC:
 
     def solve_one(self, x0):
         """(first control, best cost, best sequence) for one state."""
-        import optax
-
         opt = optax.adam(self.learning_rate)
         near = self.nearest(x0)
         cost = lambda u: self.cost(u, x0, near)
@@ -136,12 +137,10 @@ class RoverMPC:
                              f"{trunc:.2e} at some state: raise RoverMPC.nearest_obstacles (has "
                              f"{len(self.obstacles)} obstacles)")
         f = _batched_solver(self)
-        from tqdm.auto import tqdm
-
         N = len(states)
         u = np.empty(N, np.float32)
         c = np.empty(N, np.float32)
-        bar = tqdm(total=N, desc="MPC table", unit="state", delay=2.0, leave=False, disable=not progress)
+        bar = _util.progress_bar(N, progress, "MPC table")
         for s in range(0, N, batch):
             blk = states[s:s + batch]
             pad = batch - len(blk) if N > batch else 0

@@ -1,26 +1,32 @@
 """Figures, data files and the HTML report of the rover case (``rovercore.cases.rover``).
 
-Every file is written through a temporary name and a rename (``cache.save_figure``,
-``cache.save_npz``, ``value.save_dataset``).
+Every file is written through a temporary name and a rename (``_util.write_figure``,
+``_util.write_npz``, ``_util.write_json``, ``value.save_dataset``).
 """
 
 from __future__ import annotations
 
 import html
+import json
 import os
 
+import jax.numpy as jnp
 import numpy as np
 
-from .. import cache
+from ... import _util
+from ...value import grid_dataset, save_dataset
+from .config import OBSTACLES
 
-__all__ = ["figure_nn", "figure_mc", "figure_lights", "write_results", "write_html"]
+__all__ = ["figure_brts", "figure_rollouts", "figure_nn", "figure_mc", "figure_solver_path", "figure_lights",
+           "write_results", "write_html"]
 
 
 def _plt():
-    import matplotlib
+    """matplotlib's pyplot on the Agg backend."""
+    import matplotlib  # deferred: matplotlib is heavy and only the figures need it
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred with matplotlib, after choosing the backend
 
     return plt
 
@@ -35,11 +41,59 @@ def _scene(ax, obstacles, goal, plt):
     ax.set_xlabel("p_x (m)")
 
 
+def figure_brts(out, grid, brts: dict, horizons) -> str:
+    """The BRT boundaries (V = 0) at theta = 0 of both controllers for every horizon;
+    ``brts``: {(name, T): Verification}."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(11, 5))
+    cmap = plt.get_cmap("plasma")
+    k0 = int(np.argmin(np.abs(grid.axes[2])))
+    for i, T in enumerate(horizons):
+        col = cmap(i / max(len(horizons) - 1, 1))
+        for name, ls in (("nn", "-"), ("mpc", "--")):
+            V = np.asarray(brts[(name, T)].value.values[-1])[:, :, k0]
+            if np.any(V <= 0) and np.any(V > 0):
+                ax.contour(grid.axes[0], grid.axes[1], V.T, levels=[0.0], colors=[col], linestyles=ls)
+        ax.plot([], [], color=col, label=f"T = {T:g} s")
+    for (cx, cy, r) in OBSTACLES:
+        ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.5))
+    ax.plot([], [], "k-", label="NN")
+    ax.plot([], [], "k--", label="MPC")
+    ax.set_aspect("equal")
+    ax.set_xlabel("p_x (m)")
+    ax.set_ylabel("p_y (m)")
+    ax.set_title("BRT boundaries at theta = 0 (lights off from t = 0)")
+    ax.legend(fontsize=7, ncol=2)
+    return _util.write_figure(fig, os.path.join(out, "brts.png"))
+
+
+def figure_rollouts(out, rollouts: dict) -> str:
+    """The worst-case rollouts ({name: [rollout dict]}, ``baselines.Counterexamples.rollouts``):
+    true states solid, estimates dotted."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(14, 4.5), sharey=True)
+    for ax, (name, rs) in zip(axes, rollouts.items()):
+        for (cx, cy, r) in OBSTACLES:
+            ax.add_patch(plt.Circle((cx, cy), r, color="grey", alpha=0.5))
+        for k, r in enumerate(rs):
+            x, xh = np.asarray(r["x"]), np.asarray(r["x_hat"])
+            col = plt.get_cmap("tab10")(k)
+            ax.plot(x[:, 0], x[:, 1], color=col, label=f"start {k + 1}" + (" (collides)" if r["collided"] else ""))
+            ax.plot(xh[:, 0], xh[:, 1], ":", color=col, lw=0.8)
+            ax.plot(*r["x0"][:2], "o", color=col)
+        ax.set_title(f"{name.upper()}: worst-case errors, true (solid) and perceived (dotted)")
+        ax.set_aspect("equal")
+        ax.set_xlim(0, 20)
+        ax.set_ylim(-5, 5)
+        ax.set_xlabel("p_x (m)")
+        ax.legend(fontsize=6)
+    axes[0].set_ylabel("p_y (m)")
+    return _util.write_figure(fig, os.path.join(out, "counterexamples.png"))
+
+
 def figure_nn(out, grid, net, cs, t: float, nominal_runs, obstacles, goal) -> str:
     """The NN's control-set lower bound, nominal output and upper bound over (p_x, p_y) at
     theta = 0 and forward time t, and NN rollouts under perfect estimation."""
-    import jax.numpy as jnp
-
     plt = _plt()
     k0 = int(np.argmin(np.abs(grid.axes[2])))
     ti = int(np.argmin(np.abs(np.asarray(cs.times) - t)))
@@ -64,7 +118,7 @@ def figure_nn(out, grid, net, cs, t: float, nominal_runs, obstacles, goal) -> st
         ax.plot(*r["x0"][:2], "o", color=plt.get_cmap("tab10")(k))
     ax.set_title("NN under perfect estimation")
     ax.legend(fontsize=6)
-    return cache.save_figure(fig, os.path.join(out, "nn_bounds.png"))
+    return _util.write_figure(fig, os.path.join(out, "nn_bounds.png"))
 
 
 def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal, exact_brt=None) -> str:
@@ -99,7 +153,7 @@ def figure_mc(out, grid, ver, states, mc, adv, n_side: int, obstacles, goal, exa
     ax.set_ylabel("p_y (m)")
     ax.set_title("MPC, lights off: value function, BRT and sampling baselines at theta = 0")
     ax.legend(fontsize=7, loc="lower left")
-    return cache.save_figure(fig, os.path.join(out, "monte_carlo.png"))
+    return _util.write_figure(fig, os.path.join(out, "monte_carlo.png"))
 
 
 def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
@@ -138,25 +192,25 @@ def figure_solver_path(out, summary: dict, paths: dict, obstacles, goal) -> str:
     b.set_title(f"cell-hull path: {p['outside_steps']} of {k} steps outside the range (by up to "
                 f"{p['max_excess']:.2f} rad/s)", fontsize=9)
     b.legend(fontsize=7)
-    return cache.save_figure(fig, os.path.join(out, "solver_path.png"))
+    return _util.write_figure(fig, os.path.join(out, "solver_path.png"))
 
 
 def figure_lights(out, lights: dict, obstacles, goal, grid=None) -> str:
-    """Lights-policy rollouts (worst-case errors while off); yellow dots: lights switched on.
-    With ``grid``, the background is d(x), the longest safe lights-off time, on the theta
-    slice nearest 0 (the rollouts' headings vary: a guide, not their d)."""
+    """Lights-policy rollouts (worst-case errors while off) of ``lights`` ({name: LightsPolicy});
+    yellow dots: lights switched on. With ``grid``, the background is d(x), the longest safe
+    lights-off time, on the theta slice nearest 0 (the rollouts' headings vary: a guide, not their d)."""
     plt = _plt()
     fig, axes = plt.subplots(1, len(lights), figsize=(7 * len(lights), 4.2), squeeze=False, layout="constrained")
     for ax, (name, L) in zip(axes.flat, lights.items()):
-        if grid is not None and "maps" in L:
+        if grid is not None:
             k0 = int(np.argmin(np.abs(np.asarray(grid.axes[2]))))
-            d = np.asarray(L["maps"]["lights_off_duration"])[:, :, k0]
+            d = np.asarray(L.maps["lights_off_duration"])[:, :, k0]
             im = ax.pcolormesh(grid.axes[0], grid.axes[1], d.T, shading="nearest", cmap="Blues", vmin=0,
-                               vmax=max(L["taus"]))
+                               vmax=max(L.taus))
             fig.colorbar(im, ax=ax, shrink=0.8,
                          label=f"safe lights-off time d(x) (s), θ = {float(grid.axes[2][k0]):.2f}")
         _scene(ax, obstacles, goal, plt)
-        for k, r in enumerate(L["runs"]):
+        for k, r in enumerate(L.runs):
             x = np.asarray(r["x"])
             e = r.get("end_step", len(x) - 1)
             c = plt.get_cmap("tab10")(k)
@@ -169,11 +223,11 @@ def figure_lights(out, lights: dict, obstacles, goal, grid=None) -> str:
             if len(p):
                 ax.plot(p[:, 0], p[:, 1], "o", color="yellow", mec="k", mew=0.4, ms=4)
         ax.plot([], [], "o", color="yellow", mec="k", label="lights on")
-        ax.set_title(f"{name.upper()} lights policy: {L['collisions']} collisions, lights on "
-                     f"{100 * L['lights_on_fraction']:.1f} % of the mission time")
+        ax.set_title(f"{name.upper()} lights policy: {L.summary['collisions']} collisions, lights on "
+                     f"{100 * L.summary['lights_on_fraction']:.1f} % of the mission time")
         ax.set_ylabel("p_y (m)")
         ax.legend(fontsize=6)
-    return cache.save_figure(fig, os.path.join(out, "lights.png"))
+    return _util.write_figure(fig, os.path.join(out, "lights.png"))
 
 
 def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: dict, grid, meta: dict) -> dict:
@@ -190,16 +244,12 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
       falsified (min l <= 0, confirmed): ``falsified_index`` (F,) and ``errors`` (F, K, 3),
       the error signal held over each piece of ``dt`` that drives the true state into
       failure (replayable with ``falsify.simulate`` and ``falsify.replay``); ``meta``: JSON text.
-    * ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
+    * ``lights`` ({controller: LightsPolicy}) gives ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
       tau whose lights-off BRT leaves x out, 0 if none) and ``lights_on_value`` V of the
       lights-on BRT at t = 0; ``lights_runs.json``: the lights policy's runs.
 
     Returns {what: path relative to ``out``}.
     """
-    import json
-
-    from ...value import grid_dataset, save_dataset
-
     saved = {}
     for (name, T), ver in vers.items():
         rel = os.path.join("values", f"{name}_T{T:g}.zarr")
@@ -221,23 +271,24 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
     arrays["meta"] = np.asarray(json.dumps({**meta, "dt": best.dt, "best_of": best.method,
                                             "falsified": "min_l <= 0 on the simulated loop, confirmed by falsify.replay",
                                             "replay_margin": best.replay_margin}))
-    cache.save_npz(arrays, os.path.join(out, "falsification.npz"))
+    _util.write_npz(os.path.join(out, "falsification.npz"), arrays)
     saved["falsification"] = "falsification.npz"
     for name, L in lights.items():
-        m = L["maps"]
-        ds = grid_dataset(grid, {k: np.asarray(m[k], np.float32) for k in ("lights_off_duration", "lights_on_value")})
-        ds.attrs.update(taus=json.dumps(L["taus"]), rule=L["rule"],
+        ds = grid_dataset(grid, {k: np.asarray(L.maps[k], np.float32) for k in ("lights_off_duration",
+                                                                                  "lights_on_value")})
+        ds.attrs.update(taus=json.dumps(L.taus), rule=L.summary["rule"],
                         units="lights_off_duration in s; x0, x1 in m, x2 in rad")
         rel = f"lights_{name}.nc"
         save_dataset(ds, os.path.join(out, rel))
         saved[f"lights_{name}"] = rel
     if lights:
-        saved["lights_runs"] = os.path.basename(cache.save_json({k: v["runs"] for k, v in lights.items()},
-                                                                os.path.join(out, "lights_runs.json")))
+        saved["lights_runs"] = os.path.basename(_util.write_json(os.path.join(out, "lights_runs.json"),
+                                                                 {k: v.runs for k, v in lights.items()}))
     return saved
 
 
 def write_html(out, summary: dict, figures: list[str]) -> str:
+    """``report.html`` in ``out``: the summary's numbers in words and tables, and the figures."""
     esc = html.escape
     vol = summary["brt_volume"]
     Ts = list(vol["mpc"])
@@ -332,8 +383,4 @@ independent replay (falsify.replay):
 {imgs}
 <h2>Data</h2><ul>{saved}</ul>
 <p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
-    path = os.path.join(out, "report.html")
-    with open(path + ".tmp", "w") as fh:
-        fh.write(doc)
-    os.replace(path + ".tmp", path)
-    return path
+    return _util.write_text(os.path.join(out, "report.html"), doc)
