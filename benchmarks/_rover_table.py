@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+import rovercore as rc
+
 
 def smooth_rover_table(n: int):
     """(grid, table grid, TabulatedController): an n^3 grid on [0, 20] x [-5, 5] x [-pi, pi)
     (theta periodic) and a smooth table in [-1, 1] on it extended by the rover's largest
     error (0.5, 0.5) plus one cell."""
-    import rovercore as rc
-
     grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [n, n, n], periodic_dims=2)
     dx = grid.spacing
     m = np.ceil(np.array([0.5, 0.5]) / np.array(dx[:2])).astype(int) + 1

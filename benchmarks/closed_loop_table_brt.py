@@ -22,6 +22,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import rovercore as rc
+from rovercore.cases.rover import failure
+from rovercore.closed_loop import closed_loop_hamiltonian
+from rovercore.hj import solve
+from rovercore.systems import dubins_car
 from _rover_table import smooth_rover_table
 from _solver_runs import grid_sizes, timed_twice
 
@@ -30,10 +35,6 @@ RATE = (0.1, 0.1, 0.02)
 
 
 def problem(n: int):
-    import rovercore as rc
-    from rovercore.cases.rover import failure
-    from rovercore.systems import dubins_car
-
     grid, _, ctrl = smooth_rover_table(n)
     dyn = dubins_car(1.0, 1.0)
     err = rc.GrowingBoxError(list(RATE))
@@ -43,9 +44,6 @@ def problem(n: int):
 
 
 def run_rovercore(grid, dyn, cs, l0, max_principle: bool):
-    from rovercore.closed_loop import closed_loop_hamiltonian
-    from rovercore.hj import solve
-
     ham = closed_loop_hamiltonian(dyn, T, control_set=cs, n=3)
     vf, times = timed_twice(lambda: solve(ham, grid, l0, [0.0, -T], accuracy="very_high",
                                           max_principle=max_principle, progress=False))
@@ -53,7 +51,7 @@ def run_rovercore(grid, dyn, cs, l0, max_principle: bool):
 
 
 def run_hj(grid, cs, l0):
-    import hj_reachability as hj
+    import hj_reachability as hj  # deferred: the optional peer, needed only for this comparison
 
     # the peer is the oracle test's (tests/test_closed_loop_oracle.py): one definition of it
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))

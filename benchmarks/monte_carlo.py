@@ -1,7 +1,7 @@
 """Monte Carlo falsifier throughput on the rover (MPC table controller, growing error).
 
 rovercore's ``falsify.monte_carlo`` on its two backends: "numba" (the CPU kernel of
-``rovercore.cpu_rollouts``, with and without the speed-bound stop) and "jax" (uniforms from
+``rovercore.cases.rover.mc_kernel``, with and without the speed-bound stop) and "jax" (uniforms from
 a counter hash inside the rollout loop, ``dynamics.loop_step``, the table read as one 2^n
 block per lookup), against a straightforward JAX peer written here: one threefry key per
 rollout, the (K, n) error signal drawn up front, ``Grid.interpolate`` (2^n point gathers).
@@ -28,11 +28,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import rovercore as rc
+from rovercore import falsify
+from rovercore.cases import rover
+from rovercore.dynamics import admissible_bounds, piece_schedule
+from rovercore.systems import dubins_car
+
 
 def peer(dyn, ctrl, ebar, failure, states, samples, dt, K):
     """Threefry + RK4 with the control at every stage, the plain way (the Dubins car is
     time-invariant: the stages' times do not enter)."""
-    args = dyn._args()
+    args = () if dyn.params is None else (dyn.params,)  # how ControlAffineDynamics passes its params
     u_lo, u_hi = jnp.asarray(dyn.u_lo), jnp.asarray(dyn.u_hi)
 
     def one(x0, key):
@@ -66,17 +72,10 @@ def main():
     ap.add_argument("--samples", type=int, default=128)
     ap.add_argument("--quick", action="store_true", help="the rover's quick configuration (coarser MPC table)")
     args = ap.parse_args()
-    import rovercore as rc
-    from rovercore import falsify
-    from rovercore.cases import rover
-
     cfg = rover.RoverConfig(progress=False)
     if args.quick:
         cfg = rover.quick(cfg)
     table, _ = rover.mpc_table(cfg)
-    from rovercore.dynamics import admissible_bounds, piece_schedule
-    from rovercore.systems import dubins_car
-
     dyn = dubins_car()
     err = rc.GrowingBoxError(cfg.error_rate)
     rng = np.random.default_rng(0)

@@ -19,6 +19,11 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.optimize import minimize
+
+import rovercore as rc
+from rovercore.cases import rover
+from rovercore.cases.rover.mpc import RoverMPC
 
 
 def main():
@@ -26,12 +31,6 @@ def main():
     ap.add_argument("--n", type=int, default=100)
     ap.add_argument("--sample", type=int, default=200)
     args = ap.parse_args()
-    from scipy.optimize import minimize
-
-    import rovercore as rc
-    from rovercore.cases import rover
-    from rovercore.cases.rover.mpc import RoverMPC
-
     mpc = RoverMPC(obstacles=rover.OBSTACLES)
     grid = rc.Grid([0, -5, -np.pi], [20, 5, np.pi], [args.n] * 3, periodic_dims=2)
     X = grid.states(np.float32).reshape(-1, 3)
