@@ -217,3 +217,25 @@ def test_refined_grid_slices_per_residue_class_and_matches_the_gather(ratio):
     for node in [(0, 0, 0), tuple(s // 2 for s in grid.shape), tuple(s - 1 for s in grid.shape)]:
         mn, mx = enumerated_range(ctrl, X[node], ebar)
         assert float(lo_s[node][0]) == pytest.approx(mn, abs=1e-5) and float(hi_s[node][0]) == pytest.approx(mx, abs=1e-5)
+
+
+def test_tables_are_pytrees_sharing_one_compiled_extreme_search():
+    tg = rc.Grid([-1.0], [1.0], [41])
+    a = rc.TabulatedController(tg, np.sin(3 * tg.axes[0]))
+    b = rc.TabulatedController(tg, np.cos(5 * tg.axes[0]))
+    assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+    evaluate = jax.jit(lambda ctrl, x: ctrl.one(x))
+    x = jnp.array([0.33], jnp.float32)
+    for ctrl in (a, b):  # the table is an argument: each controller's own numbers
+        np.testing.assert_allclose(np.asarray(evaluate(ctrl, x)), np.asarray(ctrl.one(x)), rtol=0, atol=0)
+    assert evaluate._cache_size() == 1
+    ebar = np.array([0.2])
+    before = tb._extreme_search._cache_size()
+    for ctrl in (a, b):
+        dense = np.asarray(ctrl(jnp.asarray(np.linspace(0.33 - 0.2, 0.33 + 0.2, 2001)[:, None], jnp.float32)))
+        for which, extreme in (("lo", dense.min()), ("hi", dense.max())):
+            e = tb.interpolant_extreme_error(ctrl, np.array([0.33]), ebar, 0, which)
+            assert abs(e[0]) <= 0.2 + 1e-6
+            u = float(ctrl.one(jnp.asarray(0.33 + e, jnp.float32))[0])
+            assert (u <= extreme + 1e-5) if which == "lo" else (u >= extreme - 1e-5)
+    assert tb._extreme_search._cache_size() - before <= 1  # one program for both tables
