@@ -22,9 +22,9 @@ from .config import STARTS, RoverConfig, RoverProblem, failure, parallel_options
 __all__ = ["slice_states", "SliceFalsification", "falsify_slice", "Counterexamples", "counterexamples",
            "REPORT_KEYS"]
 
-#: the soundness report's entries each falsifier's summary carries
 REPORT_KEYS = ("states", "falsified", "falsified_outside_brt", "falsified_outside_brt_without_margin",
                "brt_not_falsified", "margin", "candidates_not_confirmed", "replay_margin")
+"""The soundness report's entries each falsifier's summary carries."""
 
 
 def slice_states(cfg: RoverConfig) -> np.ndarray:

@@ -17,9 +17,9 @@ __all__ = ["NN_BOUNDS", "controller_control_set", "horizon_brts", "ControllerBRT
 
 # the longest horizon keeps this many saved slices: the worst-case error policy needs V at every time to go
 LONGEST_HORIZON_SLICES = 21
-#: the network's bounds (``MLPController.with_bounds``): CROWN on every grid cell, then the
-#: window over the error box
 NN_BOUNDS = {"method": "cells", "bound": "crown"}
+"""The network's bounds (``MLPController.with_bounds``): CROWN on every grid cell, then the window
+over the error box."""
 
 
 def controller_control_set(cfg: RoverConfig, prob: RoverProblem, name: str, controller, out: str | None, *,

@@ -24,21 +24,22 @@ __all__ = ["RoverConfig", "quick", "RoverProblem", "problem", "failure", "parall
 # leaves [0, 20] x [-5, 5] ends safely, so every solve uses verify(outside="exit"); the boundary
 # stays extrapolated and a rover that leaves and would come back into an obstacle is not modelled.
 OUTSIDE = "exit"
-#: what the summary records about the rule for leaving the grid
+"""The rule for leaving the grid in every rover solve (``verify(outside=...)``)."""
 OUTSIDE_NOTE = ("exit: leaving the domain is not failure (docs/concepts/domain.md); the boundary is "
                 "extrapolated and nothing outside the domain is modelled")
+"""What the summary records about the rule for leaving the grid."""
 
-#: the obstacles (c_x, c_y, r) in m
 OBSTACLES = ((3.0, 2.0, 1.0), (6.0, -1.0, 0.3), (9.0, 0.8, 0.5), (12.0, -1.5, 0.7), (14.0, 1.0, 0.4),
              (17.0, -0.5, 0.6), (18.5, 1.5, 0.4))
-#: the goal (p_x, p_y) in m
+"""The obstacles (c_x, c_y, r) in m."""
 GOAL = (20.0, 0.0)
-#: the six start states (p_x m, p_y m, theta rad) of the rollouts and the lights policy
+"""The goal (p_x, p_y) in m."""
 STARTS = ((4.00, 0.50, 0.0), (4.35, 1.57, 0.0), (12.14, 0.77, 0.0), (14.30, -0.55, 0.0), (13.89, 3.56, 0.0),
           (9.60, 2.30, 0.0))
+"""The six start states (p_x m, p_y m, theta rad) of the rollouts and the lights policy."""
 
-#: l(x) (m): signed distance to the nearest obstacle; a typed set, so Monte Carlo can use its geometry
 failure = Discs(OBSTACLES)
+"""l(x) (m): signed distance to the nearest obstacle; a typed set, so Monte Carlo can use its geometry."""
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ from .missions import contacts, first_index, goal_step, perfect_estimation_missi
 
 __all__ = ["lights_unit", "simulate_lights", "LightsPolicy", "lights_policy", "LIGHTS_RULE"]
 
-#: how d(x) is computed, for the summary and the saved maps
 LIGHTS_RULE = ("d(x) = largest tau with V_tau(x) > 0, one BRT per tau (exact on the tau grid); failure set of "
                "the lights-off BRTs: the lights-on BRT inflated by one cell diagonal x |grad V|")
+"""How d(x) is computed, for the summary and the saved maps."""
 _LIGHTS_OFF_SLICES = 11  # saved slices of each lights-off BRT: the worst-case error needs V at every time to go
 
 

@@ -60,7 +60,8 @@ from ...systems import is_dubins_car
 
 __all__ = ["available", "unsupported_reason", "minima", "piece_lengths", "LANES", "NumbaKernel", "KERNEL"]
 
-LANES = 32  # rollouts advanced together (one vectorised inner loop)
+LANES = 32
+"""Rollouts advanced together (one vectorised inner loop): the samples per block."""
 _CHECK_EVERY = 8  # pieces between speed-bound checks (a block stops at the first check it passes)
 _MAX_TURN = 0.1  # |w| dt (rad) up to which the kernel's rotation series are exact in float64
 
@@ -372,7 +373,7 @@ def _table(controller) -> np.ndarray:
     """The controller's table (x, y, theta) with theta wrapped by one node (``Grid.pad_periodic``,
     the layout of ``Grid.interpolate_one``), float32 as stored (read as float64 in the kernel),
     kept per controller (``programs.program``'s per-object store)."""
-    return program("cpu_rollouts_table", (controller,), (),
+    return program("rover_kernel_table", (controller,), (),
                    lambda: np.ascontiguousarray(
                        np.asarray(controller.grid.pad_periodic(controller.table), np.float32)[..., 0]))
 
@@ -403,6 +404,6 @@ class NumbaKernel:
         return minima(dynamics, controller, failure, states, sids, js, seed, ebar, lengths, speed_bound=speed_bound)
 
 
-#: the registered kernel
 KERNEL = NumbaKernel()
+"""The kernel this module registers with ``falsify.backends``."""
 register_kernel(KERNEL)
