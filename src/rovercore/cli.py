@@ -164,44 +164,7 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
     if mc_states is not None:
         cfg = replace(cfg, mc_states=mc_states)
     out = _out(out, resume, "rover")
-    result = _run_case(rover_case.run, cfg, out, compile_cache=not no_cache)
-    if isinstance(result, dict):  # the rover's run() before it returns a RoverResult
-        result = _RoverSummary(result, out)
-    _print(result, as_json)
-
-
-class _RoverSummary:
-    """A rover summary dict behind the results' interface (to_json, report_lines)."""
-
-    def __init__(self, summary: dict, out: str):
-        self.summary, self.out = summary, out
-
-    def to_json(self) -> dict:
-        return self.summary
-
-    def report_lines(self) -> list[str]:
-        result, out, lines = self.summary, self.out, []
-        for name in ("mpc", "nn"):
-            vols = ", ".join(f"T={k}: {v:.1f}" for k, v in result["brt_volume"][name].items())
-            lines.append(f"{name.upper():>3} BRT volume (m^2 rad): {vols}   [{result['answer'][name]}]")
-        for name in ("mc", "value_guided", "adversarial"):
-            r = result[name]
-            lines.append(f"{name}: {r['falsified']}/{r['states']} states falsified, {r['falsified_outside_brt']} "
-                         f"outside the BRT (margin {r['margin']:.3f}), {r['brt_not_falsified']} BRT states not "
-                         "falsified")
-        lines.append(f"worst-case rollouts from the six start states that collide (replay-confirmed): "
-                     f"{result['counterexamples']}")
-        for name, L in result.get("lights", {}).items():
-            lines.append(f"lights policy ({name.upper()}): {L['collisions']} collisions from the six starts, lights "
-                         f"on {100 * L['lights_on_fraction']:.1f} % of the mission time ({L['mission_time_s']:.1f} s "
-                         f"of missions; ended at {L['missions_ended']}; always on: {L['always_on_collisions']} "
-                         "collisions)")
-        nom = result["nn_nominal"]
-        lines.append(f"NN validation MSE {result['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 "
-                     f"reach the goal, {nom['collisions']}/6 collide; cache {result['cache']}")
-        lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in result["timings"].items()))
-        lines.append(f"results: {out}/report.html, {out}/summary.json and the PNG figures there")
-        return lines
+    _print(_run_case(rover_case.run, cfg, out, compile_cache=not no_cache), as_json)
 
 
 @app.command()

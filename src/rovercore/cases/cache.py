@@ -1,9 +1,8 @@
 """Run-directory helpers shared by the case studies: content-keyed caches of expensive
 artefacts (MPC tables, trained nets, control sets).
 
-The writes themselves are ``rovercore._util``'s atomic ones; ``save_npz``, ``save_json``,
-``save_figure``, ``stage`` and ``record`` are kept here as thin wrappers for the case modules
-that call them by these names.
+The writes themselves are ``rovercore._util``'s atomic ones; ``save_npz`` and ``save_json``
+are thin wrappers over them with the (object, path) order that ``cached``'s ``save`` takes.
 """
 
 from __future__ import annotations
@@ -15,10 +14,7 @@ from .. import _util
 from ..bounds.control_set import StaleControlSet
 from ..parallel import job_key
 
-__all__ = ["key", "cached", "save_npz", "save_json", "save_figure", "stage", "record"]
-
-stage = _util.stage
-record = _util.record
+__all__ = ["key", "cached", "save_npz", "save_json"]
 
 
 def key(*parts) -> str:
@@ -57,8 +53,3 @@ def save_json(obj, path: str) -> str:
     """Write ``obj`` as indented JSON to ``path`` atomically (``str`` for what JSON does not
     know); returns ``path``."""
     return _util.write_json(path, obj)
-
-
-def save_figure(fig, path: str, dpi: int = 110) -> str:
-    """Save a matplotlib figure to ``path`` (``dpi`` dots per inch) atomically and close it."""
-    return _util.write_figure(fig, path, dpi)

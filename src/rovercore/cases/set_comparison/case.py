@@ -44,7 +44,7 @@ import numpy as np
 from scipy.ndimage import binary_dilation
 
 from ... import falsify
-from ..._util import stage
+from ..._util import stage, write_json
 from ...bounds import control_set
 from ...controllers import MLPController
 from ...controllers.training import fit_mlp
@@ -143,7 +143,7 @@ def training_data(cfg: SetComparisonConfig) -> tuple[dict, bool]:
     """({"X": (n_train, 3) uniform random states, "Y": (n_train,) the single-obstacle MPC's first
     control (rad/s)}, whether it came from the cache)."""
     mpc = RoverMPC(obstacles=(tuple(cfg.obstacle),), goal=tuple(cfg.goal), margin=cfg.mpc_margin)
-    k = cache.key("set-comparison-data", asdict(mpc), cfg.n_train, cfg.seed, cfg.lo, cfg.hi)
+    data_key = cache.key("set-comparison-data", asdict(mpc), cfg.n_train, cfg.seed, cfg.lo, cfg.hi)
 
     def compute():
         rng = np.random.default_rng(cfg.seed)
@@ -151,16 +151,16 @@ def training_data(cfg: SetComparisonConfig) -> tuple[dict, bool]:
         Y, _ = mpc.table(X, progress=cfg.progress)
         return {"X": X, "Y": np.asarray(Y, np.float32).reshape(-1)}
 
-    return cache.cached(cfg.cache_dir, "setcmp-data", k, compute, cache.save_npz,
+    return cache.cached(cfg.cache_dir, "setcmp-data", data_key, compute, cache.save_npz,
                         lambda p: dict(np.load(p, allow_pickle=False)))
 
 
 def network(cfg: SetComparisonConfig, data: dict) -> tuple[MLPController, dict, bool]:
     """(the pure ReLU 3-128-128-1 imitation net on the raw state, its training report, whether
     it came from the cache)."""
-    k = cache.key("set-comparison-nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(data["X"]),
+    net_key = cache.key("set-comparison-nn", cfg.nn_hidden, cfg.nn_epochs, cfg.seed, np.asarray(data["X"]),
                   np.asarray(data["Y"]))
-    path = None if cfg.cache_dir is None else os.path.join(cfg.cache_dir, f"setcmp-nn-{k}")
+    path = None if cfg.cache_dir is None else os.path.join(cfg.cache_dir, f"setcmp-nn-{net_key}")
     if path and os.path.exists(path + ".npz"):
         with open(path + ".json") as fh:
             return MLPController.load(path + ".npz"), json.load(fh), True
@@ -171,7 +171,7 @@ def network(cfg: SetComparisonConfig, data: dict) -> tuple[MLPController, dict, 
     if path:
         os.makedirs(cfg.cache_dir, exist_ok=True)
         net.save(path + ".npz")
-        cache.save_json(training, path + ".json")
+        write_json(path + ".json", training)
     return net, training, False
 
 
