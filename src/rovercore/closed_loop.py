@@ -40,8 +40,8 @@ class SolverBoxes:
     ``hi[j]`` of shape (n_times, *grid.shape), and the forward times (n_times,) (s).
 
     Why not the ControlSet's (n_times, *grid.shape, m) arrays: with that trailing axis
-    the fused CFL reduction over the slice at t ran ~9x slower on XLA's CPU backend
-    (18 ms against 2 ms a step on 100^3), which made a time-varying solve 2x longer.
+    XLA's CPU backend fuses the CFL reduction over the slice at t far worse, which
+    dominates a time-varying solve.
     """
 
     lo: tuple

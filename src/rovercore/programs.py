@@ -4,7 +4,7 @@
 closures built per call over the problem's objects: the failure function l (a Python
 callable, not a pytree), the dynamics (its f0, G and Gd are callables) and a controller
 that need not be a pytree (a user's class), so every call would trace and compile again
-(seconds per program on a CPU, per batch of states). Here one program is kept per (site,
+(slow on a CPU, and again for every batch of states). Here one program is kept per (site,
 ids of the objects it closes over, static settings); the objects are stored with the
 entry, so their ids cannot be reused by other objects while it lives. jax has no cache
 keyed by closed-over objects, hence this dict. A program over pytrees alone (a table's
@@ -57,11 +57,11 @@ def default_compilation_cache_dir() -> str | None:
 def persistent_compilation_cache(path: str, max_bytes: int | None = 2 << 30) -> bool:
     """Keep compiled XLA executables under ``path`` and reuse them; True when enabled.
 
-    Every program is kept, however fast it compiled: on a CPU a run compiles hundreds of
-    programs of 0.05-2 s each, and jax's default (only those over 1 s) would keep few.
+    Every program is kept, however fast it compiled: a run compiles hundreds of small
+    programs, which jax's default (only those that took over 1 s) would not keep.
     ``max_bytes``: when the folder holds more, the oldest entries are deleted here, once
-    (jax's own LRU bound rescans the whole folder on every write: with the thousands of
-    entries of a test session that made the suite about 1.5-2x slower); None: no bound.
+    (jax's own LRU bound rescans the whole folder on every write, which slows a test
+    session of thousands of entries markedly); None: no bound.
     jax runs what it finds there, so a folder that someone else owns or may write to is
     refused (False, with a warning). Process-wide, and fixed by the first compilation; the
     environment carries it to processes started after this call (a local Dask cluster's

@@ -138,8 +138,8 @@ def worst_error(dynamics, pi, p, x, eb, signs, search: bool, t=0.0):
     e = cands[jnp.argmin(jax.vmap(score)(cands))]
     if search:
         g_score = jax.grad(score)
-        # a loop, not 8 unrolled copies of the controller's gradient: XLA took half a minute
-        # to compile the unrolled table interpolant inside a rollout scan
+        # a loop, not 8 unrolled copies of the controller's gradient: unrolled, a table
+        # interpolant inside a rollout scan is slow to compile
         e_s = jax.lax.fori_loop(0, 8, lambda _, v: jnp.clip(v - 0.25 * eb * jnp.sign(g_score(v)), -eb, eb), e)
         e = jnp.where(score(e_s) < score(e), e_s, e)
     return e
@@ -255,8 +255,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if policy == "worst":
         vf = verification.value
         grads = vf.gradients
-        # compiled once: eager, the 8-corner interpolation was ~80 % of a 500-step rollout
-        # the slice picked inside the program: indexed in Python, each step would copy a slice
+        # compiled once (eager, the corner interpolation would dominate the rollout), the slice
+        # picked inside the program (indexed in Python, each step would copy a slice)
         grad_at = jax.jit(lambda g, i, y: vf.grid.interpolate(g[i], y, out_of_bounds="nan"))
         # per piece, the saved slice for the remaining horizon (solver time t - T, the one at or after it)
         slice_of = saved_slice_indices(vf.times, sched.starts, verification.horizon)

@@ -194,7 +194,7 @@ def outside_failure(dynamics, grid: Grid, l, times, *, control_set: ControlSet |
             marked = marked.at[tuple(idx)].set(marked[tuple(idx)] | face)
     # The outside's value: -max l. At 0 (the failure set's edge) a state that reaches the
     # face would end on a tie, and the solver smears the jump to the safe side's l on the
-    # unsafe side (a 1-D transport put the BRT's edge 4 nodes short); at -max l the jump is
+    # unsafe side (the BRT's edge a few nodes short); at -max l the jump is
     # at least as deep as it is high, so the smeared edge errs towards unsafe.
     depth = jnp.max(l)
     depth = jnp.where(depth > 0, depth, jnp.ones((), dtype)).astype(dtype)
@@ -471,8 +471,8 @@ def check_stable(values, l, accuracy: str) -> dict:
     below l's range mean the scheme blew up. (V may go somewhat
     below the grid's min l: trajectories leave the grid, where the extrapolated l can be
     lower; the floor is one whole range of l below its minimum.) Seen with the high-order
-    schemes (ENO2 and up) where a table control set jumps between neighbouring nodes (the
-    rover MPC near the theta = +-pi seam): V falls exponentially there, to -1e7 in 3 s."""
+    schemes (ENO2 and up) where a table control set jumps between neighbouring nodes
+    (e.g. a tabulated MPC near a heading seam): V then falls exponentially."""
     v = np.asarray(values)
     lv = np.asarray(l)
     if not np.all(np.isfinite(v)):

@@ -236,7 +236,7 @@ def interpolant_range(controller, grid: Grid, ebar, u_lo, u_hi, widths=None):
     classes = [residue_classes(p) for p in plans]
     if all(c is not None for c in classes) and any(len(c) > 1 for c in classes):
         # a grid r times finer than the table: every r-th node steps by one table node, so each
-        # residue class slices (a gather over the whole grid was ~50x slower on a 2x-3x refinement)
+        # residue class slices instead of gathering over the whole grid (far slower)
         m = controller.m
         lo, hi = np.empty(grid.shape + (m,), np.float32), np.empty(grid.shape + (m,), np.float32)
         for combo in itertools.product(*classes):

@@ -40,9 +40,9 @@ class TableBounds:
             which reaches up to one cell past the box) or "exact" (the range of the
             interpolant over the box itself, ``bounds.table``). Both are sound for the
             interpolant; "exact" is tighter, but then nothing absorbs the grid's resolution
-            where the control switches inside a cell (the rover's 100^3 grid: the exact
-            set's BRT is 17 % smaller at T = 5 s and misses a few falsified states, the
-            touched set's misses none), so the touched set stays the default.
+            where the control switches inside a cell (its BRT can miss falsified states
+            that the touched set holds; docs/concepts/labels.md), so the touched set stays the
+            default.
     """
 
     range: str = "touched"

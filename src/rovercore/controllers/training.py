@@ -119,7 +119,7 @@ def fit_mlp(inputs, targets, *, hidden=(128, 128), activation: str = "relu", per
 
     step = jax.jit(_step)
 
-    # the data are arguments: closed over, they would be constants of the program (tens of MB
+    # the data are arguments: closed over, they would be constants of the program (the whole data set
     # compiled into it, and into every entry of the on-disk compilation cache)
     @jax.jit
     def epoch_scan(p, s, Fn, Yn, batches):
