@@ -121,7 +121,8 @@ def test_every_public_name_has_a_docstring():
         else:
             try:
                 member = package[".".join((module.split(".") + [name])[1:])]
-                doc = member.final_target.docstring.value if member.final_target.docstring else None
+                target = member.final_target if member.is_alias else member
+                doc = target.docstring.value if target.docstring else None
             except Exception:  # noqa: BLE001 - an unresolvable alias has no docstring to show
                 doc = None
         if not doc or not doc.strip():
