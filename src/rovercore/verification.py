@@ -69,6 +69,7 @@ def _forward_times(times, T) -> np.ndarray:
 
 # ------------------------------------------------------------------ leaving the grid
 OUTSIDE_RULES = ("failure", "exit")
+"""The rules for leaving the grid (``verify(outside=)``): failure (default) or a safe exit."""
 
 OUTSIDE_NOTE = {
     "failure": ("leaving the grid through a non-periodic face counts as failure: l is replaced by min(l, -max l) "

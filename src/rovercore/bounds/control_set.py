@@ -43,6 +43,7 @@ __all__ = ["ControlSet", "control_set", "box_min", "to_arrays", "from_arrays", "
 # Files without it were written under the old reading (the union of two neighbouring
 # slices, computed on the end boxes) and are refused.
 FORMAT = "rovercore.ControlSet/intervals-1"
+"""The format marker of stored control sets (``to_arrays``); others are refused as stale."""
 
 
 class StaleControlSet(ValueError):
@@ -290,6 +291,7 @@ def _refuted_warning(controller, found) -> str:
 
 
 MONOTONE_NOTE = "exact for a monotone law; monotonicity checked by sampling the grid's error boxes, not proven"
+"""What the label of a law declared monotone (and not refuted) adds to its method."""
 
 
 def check_monotone_claim(controller, grid: Grid, ebars, u_lo, u_hi, *, stacklevel: int = 2):

@@ -26,7 +26,9 @@ from .window import windowed_bounds
 __all__ = ["nn_control_slices", "cell_axis", "box_control_slices", "network_range_bounds", "METHODS", "ENGINES"]
 
 METHODS = ("cells", "box", "cells+box")
+"""How a network's control set is bounded (``network_range_bounds``'s ``method``)."""
 ENGINES = ("crown", "crown_ibp", "ibp", "auto_lirpa")
+"""The bound engines (``bound``): ``bounds.nn``'s CROWN, CROWN-IBP and IBP, and auto_LiRPA's CROWN."""
 
 
 def cell_axis(grid: Grid, k: int, emax: float, subdivision: int = 1, wrap: bool | None = None):

@@ -26,7 +26,9 @@ __all__ = ["RangeBounds", "corner_range", "interval_range", "corner_range_bounds
            "INTERVAL_METHOD", "CORNER_METHOD"]
 
 INTERVAL_METHOD = "interval inclusion of the law over the error box (conservative)"
+"""The method label of ``interval_range_bounds``."""
 CORNER_METHOD = "corners (monotone law)"
+"""The method label of ``corner_range_bounds``."""
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,9 @@ __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "residue_classes", "int
            "exact_range_bounds", "TOUCHED_METHOD", "EXACT_METHOD"]
 
 TOUCHED_METHOD = "table: min/max over the nodes of the touched cells (sound for the interpolant)"
+"""The method label of ``touched_range_bounds``."""
 EXACT_METHOD = "table: exact range of the interpolant over the box"
+"""The method label of ``exact_range_bounds``."""
 
 # a box edge within this fraction of a cell of a node is taken to lie on it (float32 error
 # bounds carry that much round-off); the node is then a candidate too, which is harmless

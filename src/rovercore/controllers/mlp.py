@@ -36,6 +36,7 @@ from .onnx_io import read_onnx, write_onnx
 __all__ = ["MLPController", "NetworkBounds", "ACTIVATIONS"]
 
 ACTIVATIONS = ("relu", "leaky_relu", "tanh", "sigmoid", "identity")
+"""The supported activation names."""
 
 
 def activate(name: str, z, slope: float = 0.01):

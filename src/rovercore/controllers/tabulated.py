@@ -29,6 +29,7 @@ from .base import Controller, check_control_count
 __all__ = ["TabulatedController", "TableBounds", "RANGES"]
 
 RANGES = ("touched", "exact")
+"""The table range methods (``TableBounds.range``)."""
 
 
 @dataclass(frozen=True)

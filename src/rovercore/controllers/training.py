@@ -26,6 +26,9 @@ __all__ = ["fit_mlp", "dagger", "TrainingReport"]
 
 @dataclass(frozen=True)
 class TrainingReport:
+    """What a fit did: mean squared errors (control units squared) on the training and
+    validation sets, epochs run and the best one, wall time (s) and the set sizes."""
+
     train_mse: float
     val_mse: float
     epochs: int
