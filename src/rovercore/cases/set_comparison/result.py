@@ -120,13 +120,15 @@ class SetComparisonResult:
         bad = self.failing_orderings()
         beyond = {T: v["beyond_margin"] for T, v in self.falsified_outside_rovercore.items()}
         out = self.run_dir
-        return [f"BRT volumes (m^2 rad), ratio to rovercore in brackets; grid {self.grid['shape']}, {self.scheme}",
-                *table_rows(self.to_json()),
-                "published columns: from the paper (Appendix A), not recomputed here",
-                "orderings: " + ("all hold" if not bad else f"failing {bad}"),
-                f"falsified nodes outside the rovercore BRT beyond the grid margin (must be 0): {beyond}",
-                "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items()),
-                f"results: {out}/summary.json, {out}/brts.nc, {out}/brt_boundaries.png, {out}/report.html"]
+        lines = [f"BRT volumes (m^2 rad), ratio to rovercore in brackets; grid {self.grid['shape']}, {self.scheme}",
+                 *table_rows(self.to_json()),
+                 "published columns: from the paper (Appendix A), not recomputed here",
+                 "orderings: " + ("all hold" if not bad else f"failing {bad}"),
+                 f"falsified nodes outside the rovercore BRT beyond the grid margin (must be 0): {beyond}",
+                 "timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items())]
+        if out is not None:
+            lines.append(f"results: {out}/summary.json, {out}/brts.nc, {out}/brt_boundaries.png, {out}/report.html")
+        return lines
 
 
 def table_rows(summary: Mapping) -> list[str]:

@@ -140,7 +140,8 @@ class TaxiNetResult:
                          f"(original: {d['original']['value_x0']:.3f})")
             lines.append("  " + units_line(d["units"]))
         lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items()))
-        lines.append(f"results, figures and report: {self.run_dir}/report.html")
+        if self.run_dir is not None:
+            lines.append(f"results, figures and report: {self.run_dir}/report.html")
         return lines
 
 
