@@ -73,10 +73,9 @@ def test_mpc_nearest_obstacles_is_exact_and_guarded():
         mpc.table(np.full((4, 3), np.nan), progress=False)
 
 
-def check_missions(lights: dict, run_dir: str, goal_radius: float, both_ends: bool = True) -> None:
+def check_missions(lights: dict, run_dir: str, goal_radius: float) -> None:
     """The lights runs count the mission only: it ends at the first state within the goal radius
-    (or off the grid, or at the duration), and the fractions and segments cover exactly it.
-    With ``both_ends``, runs that reach the goal and runs that last the whole duration both occur."""
+    (or off the grid, or at the duration), and the fractions and segments cover exactly it."""
     with open(os.path.join(run_dir, "lights_runs.json")) as fh:
         runs = json.load(fh)
     ends = set()
@@ -103,8 +102,8 @@ def check_missions(lights: dict, run_dir: str, goal_radius: float, both_ends: bo
         assert sum(L["missions_ended"].values()) == len(rs)
         assert L["collisions"] == sum(r["collided"] for r in rs)
         assert L["collisions_after_mission"] == sum(r["collided_after_mission"] for r in rs)
-    if both_ends:  # both checked branches occur: runs that reach the goal and runs that last the whole duration
-        assert {"goal", "duration"} <= ends, ends
+    # both checked branches occur: runs that reach the goal and runs that last the whole duration
+    assert {"goal", "duration"} <= ends, ends
 
 
 def check_saved(s: dict, run_dir: str, cfg: rover.RoverConfig) -> None:
@@ -141,7 +140,7 @@ def check_saved(s: dict, run_dir: str, cfg: rover.RoverConfig) -> None:
     # the error stays in its box: |e_k| <= rate * t_k at the step's start
     t = np.arange(errs.shape[1]) * meta["dt"]
     assert np.all(np.abs(errs) <= np.asarray(meta["error_rate"]) * t[:, None] + 1e-6)
-    for name in ("mpc", "nn"):
+    for name in s["lights"]:
         ds = xr.load_dataset(os.path.join(run_dir, sv[f"lights_{name}"]), engine="h5netcdf")
         d, v_on = ds["lights_off_duration"].values, ds["lights_on_value"].values
         taus = json.loads(ds.attrs["taus"])
@@ -149,9 +148,9 @@ def check_saved(s: dict, run_dir: str, cfg: rover.RoverConfig) -> None:
         assert np.all(d[v_on <= 0] == 0)  # inside the lights-on BRT no lights-off time is safe
 
 
-def check_stage_lines(stderr: str) -> None:
+def check_stage_lines(stderr: str, stages=("mpc table", "nn training", "monte carlo", "adversarial", "lights")) -> None:
     """Every stage's time is printed as it finishes (on stderr)."""
-    for stage in ("mpc table", "nn training", "monte carlo", "adversarial", "lights"):
+    for stage in stages:
         assert re.search(rf"(?:^|\r)  {stage}: \d+\.\d s$", stderr, re.M), (stage, stderr[-2000:])
 
 
@@ -176,12 +175,13 @@ def check_falsifiers_and_rollouts(s: dict) -> None:
             assert not r["confirmed"] or r["value_x0"] <= s["adversarial"]["margin"]
 
 
-# a run small enough for the default suite: every stage once, on a coarse grid, with few programs to
-# compile (their compiles dominate); dt = 0.2 s is past the numba kernel's |w| dt <= 0.1, so Monte
-# Carlo runs on JAX here (the quick run below and test_cpu_rollouts cover the kernel)
+# a run small enough for the default suite: a coarse grid and few programs to compile (their compiles
+# dominate): no exact-range guide and no lights policy (the quick run below has both); dt = 0.2 s is
+# past the numba kernel's |w| dt <= 0.1, so Monte Carlo runs on JAX here (the quick run below and
+# test_cpu_rollouts cover the kernel)
 SMALL = dict(grid=(17, 17, 12), time_slices=3, horizons=(1.0, 2.0), accuracy="low", nn_hidden=(8, 8), nn_epochs=1,
              nn_dagger_rounds=0, dt=0.2, mc_states=12, mc_samples=10, adversarial_iterations=2,
-             exact_range_guide=False, lights_taus=(1.0,), lights_duration=2.0, nominal_duration=2.0)
+             exact_range_guide=False, lights=False, nominal_duration=2.0)
 
 
 def test_small_run_end_to_end(tmp_path, capfd):
@@ -190,7 +190,8 @@ def test_small_run_end_to_end(tmp_path, capfd):
     cfg = replace(rover.quick(), **SMALL, cache_dir=str(tmp_path / "cache"), scheduler="inprocess")
     run_dir = str(tmp_path / "run")
     result = rover.run(cfg, out=run_dir)
-    check_stage_lines(capfd.readouterr().err)
+    check_stage_lines(capfd.readouterr().err, ("mpc table", "nn training", "monte carlo", "adversarial",
+                                               "solver model", "counterexamples"))
     assert isinstance(result, rover.RoverResult) and result.run_dir == run_dir
     s = result.to_json()
     assert list(s) == SUMMARY_KEYS and s["run_dir"] == run_dir
@@ -210,17 +211,16 @@ def test_small_run_end_to_end(tmp_path, capfd):
     assert s["mc"]["samples"] == 10 and set(s["mc"]["snapshots_falsified"]) == {"10"}
     assert s["mc"]["states"] == len(result.falsifiers.states) and "jax" in s["mc"]["method"]
     check_falsifiers_and_rollouts(s)
-    assert set(s["lights"]) == {"mpc", "nn"} and all(L["taus"] == [1.0] for L in s["lights"].values())
-    check_missions(s["lights"], run_dir, cfg.goal_radius, both_ends=False)
-    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "lights.png",
-              "lights_runs.json", "nn_bounds.png"):
+    assert s["lights"] == {} and result.lights == {}
+    for f in ("report.html", "summary.json", "brts.png", "counterexamples.png", "monte_carlo.png", "nn_bounds.png"):
         assert os.path.isfile(os.path.join(run_dir, f)), f
+    assert not os.path.exists(os.path.join(run_dir, "lights_runs.json"))
     check_saved(s, run_dir, cfg)
     # what the CLI prints
     lines = result.report_lines()
-    assert len(lines) == 2 + 3 + 1 + 2 + 3
+    assert len(lines) == 2 + 3 + 1 + 3
     assert lines[0].startswith("MPC BRT volume (m^2 rad): T=1.0: ") and s["answer"]["mpc"] in lines[0]
-    assert lines[3] == (f"mc: {s['mc']['falsified']}/{s['mc']['states']} states falsified, 0 outside the BRT "
+    assert lines[2] == (f"mc: {s['mc']['falsified']}/{s['mc']['states']} states falsified, 0 outside the BRT "
                         f"(margin {s['mc']['margin']:.3f}), {s['mc']['brt_not_falsified']} BRT states not falsified")
     assert lines[-2].startswith("timings: mpc_table_s ") and "report_s" in lines[-2]
     assert lines[-1] == f"results: {run_dir}/report.html, {run_dir}/summary.json and the PNG figures there"
