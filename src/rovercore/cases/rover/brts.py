@@ -28,7 +28,7 @@ def controller_control_set(cfg: RoverConfig, prob: RoverProblem, name: str, cont
 
     With ``cached`` (the network's, bounded with ``NN_BOUNDS``) the set is cached by a hash of
     the controller, those settings, the error, the grid and the times; else recomputed
-    (the table's: a few seconds, against a large npz on the full grid, and its provenance
+    (the table's: cheap to recompute, against a large npz on the full grid, and its provenance
     refers to the table)."""
     def compute():
         return control_set(controller, prob.error, prob.grid, prob.control_set_times, dynamics=prob.dynamics,

@@ -97,7 +97,7 @@ class RoverConfig:
 
 
 def quick(config: RoverConfig = RoverConfig()) -> RoverConfig:
-    """``config`` on a coarse grid with fewer samples and a short training: minutes on a laptop."""
+    """``config`` on a coarse grid with fewer samples and a short training (the acceptance run, ``rover --quick``)."""
     return replace(config, grid=(41, 41, 32), time_slices=26, nn_hidden=(128, 128), nn_epochs=30, mc_states=12,
                    nn_dagger_epochs=4,
                    mc_samples=100, adversarial_iterations=25, dt=0.02, lights_taus=(1.0, 2.0, 3.0, 4.0, 5.0),

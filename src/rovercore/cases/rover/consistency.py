@@ -203,9 +203,10 @@ def inclusion_path(verification, x0, *, controller=None, error=None, failure=Non
             of its interpolant's candidates) and its error bound: then the controller's range
             over the error box at each state of the path is computed exactly (the program per
             control component and sign: clipping is monotone, so each end is exact) and
-            compared with the control the model used at the piece's start. The box is the one the control set's slice at that time was computed
-            for (of a time-varying bound, ``perception.error_sup`` over the slice's interval),
-            so the comparison isolates how the boxes are read between the nodes.
+            compared with the control the model used at the piece's start. The box is the
+            one the control set's slice at that time was computed for (of a time-varying
+            bound, ``perception.error_sup`` over the slice's interval), so the comparison
+            isolates how the boxes are read between the nodes.
         tol: a control counts as outside the range when it is further than this from it.
 
     Returns a dict: ``times`` (K + 1,) s (the piece ends, the last the horizon), ``states``

@@ -244,8 +244,9 @@ def write_results(out, vers: dict, falsifiers: dict, best, brt_slice, lights: di
       falsified (min l <= 0, confirmed): ``falsified_index`` (F,) and ``errors`` (F, K, 3),
       the error signal held over each piece of ``dt`` that drives the true state into
       failure (replayable with ``falsify.simulate`` and ``falsify.replay``); ``meta``: JSON text.
-    * ``lights`` ({controller: LightsPolicy}) gives ``lights_<controller>.nc``: ``lights_off_duration`` d(x) (s) on the grid (the largest
-      tau whose lights-off BRT leaves x out, 0 if none) and ``lights_on_value`` V of the
+    * ``lights`` ({controller: LightsPolicy}) gives ``lights_<controller>.nc``:
+      ``lights_off_duration`` d(x) (s) on the grid (the largest tau whose lights-off BRT
+      leaves x out, 0 if none) and ``lights_on_value`` V of the
       lights-on BRT at t = 0; ``lights_runs.json``: the lights policy's runs.
 
     Returns {what: path relative to ``out``}.
@@ -301,7 +302,7 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
         f"BRT has volume {ex['volume']:.1f} m<sup>2</sup> rad and holds {ex['slice_states_in_brt']} of the slice's "
         f"states. Of the {ex['unfalsified']} states of the reported BRT that no falsifier reached, "
         f"{ex['unfalsified_outside_it']} lie outside it (the touched cells' padding). The exact-range BRT grows on "
-        "finer grids and the falsifiers do not reach it either (README: why the falsifiers stop short). "
+        "finer grids and the falsifiers do not reach it either (docs/cases/rover.md, diagnostics). "
         f"It misses {ex['falsified_outside_it']} falsified states beyond the grid margin "
         f"({ex['falsified_outside_it_without_margin']} without it), which is why the padded set is the "
         "answer.</p>")
