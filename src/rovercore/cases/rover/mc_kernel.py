@@ -55,7 +55,6 @@ import numpy as np
 from ...controllers import TabulatedController
 from ...failure_sets import Discs
 from ...falsify.backends import register_kernel
-from ...programs import program
 from ...systems import is_dubins_car
 
 __all__ = ["available", "unsupported_reason", "minima", "piece_lengths", "LANES", "NumbaKernel", "KERNEL"]
@@ -371,11 +370,9 @@ _LOCK = threading.Lock()
 
 def _table(controller) -> np.ndarray:
     """The controller's table (x, y, theta) with theta wrapped by one node (``Grid.pad_periodic``,
-    the layout of ``Grid.interpolate_one``), float32 as stored (read as float64 in the kernel),
-    kept per controller (``programs.program``'s per-object store)."""
-    return program("rover_kernel_table", (controller,), (),
-                   lambda: np.ascontiguousarray(
-                       np.asarray(controller.grid.pad_periodic(controller.table), np.float32)[..., 0]))
+    the layout of ``Grid.interpolate_one``), float32 as stored (read as float64 in the kernel);
+    made per call (one copy of the table, nothing kept per controller)."""
+    return np.ascontiguousarray(np.asarray(controller.grid.pad_periodic(controller.table), np.float32)[..., 0])
 
 
 class NumbaKernel:
