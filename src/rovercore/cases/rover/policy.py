@@ -70,8 +70,9 @@ def nn_policy(cfg: RoverConfig, table: TabulatedController) -> tuple[MLPControll
                          batch_size=1024, u_lo=[-1.0], u_hi=[1.0], name="NN imitation of the MPC")
     if path:
         os.makedirs(cfg.cache_dir, exist_ok=True)
-        net.save(path + ".npz")
+        # the report first: the weights' file marks a complete entry
         _util.write_json(path + ".json", report)
+        net.save(path + ".npz")  # written atomically by MLPController.save
     return net, report, False
 
 
