@@ -20,7 +20,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rovercore.bounds.interval import UnsupportedPrimitive, interval_bounds
+from rovercore.interval import UnsupportedPrimitive, interval_bounds
 
 _UNARY = {
     "neg": lambda v: -v, "tanh": jnp.tanh, "sin": jnp.sin, "cos": jnp.cos,

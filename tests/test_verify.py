@@ -162,7 +162,7 @@ def test_tabulated_counterexample_uses_provenance():
 
 
 def test_interval_inclusion_is_sound_for_non_monotone_laws():
-    from rovercore.bounds.interval import interval_bounds
+    from rovercore.interval import interval_bounds
 
     fns = [lambda x: jnp.tan(0.3 * x[0] - 0.5 * x[1]), lambda x: jnp.sin(x[0]) * x[1] + jnp.cos(2 * x[1]),
            lambda x: jnp.clip(-x[0] + 0.8 * jnp.sin(6 * x[0]), -1, 1) + x[1] ** 2,

@@ -12,7 +12,7 @@ non-negative.
 Over a time interval [t0, t1], ``error_sup`` gives a sound upper bound of
 sup_t ebar(t) and ``error_inf`` a sound lower bound of inf_t ebar(t) (componentwise):
 exact for ``BoxError`` and ``GrowingBoxError`` (constant, and nondecreasing in t); for a
-callable, the interval inclusion of the callable over [t0, t1] (``bounds.interval``), so
+callable, the interval inclusion of the callable over [t0, t1] (``rovercore.interval``), so
 a callable must be written in JAX with primitives that have interval rules (a clear
 error names the one that has none). Control sets between two sample times use the sup
 (the box must cover every instant of the interval); piecewise-constant error signals of
@@ -28,6 +28,8 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .interval import UnsupportedPrimitive, interval_bounds
 
 __all__ = ["BoxError", "GrowingBoxError", "ErrorSamples", "error_bound", "error_sup", "error_inf", "as_error",
            "describe_error"]
@@ -170,16 +172,12 @@ def _interval_check(t0, t1) -> tuple[float, float]:
 def _enclosures(err, a, b):
     """Interval inclusions (lo, hi), each (K, n), of a bound over the time intervals [a_k, b_k]
     (a, b (K, 1)); one compiled program per callable (its function is static)."""
-    from .bounds.interval import interval_bounds
-
     fn = lambda tt: jnp.atleast_1d(jnp.asarray(err(tt[0]), jnp.float32))
     return jax.vmap(lambda lo, hi: interval_bounds(fn, lo, hi))(a, b)
 
 
 def _callable_enclosure(err, t0: float, t1: float, n: int | None):
     """Interval inclusion (lo, hi) of a callable bound over t in [t0, t1], each (n,)."""
-    from .bounds.interval import UnsupportedPrimitive, interval_bounds
-
     # 32 sub-intervals: the enclosure of each is tighter (the dependency problem shrinks
     # with the width), and the max / min over them still covers every t in [t0, t1]
     edges = np.linspace(t0, t1, 33)

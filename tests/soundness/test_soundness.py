@@ -22,7 +22,7 @@ import pytest
 
 import rovercore as rc
 from rovercore import falsify
-from rovercore.bounds.interval import UnsupportedPrimitive
+from rovercore.interval import UnsupportedPrimitive
 
 from soundness_checks import (control_set_violations, outside_brt_violations, replay, replay_violations,
                                value_bound_violations)

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .interval import _periodic_extrema
+from ..interval import _periodic_extrema
 
 __all__ = ["ibp", "crown", "crown_ibp", "feature_box"]
 

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..grid import Grid
-from .interval import interval_bounds
+from ..interval import interval_bounds
 
 __all__ = ["RangeBounds", "corner_range", "interval_range", "corner_range_bounds", "interval_range_bounds",
            "INTERVAL_METHOD", "CORNER_METHOD"]
@@ -81,7 +81,7 @@ def corner_range(fn: Callable, x, ebar, u_lo, u_hi):
 
 def interval_range(fn: Callable, grid: Grid, ebar, u_lo, u_hi):
     """Sound bounds lo, hi (*grid.shape, m) of a one-estimate law (n,) -> (m,) over x +- ebar
-    (ebar (n,)) at every node x (interval arithmetic, ``bounds.interval``), clamped to [u_lo, u_hi]."""
+    (ebar (n,)) at every node x (interval arithmetic, ``rovercore.interval``), clamped to [u_lo, u_hi]."""
     states = jnp.asarray(grid.states(np.float32)).reshape(-1, grid.ndim)
     e = jnp.asarray(ebar, jnp.float32)
     lo, hi = jax.jit(jax.vmap(lambda x: interval_bounds(lambda s: jnp.atleast_1d(fn(s)), x - e, x + e)))(states)
