@@ -212,9 +212,6 @@ def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar
     return run
 
 
-_make_scan = worst_case_scan  # the earlier private name
-
-
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
             verification=None, dt: float = 0.01, seed: int = 0, fast: bool = False) -> Rollout:
     """Simulate from x0 for ``horizon`` s; see the module docstring for the policies.

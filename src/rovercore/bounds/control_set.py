@@ -20,7 +20,6 @@ control limits); ``verify(control_set=...)`` refuses a set built for something e
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import json
 import warnings
@@ -312,21 +311,8 @@ def check_monotone_claim(controller, grid: Grid, ebars, u_lo, u_hi, *, stackleve
     return controller.without_monotone(), False
 
 
-def _legacy_settings(controller, nn_method, nn_bound, cell_subdivision, table_bound):
-    """The controller with the old per-kind control_set options moved onto its settings."""
-    given = {"method": nn_method, "bound": nn_bound, "cell_subdivision": cell_subdivision, "range": table_bound}
-    given = {k: v for k, v in given.items() if v is not None}
-    settings = getattr(controller, "bounds", None)
-    if not given or not dataclasses.is_dataclass(settings):
-        return controller
-    known = {f.name for f in dataclasses.fields(settings)}
-    mine = {k: v for k, v in given.items() if k in known}
-    return controller.with_bounds(**mine) if mine else controller
-
-
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, progress: bool = True,
-                parallel: dict | None = None, nn_method: str | None = None, nn_bound: str | None = None,
-                cell_subdivision=None, table_bound: str | None = None) -> ControlSet:
+                parallel: dict | None = None) -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     The boxes come from ``controller.range_bounds`` (``rovercore.controllers.Controller``):
@@ -345,9 +331,6 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
         parallel: where a network's bound tiles run, {"scheduler": "inprocess" (default),
             "auto", "local" or an address, "run_dir": folder for tile files, "resume": bool}
             (``rovercore.parallel``); the window min/max runs here after gathering.
-        nn_method, nn_bound, cell_subdivision, table_bound: the old per-kind options, moved
-            onto the controller's settings (``with_bounds(method=, bound=, cell_subdivision=)``
-            for networks, ``with_bounds(range=)`` for tables); give them there instead.
 
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
@@ -363,7 +346,6 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
         raise ValueError(f"control-set times must be finite and strictly increasing, got {times.tolist()}")
     if np.any(times < 0):
         raise ValueError(f"control-set times are forward times (>= 0 s), got {times.tolist()}")
-    controller = _legacy_settings(controller, nn_method, nn_bound, cell_subdivision, table_bound)
     m = check_controller(controller, grid, dynamics)
     ebars = slice_boxes(err, times, grid.ndim)
     u_lo, u_hi = control_limits(dynamics, m)

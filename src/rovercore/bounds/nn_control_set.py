@@ -166,7 +166,7 @@ def _engine(name: str):
     if name not in engines:
         raise ValueError(f"bound engine must be one of {sorted(engines)}, got {name!r}")
     if name == "auto_lirpa" and not lirpa.available():
-        raise ImportError("nn_bound='auto_lirpa' needs auto_LiRPA and torch installed")
+        raise ImportError("the bound engine 'auto_lirpa' needs auto_LiRPA and torch installed")
     return engines[name]
 
 
@@ -225,7 +225,7 @@ def network_range_bounds(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, method
     cells' split (``nn_control_slices``); ``parallel_options``: where the tiles run.
     """
     if method not in METHODS or bound not in ENGINES:
-        raise ValueError(f"nn_method must be 'cells', 'box' or 'cells+box' and nn_bound 'crown', 'crown_ibp', "
+        raise ValueError(f"method must be 'cells', 'box' or 'cells+box' and bound 'crown', 'crown_ibp', "
                          f"'ibp' or 'auto_lirpa', got {method!r}, {bound!r}")
     if ctrl.n_inputs != grid.ndim:
         raise ValueError(f"the network takes {ctrl.n_inputs} inputs, the grid has {grid.ndim} axes")
