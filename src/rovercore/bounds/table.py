@@ -205,16 +205,23 @@ def _range(table, plans, periodic, runs, widths):
     return rec(table, 0)
 
 
-def _plans(table_grid: Grid, grid: Grid, ebar, widths=None):
+def _check_axes(table_grid: Grid, grid: Grid) -> None:
+    """Refuse a table grid whose axes do not match the verification grid's: the same number
+    of axes, the same periodic axes, and the same period on each (ValueError naming the axis)."""
     if table_grid.ndim != grid.ndim:
         raise ValueError(f"the table has {table_grid.ndim} axes, the verification grid {grid.ndim}")
-    plans = []
     for k in range(grid.ndim):
         if grid.is_periodic(k) != table_grid.is_periodic(k):
             raise ValueError(f"axis {k} is periodic on one grid and not on the other")
         if table_grid.is_periodic(k) and not np.isclose(table_grid.hi[k] - table_grid.lo[k],
                                                         grid.hi[k] - grid.lo[k]):
             raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
+
+
+def _plans(table_grid: Grid, grid: Grid, ebar, widths=None):
+    _check_axes(table_grid, grid)
+    plans = []
+    for k in range(grid.ndim):
         plans.append(axis_plan(grid.axes[k], table_grid.lo[k], table_grid.spacing[k], table_grid.shape[k],
                                float(ebar[k]),
                                table_grid.is_periodic(k), k, None if widths is None else widths[k]))
@@ -375,15 +382,9 @@ def box_argmin(controller, table2, x, ebar, c, widths, u_lo=None, u_hi=None):
 def table_windows(table_grid: Grid, grid: Grid, ebar):
     """Per-axis window starts (table indices, numpy (grid.shape[k],)) and lengths (a tuple of
     ints) for the boxes x +- ebar (ebar (n,)) around ``grid``'s nodes on the table's grid."""
-    if table_grid.ndim != grid.ndim:
-        raise ValueError(f"the table has {table_grid.ndim} axes, the verification grid {grid.ndim}")
+    _check_axes(table_grid, grid)
     starts, lengths = [], []
     for k in range(grid.ndim):
-        if grid.is_periodic(k) != table_grid.is_periodic(k):
-            raise ValueError(f"axis {k} is periodic on one grid and not on the other")
-        if table_grid.is_periodic(k) and not np.isclose(table_grid.hi[k] - table_grid.lo[k],
-                                                        grid.hi[k] - grid.lo[k]):
-            raise ValueError(f"axis {k}: periodic axes of the table and the grid need the same period")
         st, L = axis_windows(grid.axes[k], table_grid.lo[k], table_grid.spacing[k], table_grid.shape[k],
                              float(ebar[k]), table_grid.is_periodic(k), k)
         if table_grid.is_periodic(k) and L >= table_grid.shape[k]:
