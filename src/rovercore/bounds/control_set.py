@@ -35,7 +35,7 @@ from ..perception import as_error, describe_error, error_bound, error_sup
 from .range import corner_range
 
 __all__ = ["ControlSet", "control_set", "box_min", "to_arrays", "from_arrays", "slice_boxes",
-           "controller_fingerprint", "check_provenance", "refute_monotone", "check_monotone_claim",
+           "controller_fingerprint", "check_provenance", "refute_monotone", "refute_range", "check_monotone_claim",
            "check_controller", "control_limits", "pair_index", "StaleControlSet", "FORMAT", "MONOTONE_NOTE"]
 
 # stored sets carry this marker: slice k stands for [t_k, t_{k+1}] (computed on the sup box).
@@ -244,6 +244,45 @@ def check_provenance(cs: ControlSet, error, grid: Grid, controller, dynamics, ho
                                  f"{np.asarray(mine).tolist()}")
 
 
+def _box_sample(ebars, max_boxes: int = 4):
+    """Indices of at most ``max_boxes`` of the boxes ebars (K, n) to sample: spread over their
+    sizes, the largest always."""
+    if len(ebars) <= max_boxes:
+        return np.arange(len(ebars))
+    order = np.argsort(np.asarray(ebars, float).sum(1))
+    return order[np.unique(np.linspace(0, len(order) - 1, max_boxes).round().astype(int))]
+
+
+def _node_sample(grid: Grid, max_nodes: int, rng):
+    """Flat indices and states (N, n) of all grid nodes, or of ``max_nodes`` random ones."""
+    states = grid.states(np.float32).reshape(-1, grid.ndim)
+    idx = np.arange(len(states))
+    if len(states) > max_nodes:
+        idx = np.sort(rng.choice(len(states), max_nodes, replace=False))
+    return idx, states[idx]
+
+
+def _first_outside(law, states, e, lo, hi, rng, samples: int):
+    """The first sample of the clamped law over the boxes states +- e (centre and ``samples``
+    random points) outside [lo, hi] (N, m), as a dict, or None."""
+    offs = np.concatenate([np.zeros((1, states.shape[1])), rng.uniform(-1, 1, (samples, states.shape[1]))]) * e
+    tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+    with np.errstate(invalid="ignore"):  # infinite bounds give inf tolerances: nothing lies outside them
+        for o in offs:
+            pts = (states + o).astype(np.float32)
+            u = np.asarray(law(jnp.asarray(pts)))
+            bad = (u < lo - tol) | (u > hi + tol)
+            if np.any(bad):
+                i, j = np.argwhere(bad)[0]
+                return {"node": states[i].tolist(), "ebar": np.asarray(e).tolist(), "sample": pts[i].tolist(),
+                        "value": float(u[i, j]), "range": [float(lo[i, j]), float(hi[i, j])], "component": int(j)}
+    return None
+
+
+def _clamped_law(controller, u_lo, u_hi):
+    return jax.jit(jax.vmap(lambda s: jnp.clip(jnp.atleast_1d(controller.one(s)), u_lo, u_hi)))
+
+
 def refute_monotone(controller, grid: Grid, ebars, u_lo, u_hi, *, max_nodes: int = 2048, samples: int = 8,
                     seed: int = 0):
     """Search for a sample of the clamped law outside its corner range over an error box.
@@ -254,31 +293,41 @@ def refute_monotone(controller, grid: Grid, ebars, u_lo, u_hi, *, max_nodes: int
     when nothing is refuted, else a dict (node, ebar, sample, value, corner range).
     """
     ebars = np.unique(np.atleast_2d(np.asarray(ebars, float)), axis=0)
-    if len(ebars) > 4:
-        order = np.argsort(ebars.sum(1))
-        ebars = ebars[order[np.linspace(0, len(order) - 1, 4).round().astype(int)]]
-    states = grid.states(np.float32).reshape(-1, grid.ndim)
     rng = np.random.default_rng(seed)
-    if len(states) > max_nodes:
-        states = states[rng.choice(len(states), max_nodes, replace=False)]
-    law = jax.jit(jax.vmap(lambda s: jnp.clip(jnp.atleast_1d(controller.one(s)), u_lo, u_hi)))
+    _, states = _node_sample(grid, max_nodes, rng)
+    law = _clamped_law(controller, u_lo, u_hi)
     x = tuple(jnp.asarray(states[:, k]) for k in range(grid.ndim))
-    for e in ebars:
+    for e in ebars[_box_sample(ebars)]:
         if not np.any(e > 0):
             continue
         lo, hi, _, _ = corner_range(controller.one, x, jnp.asarray(e, jnp.float32), u_lo, u_hi)
-        lo, hi = np.asarray(lo), np.asarray(hi)
-        offs = np.concatenate([np.zeros((1, grid.ndim)), rng.uniform(-1, 1, (samples, grid.ndim))]) * e
-        tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
-        for o in offs:
-            pts = (states + o).astype(np.float32)
-            u = np.asarray(law(jnp.asarray(pts)))
-            bad = (u < lo - tol) | (u > hi + tol)
-            if np.any(bad):
-                i, j = np.argwhere(bad)[0]
-                return {"node": states[i].tolist(), "ebar": e.tolist(), "sample": pts[i].tolist(),
-                        "value": float(u[i, j]), "corner_range": [float(lo[i, j]), float(hi[i, j])],
-                        "component": int(j)}
+        found = _first_outside(law, states, e, np.asarray(lo), np.asarray(hi), rng, samples)
+        if found is not None:
+            found["corner_range"] = found.pop("range")
+            return found
+    return None
+
+
+def refute_range(controller, grid: Grid, ebars, lo, hi, u_lo, u_hi, *, max_nodes: int = 2048, samples: int = 8,
+                 seed: int = 0):
+    """Search for a sample of the clamped law outside the bounds a ``range_bounds`` returned.
+
+    lo, hi (K, *grid.shape, m) for the boxes ebars (K, n). Samples at most 4 of the boxes
+    (the largest always) at all grid nodes or ``max_nodes`` random ones, the box's centre and
+    ``samples`` random points each: it catches a wrong bound (one that ignores the error,
+    say), it cannot prove one right. None when nothing is found, else a dict (node, ebar,
+    sample, value, range, component).
+    """
+    rng = np.random.default_rng(seed)
+    idx, states = _node_sample(grid, max_nodes, rng)
+    law = _clamped_law(controller, u_lo, u_hi)
+    m = np.shape(lo)[-1]
+    for k in _box_sample(ebars):
+        lo_k = np.asarray(lo[k]).reshape(-1, m)[idx]
+        hi_k = np.asarray(hi[k]).reshape(-1, m)[idx]
+        found = _first_outside(law, states, np.asarray(ebars[k], float), lo_k, hi_k, rng, samples)
+        if found is not None:
+            return found
     return None
 
 
@@ -356,6 +405,18 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
     if tuple(np.shape(rb.lo)) != want or tuple(np.shape(rb.hi)) != want:
         raise ValueError(f"{type(controller).__name__}.range_bounds returned boxes of shape {np.shape(rb.lo)} and "
                          f"{np.shape(rb.hi)}; they must be (n_boxes, *grid.shape, m) = {want}")
+    lo_np, hi_np = np.asarray(rb.lo), np.asarray(rb.hi)
+    if np.isnan(lo_np).any() or np.isnan(hi_np).any() or np.any(lo_np > hi_np):
+        raise ValueError(f"{type(controller).__name__}.range_bounds returned NaN bounds or lo > hi at "
+                         f"{int(np.sum(np.isnan(lo_np) | np.isnan(hi_np) | (lo_np > hi_np)))} entries; a bound must "
+                         "give lo <= hi at every node (infinite ends are allowed)")
+    # a bound that a sample of the law leaves is unsound, whoever computed it: refuse it
+    found = refute_range(controller, grid, ebars, lo_np, hi_np, u_lo, u_hi)
+    if found is not None:
+        raise ValueError(f"{type(controller).__name__}.range_bounds is unsound: at the node {found['node']} with error "
+                         f"half-widths {found['ebar']} the estimate {found['sample']} gives u[{found['component']}] = "
+                         f"{found['value']:.6g} outside its box {found['range']}; fix range_bounds (or drop it: the "
+                         "default is the interval inclusion of one())")
     # exact: each box the exact range, a scalar control (the Hamiltonian's min over the box is
     # then the min over errors) and a time-invariant bound (a slice holds its interval's sup box)
     exact = bool(rb.exact) and m == 1 and bool(err.time_invariant)
