@@ -19,7 +19,7 @@ import pytest
 import rovercore as rc
 from rovercore import falsify
 from rovercore.controllers import Controller
-from rovercore.rollout import counterexample
+from rovercore.rollout import counterexample, rollout
 
 K, R, D, EBAR, T = 1.0, 0.2, 0.5, 0.3, 0.5
 X_STAR = R - EBAR - D / K
@@ -147,3 +147,64 @@ def test_default_range_bounds_contain_dense_samples():
     assert not cs.exact and "interval inclusion" in cs.method
     np.testing.assert_array_equal(np.asarray(cs.lo[0]), np.asarray(rb.lo[0]))
     np.testing.assert_array_equal(np.asarray(cs.hi[0]), np.asarray(rb.hi[0]))
+
+
+class OwnBounds(SaturatedLinear):
+    """The law with its own range_bounds, spoiled in one of several ways."""
+
+    def __init__(self, spoil):
+        self.spoil = spoil
+
+    def range_bounds(self, grid, ebars, u_lo, u_hi, *, progress=True, parallel=None):
+        x = jnp.asarray(grid.states(np.float32))  # (*shape, 1)
+        e = jnp.asarray(ebars, jnp.float32)[:, None, :]  # (K, 1, 1)
+        lo, hi = jnp.clip(K * (R - (x + e)), u_lo, u_hi), jnp.clip(K * (R - (x - e)), u_lo, u_hi)
+        if self.spoil == "nan":
+            lo = lo.at[0, 3].set(jnp.nan)
+        elif self.spoil == "swap":
+            lo, hi = hi, lo
+        elif self.spoil == "narrow":  # ignores the error: the law at the node alone
+            lo = hi = jnp.clip(K * (R - x), u_lo, u_hi)[None].repeat(len(ebars), 0)
+        return rc.RangeBounds(lo, hi, exact=True, method="own")
+
+
+@pytest.mark.parametrize("spoil, message", [("nan", "NaN bounds or lo > hi"), ("swap", "NaN bounds or lo > hi"),
+                                            ("narrow", "range_bounds is unsound")])
+def test_a_wrong_own_range_bound_is_refused(spoil, message):
+    dyn, grid, err, fail = problem()
+    with pytest.raises(ValueError, match=message):
+        rc.control_set(OwnBounds(spoil), err, grid, dynamics=dyn)
+
+
+def test_a_right_own_range_bound_is_used_as_it_is():
+    dyn, grid, err, fail = problem()
+    cs = rc.control_set(OwnBounds(None), err, grid, dynamics=dyn)
+    assert cs.exact and cs.method == "own"
+    ref = rc.control_set(SaturatedLinear(), err, grid, dynamics=dyn)  # the interval inclusion
+    np.testing.assert_allclose(np.asarray(cs.lo), np.asarray(ref.lo), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cs.hi), np.asarray(ref.hi), atol=1e-6)
+
+
+@pytest.mark.parametrize("law, message", [(lambda xh: jnp.stack([xh[0], xh[1]]), "gives 2 control"),
+                                          (lambda xh: -xh[2], "indexes outside")])
+def test_falsifiers_and_rollouts_refuse_a_controller_that_does_not_fit(law, message):
+    """A wrong output count or a read of a component the state lacks: the same clear error from
+    every falsifier and the rollout as from verify (JAX would clamp the index silently)."""
+    dyn = rc.ControlAffineDynamics(lambda x, t: jnp.zeros(2), lambda x, t: jnp.ones((2, 1)), [-1.0], [1.0])
+    ctrl = rc.AnalyticController(law, name="misfit")
+    err, fail, states = rc.BoxError([0.1, 0.1]), (lambda x: x[0] + 2.0), np.zeros((3, 2))
+    calls = (lambda: falsify.monte_carlo(dyn, ctrl, err, fail, states, 0.2, samples=10, dt=0.1, progress=False),
+             lambda: falsify.adversarial(dyn, ctrl, err, fail, states, 0.2, dt=0.1, progress=False),
+             lambda: rollout(dyn, ctrl, err, fail, states[0], 0.2, policy="random", dt=0.1))
+    for call in calls:
+        with pytest.raises(ValueError, match=message):
+            call()
+
+
+def test_a_refuted_monotone_claim_is_named_in_the_verification_label():
+    dyn, grid, err, fail = problem()
+    wavy = rc.AnalyticController(lambda xh: jnp.sin(8.0 * xh[0]), monotone=True, name="wavy")
+    with pytest.warns(UserWarning, match="declared monotone"):
+        ver = rc.verify(dyn, wavy, err, grid, fail, T, progress=False)
+    assert "refuted by sampling" in ver.description["method"]
+    assert not ver.exact and ver.description["answer"].startswith("conservative")

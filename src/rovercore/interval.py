@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["interval_bounds", "UnsupportedPrimitive"]
+__all__ = ["interval_bounds", "UnsupportedPrimitive", "periodic_extrema"]
 
 # the most index candidates a lookup with an input-dependent index may reach
 _MAX_CANDIDATES = 1 << 16
@@ -109,8 +109,10 @@ def _mul(a, b):
     return _corners(prod, (al, ah), (bl, bh))
 
 
-def _periodic_extrema(lo, hi, peak_at, fn):
-    """Range of a 2 pi periodic function with max 1 at peak_at and min -1 at peak_at + pi."""
+def periodic_extrema(lo, hi, peak_at, fn):
+    """Range (lo, hi) of a 2 pi periodic function ``fn`` (sin or cos) over the intervals
+    [lo, hi] (arrays of one shape, rad), given that its max 1 is at ``peak_at`` and its min -1
+    at ``peak_at`` + pi: the end values, widened to +-1 where a peak lies inside."""
     two_pi = 2 * math.pi
     vals = jnp.stack([fn(lo), fn(hi)])
     out_lo, out_hi = vals.min(0), vals.max(0)
@@ -547,9 +549,9 @@ def _exact_rule(eqn, ins, points):
     if name == "tan":
         return [_tan(ins[0])]
     if name == "sin":
-        return [_periodic_extrema(*ins[0], math.pi / 2, jnp.sin)]
+        return [periodic_extrema(*ins[0], math.pi / 2, jnp.sin)]
     if name == "cos":
-        return [_periodic_extrema(*ins[0], 0.0, jnp.cos)]
+        return [periodic_extrema(*ins[0], 0.0, jnp.cos)]
     if name == "cosh":
         lo, hi = _abs(ins[0])
         return [(jnp.cosh(lo), jnp.cosh(hi))]

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .controllers.base import check_at_state
 from .dynamics import admissible_bounds, loop_step, piece_schedule
 from .perception import as_error
 from .programs import program
@@ -227,6 +228,7 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
     if not callable(failure):
         raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
                          "cannot be evaluated along a trajectory)")
+    check_at_state(controller, np.asarray(x0, float), dynamics)  # a clear error before any shape error
     sched = piece_schedule(horizon, dt)
     x = jnp.asarray(x0, jnp.float32)
     n = x.shape[0]

@@ -336,9 +336,11 @@ def _hamiltonian(dynamics, controller, error, grid, T, set_times, method):
     set_times = _check_control_set_times(set_times, T)
     if method == "corners" and not controller.monotone:
         raise ValueError("method='corners' needs a controller declared monotone")
-    in_solve = False
+    in_solve, refuted = False, False
     if method in ("auto", "corners"):
+        declared = bool(controller.monotone)
         controller, m, in_solve = _corners_in_solve(dynamics, controller, err, grid, T, stacklevel=3)
+        refuted = declared and not in_solve
     if in_solve:
         ham = closed_loop_hamiltonian(dynamics, T, controller=controller, error=err, n=grid.ndim)
         return ham, None, m == 1, f"corners of the error box at each time, in the solve ({MONOTONE_NOTE})"
@@ -346,7 +348,8 @@ def _hamiltonian(dynamics, controller, error, grid, T, set_times, method):
         set_times = np.linspace(0.0, T, 101)
     cs = compute_control_set(controller, err, grid, set_times, dynamics=dynamics)
     ham = closed_loop_hamiltonian(dynamics, T, control_set=cs, n=grid.ndim)
-    return ham, cs, cs.exact, cs.method
+    # the label keeps why a declared monotone law got the conservative method
+    return ham, cs, cs.exact, cs.method + ("; declared monotone, refuted by sampling" if refuted else "")
 
 
 def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,

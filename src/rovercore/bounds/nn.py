@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..interval import _periodic_extrema
+from ..interval import periodic_extrema
 
 __all__ = ["ibp", "crown", "crown_ibp", "feature_box"]
 
@@ -45,8 +45,8 @@ def feature_box(ctrl, lo, hi):
         for i in range(ctrl.n_inputs):
             l, h = lo[..., i:i + 1], hi[..., i:i + 1]
             if i in ctrl.periodic_inputs:
-                s = _periodic_extrema(l, h, math.pi / 2, jnp.sin)
-                c = _periodic_extrema(l, h, 0.0, jnp.cos)
+                s = periodic_extrema(l, h, math.pi / 2, jnp.sin)
+                c = periodic_extrema(l, h, 0.0, jnp.cos)
                 flo += [s[0], c[0]]
                 fhi += [s[1], c[1]]
             else:

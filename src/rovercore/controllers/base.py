@@ -33,7 +33,7 @@ from jax.experimental import checkify
 from ..bounds.range import RangeBounds, corner_range_bounds, interval_range_bounds
 from ..grid import Grid
 
-__all__ = ["Controller", "check_control_count"]
+__all__ = ["Controller", "check_control_count", "check_at_state"]
 
 
 def check_control_count(name: str, m: int, dynamics=None) -> int:
@@ -45,6 +45,32 @@ def check_control_count(name: str, m: int, dynamics=None) -> int:
             raise ValueError(f"the controller gives {m} control(s), the dynamics take {m_dyn} (G is (n, {m_dyn})); "
                              "match the controller's outputs to the dynamics' controls")
     return m
+
+
+def check_at_state(controller, x, dynamics=None, where: str | None = None, holder: str = "the state") -> int:
+    """The number of controls m of ``controller.one`` evaluated once at the state x (n,), with
+    JAX's index checks (a read of a state component x lacks would be clamped silently
+    otherwise), after comparing m with the dynamics' controls. ValueError naming the problem
+    and the fix. ``where`` names the state in messages (default: "a state of n components"),
+    ``holder`` what gives the state its components ("the grid", "the state")."""
+    x = jnp.asarray(np.asarray(x, float), jnp.float32)
+    n = int(x.shape[0])
+    where = where or f"a state of {n} components"
+    name = getattr(controller, "name", type(controller).__name__)
+    one = lambda s: jnp.atleast_1d(controller.one(s))
+    try:
+        err, out = checkify.checkify(one, errors=checkify.index_checks)(x)
+    except (TypeError, ValueError, IndexError) as exc:
+        raise ValueError(f"the controller {name!r} fails on {where}: {exc}") from exc
+    except Exception:  # a primitive checkify cannot instrument: the shape check alone
+        err, out = None, jax.eval_shape(one, x)
+    msg = None if err is None else err.get()
+    if msg:
+        raise ValueError(f"the controller {name!r} indexes outside an array on {where} ({msg.strip()}): does it "
+                         f"read a state component {holder} lacks? Give {holder} every component it reads")
+    if out.ndim != 1:
+        raise ValueError(f"the controller {name!r} returns shape {out.shape}; give a scalar or (m,)")
+    return check_control_count(name, int(out.shape[0]), dynamics)
 
 
 class Controller(abc.ABC):
@@ -89,24 +115,9 @@ class Controller(abc.ABC):
         and the dynamics' control count: ``one`` is evaluated once at the grid's centre with
         JAX's index checks (a read of a state component the grid lacks would be clamped
         silently otherwise). ValueError naming the problem and the fix."""
-        n = grid.ndim
-        x0 = jnp.asarray(0.5 * (np.asarray(grid.lo) + np.asarray(grid.hi)), jnp.float32)
-        one = lambda s: jnp.atleast_1d(self.one(s))
-        try:
-            err, out = checkify.checkify(one, errors=checkify.index_checks)(x0)
-        except (TypeError, ValueError, IndexError) as exc:
-            raise ValueError(f"the controller {self.name!r} fails on a state of the grid's {n} components: "
-                             f"{exc}") from exc
-        except Exception:  # a primitive checkify cannot instrument: the shape check alone
-            err, out = None, jax.eval_shape(one, x0)
-        msg = None if err is None else err.get()
-        if msg:
-            raise ValueError(f"the controller {self.name!r} indexes outside an array on a state of the grid's "
-                             f"{n} components ({msg.strip()}): does it read a state component the grid lacks? "
-                             "Give a grid axis for every component it reads")
-        if out.ndim != 1:
-            raise ValueError(f"the controller {self.name!r} returns shape {out.shape}; give a scalar or (m,)")
-        return check_control_count(self.name, int(out.shape[0]), dynamics)
+        x0 = 0.5 * (np.asarray(grid.lo, float) + np.asarray(grid.hi, float))
+        return check_at_state(self, x0, dynamics, where=f"a state of the grid's {grid.ndim} components",
+                              holder="the grid")
 
     # ------------------------------------------------------------ range bounds
     def range_bounds(self, grid: Grid, ebars, u_lo, u_hi, *, progress: bool = True,

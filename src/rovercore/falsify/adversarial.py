@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import pad_indices, progress_bar
+from ..controllers.base import check_at_state
 from ..dynamics import admissible_bounds, disturbance_count, piece_schedule
 from ..programs import program
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates_into
@@ -41,6 +42,8 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
+    if B:  # a wrong output count or a missing state component: a clear error, not a shape error later
+        check_at_state(controller, np.asarray(states[0]), dynamics)
     replay_margin = check_replay_margin(replay_margin)
     sched = piece_schedule(horizon, dt)
     K = sched.K

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import progress_bar
+from ..controllers.base import check_at_state
 from ..dynamics import admissible_bounds, disturbance_count, loop_step
 from ..programs import program
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates_into
@@ -89,6 +90,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     if states.ndim != 2:
         raise ValueError(f"states must be (B, n), got shape {states.shape}")
     B, n = states.shape
+    if B:  # a wrong output count or a missing state component: a clear error, not a shape error later
+        check_at_state(controller, np.asarray(states[0]), dynamics)
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
     replay_margin = check_replay_margin(replay_margin)

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import pad_indices, progress_bar
+from ..controllers.base import check_at_state
 from ..dynamics import admissible_bounds, disturbance_count
 from ..perception import as_error
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates
@@ -48,6 +49,8 @@ def value_guided(dynamics, controller, error, failure, states, verification, hor
     replay_margin = check_replay_margin(replay_margin)
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
+    if B:  # a wrong output count or a missing state component: a clear error, not a shape error later
+        check_at_state(controller, np.asarray(states[0]), dynamics)
     if abs(T - verification.horizon) > 1e-9 and not dynamics.time_invariant(n):
         raise ValueError("a horizon other than the verification's needs time-invariant dynamics (the rollout "
                          "starts at forward time 0, V's time to go would not match)")
