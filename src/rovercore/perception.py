@@ -22,12 +22,15 @@ the falsifiers use the inf (a piece must be admissible at every instant it is he
 from __future__ import annotations
 
 import csv
+import json
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import stats
 
 from .interval import UnsupportedPrimitive, interval_bounds
 
@@ -52,6 +55,9 @@ class BoxError:
     """|e_i| <= bound_i for all t. ``bound`` (n,) in state units (m, rad, ...)."""
 
     bound: Any
+    # JSON text of the statistical guarantee the box was calibrated with (``ErrorSamples.calibrated``),
+    # empty for a box given as it is; static: it describes the numbers, it is not one
+    guarantee: str = field(default="", metadata=dict(static=True))
 
     def __post_init__(self):
         if isinstance(self.bound, (list, tuple, float, int, np.ndarray)):
@@ -67,12 +73,15 @@ class BoxError:
         return True
 
     def scaled(self, s) -> "BoxError":
-        """The box times the scalar s."""
+        """The box times the scalar s (without the guarantee: a scaled box has another coverage)."""
         return BoxError(jnp.asarray(self.bound) * s)
 
     def describe(self) -> dict:
-        """Type and bound, as JSON."""
-        return {"type": "BoxError", "bound": np.asarray(self.bound).tolist()}
+        """Type and bound (and the calibration guarantee, if any), as JSON."""
+        out = {"type": "BoxError", "bound": np.asarray(self.bound).tolist()}
+        if self.guarantee:
+            out["guarantee"] = json.loads(self.guarantee)
+        return out
 
 
 @jax.tree_util.register_dataclass
@@ -239,6 +248,8 @@ class ErrorSamples:
     samples lie inside, per component). ``bound(coverage, joint=True)`` is the *joint* definition:
     the smallest scaling s of a reference box r (the componentwise maxima of |e|) such
     that at least ``coverage`` of the samples satisfy |e_i| <= s r_i for all i at once.
+    Both describe these samples only; ``calibrated(alpha, delta)`` gives a box with a
+    finite-sample guarantee about the next error (split conformal or PAC).
     """
 
     errors: np.ndarray
@@ -285,6 +296,65 @@ class ErrorSamples:
             raise ValueError(f"coverage must be in (0, 1], got {coverage}")
         return c
 
+    def calibrated(self, alpha: float, delta: float | None = None, *, joint: bool = False,
+                   reference=None) -> BoxError:
+        """A box with a finite-sample guarantee, as a BoxError whose ``guarantee`` says which.
+
+        The samples are assumed exchangeable (e.g. i.i.d.) draws from the error distribution
+        the guarantee is about; it says nothing about conditions the data did not cover.
+
+        * ``delta`` None, split conformal: a new error drawn from the same distribution lies
+          in the box with probability >= 1 - alpha (marginal over the calibration set too).
+          The threshold is the ceil((N + 1)(1 - alpha))-th smallest score.
+        * ``delta`` given, PAC (training-conditional): with probability >= 1 - delta over the
+          calibration set, the box's coverage is >= 1 - alpha. The threshold is the k-th
+          smallest score with k the smallest such that P(Binomial(N, 1 - alpha) <= k - 1)
+          >= 1 - delta.
+
+        ``joint=False``: the score of component i is |e_i|, each component gets its own
+        threshold, and the guarantee holds per component (the box as a whole: coverage
+        >= 1 - n alpha by the union bound; ask for ``joint=True`` for the box itself).
+        ``joint=True``: the score is max_i |e_i| / r_i for a reference box r (n,) given as
+        ``reference`` and fixed before looking at these samples (default: ones, i.e. a cube),
+        and the guarantee holds for the whole box s r at once.
+
+        ValueError when N is too small for the asked alpha (and delta): the threshold would be
+        beyond the largest sample, so no finite box has the guarantee.
+        """
+        a = float(alpha)
+        if not (0.0 < a < 1.0):
+            raise ValueError(f"alpha must be in (0, 1), got {alpha}")
+        if delta is not None and not (0.0 < float(delta) < 1.0):
+            raise ValueError(f"delta must be in (0, 1) (or None for split conformal), got {delta}")
+        N = self.errors.shape[0]
+        k = _conformal_rank(N, a) if delta is None else _pac_rank(N, a, float(delta))
+        if k > N:
+            need = "split conformal needs N >= ceil(1/alpha) - 1" if delta is None else \
+                "the PAC bound needs N with (1 - alpha)^N <= delta at least"
+            raise ValueError(f"{N} samples are too few for alpha = {a}" + ("" if delta is None else
+                             f", delta = {delta}") + f": the threshold would be sample {k} of {N} ({need}); "
+                             "collect more errors or ask for a larger alpha")
+        scores = np.abs(self.errors)
+        if joint:
+            r = np.ones(self.n) if reference is None else _vector(reference, "reference")
+            if r.shape != (self.n,) or np.any(r <= 0):
+                raise ValueError(f"reference must be {self.n} positive half-widths, got {np.asarray(reference)}")
+            s = np.sort(np.max(scores / r, axis=1))[k - 1]
+            half = s * r
+        else:
+            half = np.sort(scores, axis=0)[k - 1]
+        guarantee = {
+            "method": "split conformal" if delta is None else "PAC (binomial tail)",
+            "alpha": a, "delta": None if delta is None else float(delta), "n_samples": int(N), "rank": int(k),
+            "box": "joint (scaled reference box)" if joint else "componentwise",
+            "reference": np.asarray(r).tolist() if joint else None,
+            "statement": _statement(a, delta, joint, self.n),
+        }
+        # the box is stored in float32: round up, never below the threshold sample
+        half32 = np.asarray(half, np.float32)
+        half32 = np.where(half32.astype(float) < half, np.nextafter(half32, np.float32(np.inf)), half32)
+        return BoxError(half32, guarantee=json.dumps(guarantee, sort_keys=True))
+
     def bound(self, coverage: float, joint: bool = False) -> np.ndarray:
         """The (n,) half-widths covering ``coverage`` of the samples (see the class docstring)."""
         c = self._check_coverage(coverage)
@@ -295,3 +365,28 @@ class ErrorSamples:
         ref = np.where(ref > 0, ref, 1.0)
         s = np.max(a / ref, axis=1)  # smallest scale that holds each sample
         return np.quantile(s, c, method="inverted_cdf") * np.where(a.max(axis=0) > 0, ref, 0.0)
+
+
+def _conformal_rank(N: int, alpha: float) -> int:
+    """The rank (1-based) of split conformal's threshold among N scores: ceil((N + 1)(1 - alpha))."""
+    return int(math.ceil((N + 1) * (1.0 - alpha) - 1e-12))
+
+
+def _pac_rank(N: int, alpha: float, delta: float) -> int:
+    """The smallest rank k (1-based) with P(Binomial(N, 1 - alpha) <= k - 1) >= 1 - delta; N + 1
+    when none is (the coverage of the k-th smallest of N scores is Beta(k, N - k + 1))."""
+    ks = np.arange(1, N + 1)
+    ok = stats.binom.cdf(ks - 1, N, 1.0 - alpha) >= 1.0 - delta
+    return int(ks[np.argmax(ok)]) if ok.any() else N + 1
+
+
+def _statement(alpha: float, delta, joint: bool, n: int) -> str:
+    what = "the whole box" if joint or n == 1 else "each component's interval (the box: >= 1 - n alpha)"
+    if delta is None:
+        head = (f"Split conformal: {what} contains a new error with probability >= {1 - alpha:g}, marginally "
+                "over the calibration set")
+    else:
+        head = (f"PAC: with probability >= {1 - delta:g} over the calibration set, {what} covers at least "
+                f"{1 - alpha:g} of the error distribution")
+    return (head + ", for errors drawn exchangeably from the distribution the samples came from; it says "
+            "nothing about conditions the data did not cover.")
