@@ -18,7 +18,7 @@ PACKAGE = "rovercore"
 
 # Layers, lowest first (docs/architecture.md). A module may import modules of its own layer or
 # lower ones; bounds (1a) sits below controllers (1b), so bounds never imports controllers.
-CORE = {"_util", "grid", "interval", "perception", "dynamics", "systems", "failure_sets", "value", "programs",
+CORE = {"_util", "grid", "interval", "perception", "state_error", "dynamics", "systems", "failure_sets", "value", "programs",
         "parallel", "replay"}
 LAYER_RANK = {"core": 0, "bounds": 1, "controllers": 2, "verification": 3, "falsify": 4, "cases": 5,
               "cli": 6}

@@ -5,6 +5,10 @@
   time since the error was last reset (e.g. dead reckoning since the last position fix).
 * any callable ``bound(t) -> (n,)`` (written in JAX if it is to be traced).
 * ``ErrorSamples(errors)``: observed errors (N, n); ``bound(coverage)`` gives a box.
+* a state-dependent bound ebar(x, t) (``rovercore.state_error``): taken as it is. Where a
+  consumer needs one box, ``error_bound`` / ``error_sup`` give its sup over the bound's whole
+  domain and ``error_inf`` its inf there (sound both ways, only loose); control sets and
+  falsifiers use the bound state by state.
 
 Every bound is evaluated with ``error_bound(error, t)`` and is validated: finite and
 non-negative.
@@ -148,6 +152,8 @@ def as_error(error):
     CallableError, anything else (an (n,) array of half-widths) as a BoxError."""
     if isinstance(error, (BoxError, GrowingBoxError, CallableError)):
         return error
+    if getattr(error, "state_dependent", False):
+        return error  # rovercore.state_error: a bound of the true state as well as t
     if isinstance(error, ErrorSamples):
         raise TypeError("ErrorSamples are data, not a bound: use samples.bound(coverage) to get a BoxError")
     if callable(error):
@@ -159,14 +165,18 @@ def error_bound(error, t, n: int | None = None) -> np.ndarray:
     """Concrete ebar(t) (n,) float64 at forward time t (s), in state units, validated (finite,
     >= 0, and of length ``n`` when given)."""
     e = as_error(error)
-    b = np.atleast_1d(np.asarray(e(t), dtype=float))
+    return _validated(e(t), n, f"at t={t}")
+
+
+def _validated(b, n: int | None, when: str) -> np.ndarray:
+    b = np.atleast_1d(np.asarray(b, dtype=float))
     if n is not None and b.shape != (n,):
-        raise ValueError(f"the error bound at t={t} has shape {b.shape}; the state has {n} components, "
+        raise ValueError(f"the error bound {when} has shape {b.shape}; the state has {n} components, "
                          f"so give one half-width per component (0 where the state is perceived exactly)")
     if not np.all(np.isfinite(b)):
-        raise ValueError(f"the error bound at t={t} is not finite: {b.tolist()}")
+        raise ValueError(f"the error bound {when} is not finite: {b.tolist()}")
     if np.any(b < 0):
-        raise ValueError(f"the error bound at t={t} is negative: {b.tolist()}; half-widths must be >= 0")
+        raise ValueError(f"the error bound {when} is negative: {b.tolist()}; half-widths must be >= 0")
     return b
 
 
@@ -207,6 +217,9 @@ def error_sup(error, t0, t1, n: int | None = None) -> np.ndarray:
     state units (exact for BoxError and GrowingBoxError; the interval inclusion of a callable)."""
     t0, t1 = _interval_check(t0, t1)
     e = as_error(error)
+    if getattr(e, "state_dependent", False):
+        # the sup over the bound's whole domain: a box that holds at every state
+        return _validated(e.global_sup(t0, t1), n, f"over [{t0}, {t1}]")
     end = error_bound(e, t1, n)  # validates shape, finiteness and sign
     if isinstance(e, BoxError) or isinstance(e, GrowingBoxError):
         return end  # constant or nondecreasing in t
@@ -223,6 +236,9 @@ def error_inf(error, t0, t1, n: int | None = None) -> np.ndarray:
     instant of it."""
     t0, t1 = _interval_check(t0, t1)
     e = as_error(error)
+    if getattr(e, "state_dependent", False):
+        # the inf over the bound's whole domain: an error inside it is admissible at every state
+        return np.clip(_validated(e.global_inf(t0, t1), n, f"over [{t0}, {t1}]"), 0.0, None)
     start = error_bound(e, t0, n)
     if isinstance(e, BoxError) or isinstance(e, GrowingBoxError):
         return start  # constant or nondecreasing in t
