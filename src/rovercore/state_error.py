@@ -313,10 +313,11 @@ class GridError:
         k0, k1, w = self._time_weights(t)
         out = []
         for j in range(self.n):
-            a = self.grid.interpolate(self.values[k0][..., j], x)
-            b = self.grid.interpolate(self.values[k1][..., j], x)
+            a = self.grid.interpolate(self.values[k0][..., j], x, out_of_bounds="nan")
+            b = self.grid.interpolate(self.values[k1][..., j], x, out_of_bounds="nan")
             out.append((1.0 - w) * a + w * b)
-        return jnp.where(inside, jnp.maximum(jnp.stack(out).astype(x.dtype), 0.0), 0.0)
+        v = jnp.nan_to_num(jnp.stack(out).astype(x.dtype), nan=0.0)  # NaN only outside, masked below
+        return jnp.where(inside, jnp.maximum(v, 0.0), 0.0)
 
     def _node_ranges(self, lo, hi):
         """Per axis, the first and last node index (B,) of the cells the boxes touch."""
