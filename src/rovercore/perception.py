@@ -4,7 +4,10 @@
 * ``GrowingBoxError(rate, start=0.0)``: ebar(t) = rate * max(t - start, 0), t the
   time since the error was last reset (e.g. dead reckoning since the last position fix).
 * any callable ``bound(t) -> (n,)`` (written in JAX if it is to be traced).
-* ``ErrorSamples(errors)``: observed errors (N, n); ``bound(coverage)`` gives a box.
+* ``ErrorSamples(errors, states=None)``: observed errors (N, n), optionally with the true states
+  (N, n); ``bound(coverage)`` gives a box, ``calibrated(alpha, delta)`` a box with a
+  finite-sample guarantee, and with ``regions`` a ``state_error.RegionError`` calibrated per
+  region of the true states.
 * a state-dependent bound ebar(x, t) (``rovercore.state_error``): taken as it is. Where a
   consumer needs one box, ``error_bound`` / ``error_sup`` give its sup over the bound's whole
   domain and ``error_inf`` its inf there (sound both ways, only loose); control sets and
@@ -256,7 +259,7 @@ def describe_error(error) -> dict:
 
 @dataclass(frozen=True)
 class ErrorSamples:
-    """Observed perception errors e = x_hat - x, shape (N, n).
+    """Observed perception errors e = x_hat - x, shape (N, n), optionally with the true states.
 
     ``bound(coverage)`` is the *componentwise* coverage quantile of |e|: for each
     component i the smallest b_i with P(|e_i| <= b_i) >= coverage (the empirical
@@ -265,11 +268,22 @@ class ErrorSamples:
     the smallest scaling s of a reference box r (the componentwise maxima of |e|) such
     that at least ``coverage`` of the samples satisfy |e_i| <= s r_i for all i at once.
     Both describe these samples only; ``calibrated(alpha, delta)`` gives a box with a
-    finite-sample guarantee about the next error (split conformal or PAC).
+    finite-sample guarantee about the next error (split conformal or PAC), and with
+    ``regions`` a state-dependent bound calibrated region by region of the true states.
+
+    Attributes:
+        errors: (N, n) errors in state units (m, rad, ...).
+        names: optional names of the n error components.
+        states: None, or (N, n) the true state x at which each error was observed (the same
+            components and units as the verification's state: a state-dependent bound
+            ebar(x) is a function of it).
+        state_names: optional names of the n state components.
     """
 
     errors: np.ndarray
     names: tuple[str, ...] = field(default=())
+    states: np.ndarray | None = None
+    state_names: tuple[str, ...] = field(default=())
 
     def __post_init__(self):
         e = np.asarray(self.errors, dtype=float)
@@ -281,6 +295,23 @@ class ErrorSamples:
             rows = np.where(~np.all(np.isfinite(e), axis=1))[0]
             raise ValueError(f"errors contain non-finite values in rows {rows[:10].tolist()}; remove or fix them")
         object.__setattr__(self, "errors", e)
+        if self.states is not None:
+            x = np.asarray(self.states, dtype=float)
+            if x.ndim == 1:
+                x = x[:, None]
+            if x.shape != e.shape:
+                raise ValueError(f"states must be (N, n) = {e.shape}, one true state per error with as many "
+                                 f"components as the error (the verification's state), got shape {x.shape}")
+            if not np.all(np.isfinite(x)):
+                rows = np.where(~np.all(np.isfinite(x), axis=1))[0]
+                raise ValueError(f"states contain non-finite values in rows {rows[:10].tolist()}; remove or fix them")
+            object.__setattr__(self, "states", x)
+        elif self.state_names:
+            raise ValueError("state_names given without states: pass the true states (N, n) as well")
+        if self.state_names and len(self.state_names) != e.shape[1]:
+            raise ValueError(f"state_names must name the {e.shape[1]} state components, got {list(self.state_names)}")
+        object.__setattr__(self, "names", tuple(self.names))
+        object.__setattr__(self, "state_names", tuple(self.state_names))
 
     @property
     def n(self) -> int:
@@ -288,23 +319,37 @@ class ErrorSamples:
         return self.errors.shape[1]
 
     @classmethod
-    def from_csv(cls, path, columns: Sequence[str], scale: Sequence[float] | None = None) -> "ErrorSamples":
-        """Read the named columns of a CSV file (optionally multiplied by ``scale``, e.g. deg -> rad)."""
+    def from_csv(cls, path, columns: Sequence[str], scale: Sequence[float] | None = None,
+                 state_columns: Sequence[str] | None = None,
+                 state_scale: Sequence[float] | None = None) -> "ErrorSamples":
+        """Read the named error columns of a CSV file (optionally multiplied by ``scale``, e.g.
+        deg -> rad), and with ``state_columns`` (as many as ``columns``, in the same state order)
+        the true states, multiplied by ``state_scale`` when given."""
+        state_columns = list(state_columns or [])
+        if state_columns and len(state_columns) != len(columns):
+            raise ValueError(f"state_columns must name one true-state column per error column ({len(columns)}), got "
+                             f"{state_columns}")
         with open(path, newline="") as fh:
             reader = csv.DictReader(fh)
-            missing = [c for c in columns if c not in (reader.fieldnames or [])]
+            missing = [c for c in list(columns) + state_columns if c not in (reader.fieldnames or [])]
             if missing:
                 raise ValueError(f"{path}: no column(s) {missing}; the file has {reader.fieldnames}")
             rows = []
             for k, row in enumerate(reader):
                 try:
-                    rows.append([float(row[c]) for c in columns])
+                    rows.append([float(row[c]) for c in list(columns) + state_columns])
                 except ValueError as exc:
                     raise ValueError(f"{path}, data row {k + 1}: {exc}") from exc
-        e = np.asarray(rows, dtype=float).reshape(-1, len(columns))
+        data = np.asarray(rows, dtype=float).reshape(-1, len(columns) + len(state_columns))
+        e = data[:, :len(columns)]
         if scale is not None:
             e = e * np.asarray(scale, dtype=float)
-        return cls(e, tuple(columns))
+        if not state_columns:
+            return cls(e, tuple(columns))
+        x = data[:, len(columns):]
+        if state_scale is not None:
+            x = x * np.asarray(state_scale, dtype=float)
+        return cls(e, tuple(columns), states=x, state_names=tuple(state_columns))
 
     def _check_coverage(self, coverage: float) -> float:
         c = float(coverage)
@@ -313,8 +358,10 @@ class ErrorSamples:
         return c
 
     def calibrated(self, alpha: float, delta: float | None = None, *, joint: bool = False,
-                   reference=None) -> BoxError:
-        """A box with a finite-sample guarantee, as a BoxError whose ``guarantee`` says which.
+                   reference=None, regions=None, fallback: str = "global"):
+        """A box with a finite-sample guarantee, as a BoxError whose ``guarantee`` says which;
+        with ``regions``, a state-dependent bound (``state_error.RegionError``) calibrated region
+        by region.
 
         The samples are assumed exchangeable (e.g. i.i.d.) draws from the error distribution
         the guarantee is about; it says nothing about conditions the data did not cover.
@@ -334,6 +381,21 @@ class ErrorSamples:
         ``reference`` and fixed before looking at these samples (default: ones, i.e. a cube),
         and the guarantee holds for the whole box s r at once.
 
+        ``regions``: a partition of the true states (needs ``states``), given as
+        ``(components, edges)`` or ``{"components": ..., "edges": ...}`` with ``edges[k]`` the
+        increasing interior edges of state component ``components[k]`` (the outer bins are
+        unbounded; a state on an edge belongs to the bin above it, as in ``RegionError``). Each
+        region is calibrated on its own samples with the same alpha, delta, joint and reference,
+        so its guarantee is *conditional on the true state lying in that region* (split
+        conformal per region is Mondrian conformal prediction; PAC per region holds given the
+        region's sample count, each region with probability >= 1 - delta, all R regions at once
+        with probability >= 1 - R delta by the union bound). A region with too few samples for
+        the rank (none, or fewer than the threshold needs) gets, with ``fallback="global"``, the
+        box calibrated on all samples at the same alpha and delta, recorded as such (its
+        guarantee is the global, marginal one, not conditional on the region), and with
+        ``fallback="error"`` a ValueError. The ``guarantee`` JSON lists every region: its state
+        bounds, n, rank, box, source and statement.
+
         ValueError when N is too small for the asked alpha (and delta): the threshold would be
         beyond the largest sample, so no finite box has the guarantee.
         """
@@ -342,34 +404,83 @@ class ErrorSamples:
             raise ValueError(f"alpha must be in (0, 1), got {alpha}")
         if delta is not None and not (0.0 < float(delta) < 1.0):
             raise ValueError(f"delta must be in (0, 1) (or None for split conformal), got {delta}")
-        N = self.errors.shape[0]
-        k = _conformal_rank(N, a) if delta is None else _pac_rank(N, a, float(delta))
-        if k > N:
-            need = "split conformal needs N >= ceil(1/alpha) - 1" if delta is None else \
-                "the PAC bound needs N with (1 - alpha)^N <= delta at least"
-            raise ValueError(f"{N} samples are too few for alpha = {a}" + ("" if delta is None else
-                             f", delta = {delta}") + f": the threshold would be sample {k} of {N} ({need}); "
-                             "collect more errors or ask for a larger alpha")
-        scores = np.abs(self.errors)
+        r = None
         if joint:
             r = np.ones(self.n) if reference is None else _vector(reference, "reference")
             if r.shape != (self.n,) or np.any(r <= 0):
                 raise ValueError(f"reference must be {self.n} positive half-widths, got {np.asarray(reference)}")
-            s = np.sort(np.max(scores / r, axis=1))[k - 1]
-            half = s * r
-        else:
-            half = np.sort(scores, axis=0)[k - 1]
+        if regions is not None:
+            return self._calibrated_regions(a, delta, r, regions, fallback)
+        half, k = _calibrate(np.abs(self.errors), a, delta, r)
+        guarantee = _guarantee_json(a, delta, r, self.n, len(self.errors), k)
+        return BoxError(_up32(half), guarantee=json.dumps(guarantee, sort_keys=True))
+
+    def _calibrated_regions(self, a: float, delta, r, regions, fallback: str):
+        """``calibrated`` with a partition of the states: a RegionError (see ``calibrated``)."""
+        # deferred: state_error imports dynamics, which imports this module
+        from .state_error import RegionError
+
+        if fallback not in ("global", "error"):
+            raise ValueError(f"fallback must be 'global' or 'error', got {fallback!r}")
+        if self.states is None:
+            raise ValueError("calibration per region needs the true states: ErrorSamples(errors, states=...) or "
+                             "from_csv(..., state_columns=...)")
+        comps, edges = _partition(regions, self.n)
+        probe = RegionError(comps, edges, np.zeros(tuple(len(e) + 1 for e in edges) + (self.n,)))
+        idx = np.stack(probe.region_of(self.states), axis=-1)  # (N, k) bin per sample
+        scores = np.abs(self.errors)
+        N = len(scores)
+        global_box = None
+        try:
+            half, k = _calibrate(scores, a, delta, r)
+            global_box = _up32(half)
+            global_g = _guarantee_json(a, delta, r, self.n, N, k)
+        except ValueError as exc:
+            global_g = {"refused": str(exc)}
+        shape = tuple(len(e) + 1 for e in edges)
+        boxes = np.zeros(shape + (self.n,), np.float32)
+        names = self.state_names or tuple(f"x{c}" for c in range(self.n))
+        listing = []
+        for cell in np.ndindex(*shape):
+            inside = np.all(idx == np.asarray(cell), axis=1)
+            n_r = int(inside.sum())
+            bounds = {names[c]: [-math.inf if j == 0 else e[j - 1], math.inf if j == len(e) else e[j]]
+                      for c, e, j in zip(comps, edges, cell)}
+            entry = {"index": list(cell), "state_bounds": {k_: [_json_float(v) for v in b]
+                                                          for k_, b in bounds.items()},
+                     "n_samples": n_r}
+            try:
+                half, k = _calibrate(scores[inside], a, delta, r)
+            except ValueError as exc:
+                where = " and ".join(f"{lo_} <= {nm} < {hi_}" for nm, (lo_, hi_) in bounds.items())
+                if fallback == "error":
+                    raise ValueError(f"region {list(cell)} ({where}) has {n_r} samples: {exc}. Collect more errors "
+                                     "there, merge regions (fewer edges), or pass fallback='global'") from exc
+                if global_box is None:
+                    raise ValueError(f"region {list(cell)} ({where}) has {n_r} samples, too few, and the global "
+                                     f"fallback is refused too: {global_g['refused']}") from exc
+                boxes[cell] = global_box
+                entry.update({"source": "global fallback", "rank": None, "box": global_box.tolist(),
+                              "statement": ("Too few samples in this region for the rank: its box is the box "
+                                            "calibrated on all samples at the same alpha and delta, whose guarantee "
+                                            "is the global (marginal over all states) one below, not conditional on "
+                                            "this region.")})
+            else:
+                boxes[cell] = _up32(half)
+                entry.update({"source": "region", "rank": int(k), "box": boxes[cell].tolist(),
+                              "statement": _statement(a, delta, r is not None, self.n, region=True)})
+            listing.append(entry)
         guarantee = {
-            "method": "split conformal" if delta is None else "PAC (binomial tail)",
-            "alpha": a, "delta": None if delta is None else float(delta), "n_samples": int(N), "rank": int(k),
-            "box": "joint (scaled reference box)" if joint else "componentwise",
-            "reference": np.asarray(r).tolist() if joint else None,
-            "statement": _statement(a, delta, joint, self.n),
+            "method": ("split conformal" if delta is None else "PAC (binomial tail)") + " per region",
+            "alpha": a, "delta": None if delta is None else float(delta), "n_samples": int(N),
+            "box": "joint (scaled reference box)" if r is not None else "componentwise",
+            "reference": None if r is None else np.asarray(r).tolist(),
+            "partition": {"components": list(comps), "edges": [list(e) for e in edges], "state_names": list(names),
+                          "rule": "a state on an edge belongs to the bin above it; the outer bins are unbounded"},
+            "fallback": fallback, "regions": listing, "global": global_g,
+            "statement": _region_statement(a, delta, int(np.prod(shape))),
         }
-        # the box is stored in float32: round up, never below the threshold sample
-        half32 = np.asarray(half, np.float32)
-        half32 = np.where(half32.astype(float) < half, np.nextafter(half32, np.float32(np.inf)), half32)
-        return BoxError(half32, guarantee=json.dumps(guarantee, sort_keys=True))
+        return RegionError(comps, edges, boxes, guarantee=json.dumps(guarantee, sort_keys=True))
 
     def bound(self, coverage: float, joint: bool = False) -> np.ndarray:
         """The (n,) half-widths covering ``coverage`` of the samples (see the class docstring)."""
@@ -396,13 +507,87 @@ def _pac_rank(N: int, alpha: float, delta: float) -> int:
     return int(ks[np.argmax(ok)]) if ok.any() else N + 1
 
 
-def _statement(alpha: float, delta, joint: bool, n: int) -> str:
+def _calibrate(scores: np.ndarray, alpha: float, delta, reference) -> tuple[np.ndarray, int]:
+    """(half-widths (n,) float64, rank k) of the calibrated box of the |e| scores (N, n);
+    ValueError when N is too small for the rank."""
+    N = scores.shape[0]
+    k = _conformal_rank(N, alpha) if delta is None else _pac_rank(N, alpha, float(delta))
+    if k > N or N == 0:
+        need = "split conformal needs N >= ceil(1/alpha) - 1" if delta is None else \
+            "the PAC bound needs N with (1 - alpha)^N <= delta at least"
+        raise ValueError(f"{N} samples are too few for alpha = {alpha}" + ("" if delta is None else
+                         f", delta = {delta}") + f": the threshold would be sample {k} of {N} ({need}); "
+                         "collect more errors or ask for a larger alpha")
+    if reference is not None:
+        s = np.sort(np.max(scores / reference, axis=1))[k - 1]
+        return s * reference, k
+    return np.sort(scores, axis=0)[k - 1], k
+
+
+def _up32(half: np.ndarray) -> np.ndarray:
+    """The half-widths in float32, rounded up: never below the threshold sample."""
+    half32 = np.asarray(half, np.float32)
+    return np.where(half32.astype(float) < half, np.nextafter(half32, np.float32(np.inf)), half32)
+
+
+def _json_float(v: float):
+    """A float for JSON: infinities as the strings "-inf" / "inf" (JSON has no infinity)."""
+    return v if math.isfinite(v) else ("inf" if v > 0 else "-inf")
+
+
+def _guarantee_json(alpha: float, delta, reference, n: int, N: int, k: int) -> dict:
+    return {"method": "split conformal" if delta is None else "PAC (binomial tail)",
+            "alpha": alpha, "delta": None if delta is None else float(delta), "n_samples": int(N), "rank": int(k),
+            "box": "joint (scaled reference box)" if reference is not None else "componentwise",
+            "reference": None if reference is None else np.asarray(reference).tolist(),
+            "statement": _statement(alpha, delta, reference is not None, n)}
+
+
+def _partition(regions, n: int):
+    """(components, edges) of a partition given as a pair or a dict, checked against n."""
+    if isinstance(regions, dict):
+        if set(regions) != {"components", "edges"}:
+            raise ValueError(f"regions as a dict needs exactly the keys 'components' and 'edges', got {sorted(regions)}")
+        comps, edges = regions["components"], regions["edges"]
+    else:
+        try:
+            comps, edges = regions
+        except (TypeError, ValueError):
+            raise ValueError("regions must be (components, edges) or {'components': ..., 'edges': ...}, e.g. "
+                             "((0,), [(-8.0, 8.0)])") from None
+    comps = tuple(int(c) for c in np.atleast_1d(comps))
+    if any(c < 0 or c >= n for c in comps):
+        raise ValueError(f"regions: components {comps} must index the {n} state components")
+    edges = [tuple(map(float, np.atleast_1d(np.asarray(e, float)))) for e in edges]
+    if len(edges) != len(comps):
+        raise ValueError(f"regions: one list of edges per component, got {len(comps)} components and {len(edges)} "
+                         "edge lists")
+    return comps, edges
+
+
+def _statement(alpha: float, delta, joint: bool, n: int, region: bool = False) -> str:
     what = "the whole box" if joint or n == 1 else "each component's interval (the box: >= 1 - n alpha)"
+    given = " given that the true state lies in this region" if region else ""
     if delta is None:
-        head = (f"Split conformal: {what} contains a new error with probability >= {1 - alpha:g}, marginally "
+        head = (f"Split conformal: {what} contains a new error{given} with probability >= {1 - alpha:g}, marginally "
                 "over the calibration set")
     else:
         head = (f"PAC: with probability >= {1 - delta:g} over the calibration set, {what} covers at least "
-                f"{1 - alpha:g} of the error distribution")
+                f"{1 - alpha:g} of the error distribution{given}")
     return (head + ", for errors drawn exchangeably from the distribution the samples came from; it says "
             "nothing about conditions the data did not cover.")
+
+
+def _region_statement(alpha: float, delta, n_regions: int) -> str:
+    if delta is None:
+        per = (f"in each region calibrated on its own samples, a new error at a true state in that region lies in the "
+               f"region's box with probability >= {1 - alpha:g} (split conformal per region, marginally over the "
+               "calibration set)")
+    else:
+        per = (f"in each region calibrated on its own samples, with probability >= {1 - delta:g} over the calibration "
+               f"set the region's box covers at least {1 - alpha:g} of the errors at true states in that region; "
+               f"all {n_regions} regions at once with probability >= {max(0.0, 1 - n_regions * delta):g} (union bound)")
+    return ("Per region of the true state: " + per + ". A region marked 'global fallback' carries the global box and "
+            "its marginal guarantee instead. This is a statement about errors drawn exchangeably from the "
+            "distribution the samples came from, with the true state distributed as in the data; it says nothing "
+            "about conditions the data did not cover.")
