@@ -23,7 +23,8 @@ CORE = {"_util", "grid", "interval", "perception", "state_error", "dynamics", "s
 LAYER_RANK = {"core": 0, "bounds": 1, "controllers": 2, "verification": 3, "falsify": 4, "cases": 5,
               "cli": 6}
 LAYER_OF_TOP = {"hj": "core", "bounds": "bounds", "controllers": "controllers", "closed_loop": "verification",
-                "verification": "verification", "rollout": "verification", "falsify": "falsify",
+                "verification": "verification", "rollout": "verification", "sampled_data": "verification",
+                "falsify": "falsify",
                 "cases": "cases", "cli": "cli", **{name: "core" for name in CORE}}
 
 # Third-party packages that may be imported inside a function: heavy, optional, or both.
