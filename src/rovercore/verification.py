@@ -29,6 +29,7 @@ from .grid import Grid
 from .hj.solve import FailureBoundary, SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset
 from . import rollout
+from . import sampled_data
 
 __all__ = ["Verification", "verify", "max_safe_scale", "load", "failure_on_grid", "outside_failure",
            "OUTSIDE_RULES"]
@@ -355,7 +356,7 @@ def _hamiltonian(dynamics, controller, error, grid, T, set_times, method):
 def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=None,
            accuracy: str = "very_high", method: str = "auto", control_set_times=None,
            control_set: ControlSet | None = None, saved_slices: int = 21, max_principle: bool = False,
-           outside: str = "failure", progress: bool = True) -> Verification:
+           outside: str = "failure", progress: bool = True, controller_period=None) -> Verification:
     """Verify a fixed controller under perception error; see the module docstring.
 
     Args:
@@ -382,11 +383,19 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
             the loop can flow out). "exit": leaving ends the run safely, for problems
             whose own rule says so; the boundary is extrapolated and nothing outside the
             grid is modelled. See docs/concepts/domain.md.
+        controller_period: Delta (s), or None for the continuous loop: the controller samples
+            x_hat = x(t_k) + e_k every Delta and holds its control (zero-order hold). The
+            continuous loop is then verified under the error inflated by the drift over one
+            period (``sampled_data.SampledDataError``): conservative, the model named in the
+            answer (docs/concepts/sampled_data.md); ``problem["controller_period"]`` is Delta.
     """
     t0 = time.perf_counter()
     T = _check_horizon(horizon)
     check_outside(outside)
     fwd = _forward_times(times, T)
+    base_error = error
+    if controller_period is not None:  # the sampled loop is the continuous one under the inflated error
+        error = sampled_data.SampledDataError(error, dynamics, controller_period, grid, T)
     error_bound(error, 0.0, grid.ndim)  # validates shape, finiteness, sign
     error_bound(error, T, grid.ndim)
     l = failure_on_grid(failure, grid)
@@ -424,9 +433,12 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
         "control_set": None if cs is None else cs.describe(), "seconds": time.perf_counter() - t0,
         "stability": stability,
     }
+    if controller_period is not None:
+        exact, desc = False, sampled_data.label(desc, error, rule)
     return Verification(vf, T, bool(exact), desc, cs,
-                        problem={"dynamics": dynamics, "controller": controller, "error": error,
-                                 "failure": failure, "l": l, "accuracy": accuracy})
+                        problem={"dynamics": dynamics, "controller": controller, "error": base_error,
+                                 "failure": failure, "l": l, "accuracy": accuracy,
+                                 "controller_period": None if controller_period is None else error.period})
 
 
 def _outside_rule(outside, dynamics, grid, l, fwd_times, cs, controller, error, T):
