@@ -24,6 +24,7 @@ LAYER_RANK = {"core": 0, "bounds": 1, "controllers": 2, "verification": 3, "fals
               "cli": 6}
 LAYER_OF_TOP = {"hj": "core", "bounds": "bounds", "controllers": "controllers", "closed_loop": "verification",
                 "verification": "verification", "rollout": "verification", "sampled_data": "verification",
+                "refinement": "verification",
                 "falsify": "falsify",
                 "cases": "cases", "cli": "cli", **{name: "core" for name in CORE}}
 

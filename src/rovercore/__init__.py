@@ -16,6 +16,7 @@ from . import falsify as falsify
 from . import hj as hj
 from . import parallel as parallel
 from . import perception as perception
+from . import refinement as refinement
 from . import replay as replay
 from . import rollout as rollout
 from . import systems as systems
@@ -38,6 +39,8 @@ from .hj import solve as solve
 from .perception import BoxError as BoxError
 from .perception import ErrorSamples as ErrorSamples
 from .perception import GrowingBoxError as GrowingBoxError
+from .refinement import Refinement as Refinement
+from .refinement import refine as refine
 from .value import ValueFunction as ValueFunction
 from .verification import Verification as Verification
 from .verification import load as load
@@ -57,9 +60,11 @@ __all__ = [
     "TableBounds", "RangeBounds",
     # control sets, verification, the solver
     "ControlSet", "control_set", "verify", "max_safe_scale", "load", "Verification",
+    # three-valued verdicts by grid refinement
+    "refine", "Refinement",
     "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
     # subpackages and modules
     "bounds", "controllers", "dynamics", "failure_sets", "falsify", "hj", "parallel", "perception",
-    "replay", "rollout", "systems", "value", "verification",
+    "refinement", "replay", "rollout", "systems", "value", "verification",
     "__version__",
 ]
