@@ -15,6 +15,19 @@ The closed loop every rollout and falsifier simulates (docs/concepts/closed_loop
 built here: ``piece_schedule`` (the pieces of the horizon), ``admissible_bounds`` (the
 error bound admissible over every instant of each piece) and ``loop_step`` (one RK4 step
 per piece with the control re-evaluated at every stage, the dynamics at forward time).
+
+Two variants of that loop share it (docs/guide/falsify.md, "State-dependent bounds and the
+zero-order hold"):
+
+* a state-dependent bound ebar(x, t) (``rovercore.state_error``, x the true state): the
+  error held over a piece is w_k * b_k, w_k in [-1, 1]^n, b_k chosen along the trajectory
+  by ``held_error`` (ebar at the piece's start, its predicted end and midpoint, shrunk by
+  ``STATE_BOUND_SHRINK``) so that it rarely leaves ebar(x(s), s) during the piece; the
+  replay checks that it does not;
+* the sampled-data loop (``controller_period`` Δ s, ``check_controller_period``): the
+  controller samples x_hat = x(t_k) + e_k at t_k = k Δ and holds u over [t_k, t_k + Δ)
+  (``zoh_step``: RK4 substeps under the held u); the error belongs to the sampling
+  instant, |e_k| <= ebar(x(t_k), t_k) (``sample_bounds`` for bounds of t only).
 """
 
 from __future__ import annotations
@@ -30,7 +43,13 @@ from .hj.hamiltonian import Hamiltonian
 from .perception import as_error, error_bound, error_inf
 
 __all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4", "PieceSchedule", "piece_schedule",
-           "admissible_bounds", "loop_step", "disturbance_count", "zero_disturbance"]
+           "admissible_bounds", "loop_step", "disturbance_count", "zero_disturbance", "check_controller_period",
+           "loop_pieces", "sample_bounds", "zoh_step", "held_error", "STATE_BOUND_SHRINK"]
+
+STATE_BOUND_SHRINK = 0.95
+"""The factor on a state-dependent bound's value that ``held_error`` holds an error within:
+the margin that keeps |e_k| <= ebar(x(s), s) at the replay's float64 states between the
+instants the falsifier's float32 loop looked at (dimensionless, in (0, 1])."""
 
 
 def rk4(f, x, dt):
@@ -97,6 +116,104 @@ def admissible_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
     b32 = b.astype(np.float32)
     # round toward 0 where float32 rounding went up: the signal must stay inside the float64 bound
     return np.where(b32.astype(np.float64) > b, np.nextafter(b32, np.float32(0)), b32)
+
+
+def check_controller_period(controller_period) -> float | None:
+    """``controller_period`` (s) as a float, None for the continuous loop; a ValueError
+    unless it is None or finite and > 0."""
+    if controller_period is None:
+        return None
+    try:
+        p = float(controller_period)
+    except (TypeError, ValueError):
+        raise ValueError(f"controller_period must be None (the continuous loop) or a period in s, got "
+                         f"{controller_period!r}") from None
+    if not np.isfinite(p) or p <= 0:
+        raise ValueError(f"controller_period must be finite and > 0 s (the controller's sampling period), got "
+                         f"{controller_period!r}; pass None for the continuous loop")
+    return p
+
+
+def loop_pieces(horizon: float, dt: float, controller_period=None) -> tuple[PieceSchedule, int | None]:
+    """(schedule, substeps) of the loop over [0, horizon] (s).
+
+    Continuous (``controller_period`` None): the pieces of ``piece_schedule(horizon, dt)``,
+    one ``loop_step`` each; substeps None. Sampled-data (period Δ s): pieces of length Δ
+    (``piece_schedule(horizon, Δ)``: the last piece ends at the horizon and is shorter when
+    Δ does not divide it), each integrated with ``substeps`` = ceil(Δ / dt) RK4 substeps
+    (of length h / substeps) under the held control: ``dt`` is then the integration step."""
+    p = check_controller_period(controller_period)
+    if p is None:
+        return piece_schedule(horizon, dt), None
+    if not (np.isfinite(float(dt)) and float(dt) > 0):
+        raise ValueError(f"dt must be finite and > 0, got {dt}")
+    return piece_schedule(horizon, p), max(1, int(np.ceil(p / float(dt) * (1.0 - 1e-9))))
+
+
+def sample_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
+    """The half-widths (K, n), float32, an error sampled at t_k (the zero-order hold's
+    sampling instants, the pieces' starts) may use: ``perception.error_bound`` at t_k,
+    rounded down to float32. For a state-dependent bound this is its global sup (an upper
+    bound for sizing; ``held_error`` gives the state's own)."""
+    err = as_error(error)
+    if err.time_invariant:
+        b = np.broadcast_to(error_bound(err, 0.0, n), (schedule.K, n))
+    else:
+        b = np.stack([error_bound(err, t, n) for t in schedule.starts])
+    b32 = b.astype(np.float32)
+    return np.where(b32.astype(np.float64) > b, np.nextafter(b32, np.float32(0)), b32)
+
+
+def zoh_step(dynamics: "ControlAffineDynamics", control: Callable, x, t, h, e, d=None, substeps: int = 1,
+             failure: Callable | None = None):
+    """x(t + h) from x (n,) under the zero-order hold: u = control(x + e) (m,) sampled once at
+    t and held, ``substeps`` classical RK4 steps of x' = f0(x, s) + G(x, s) u + Gd(x, s) d
+    (stages at their forward times s, in s). With ``failure``: (x(t + h), min of l over the
+    substeps' ends), so a collision between two samples counts. Traceable."""
+    args = dynamics._args()
+    u = control(x + e)
+    hs = h / substeps
+
+    def f(y, s):
+        out = dynamics.f0(y, s, *args) + dynamics.G(y, s, *args) @ u
+        if d is not None and dynamics.Gd is not None:
+            out = out + dynamics.Gd(y, s, *args) @ d
+        return out
+
+    def sub(carry, j):
+        y, m = carry
+        s = t + j * hs
+        k1 = f(y, s)
+        k2 = f(y + 0.5 * hs * k1, s + 0.5 * hs)
+        k3 = f(y + 0.5 * hs * k2, s + 0.5 * hs)
+        k4 = f(y + hs * k3, s + hs)
+        y = y + hs / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return (y, m if failure is None else jnp.fmin(m, failure(y))), None
+
+    m0 = jnp.asarray(jnp.inf, x.dtype)
+    (y, m), _ = jax.lax.scan(sub, (x, m0), jnp.arange(substeps))
+    return y if failure is None else (y, m)
+
+
+def held_error(dynamics: "ControlAffineDynamics", control: Callable, error, w, x, t, h, d=None, *,
+               zoh: bool = False, shrink: float = STATE_BOUND_SHRINK):
+    """The error e_k = w * b (n,) held over the piece [t, t + h] (s) from the state x (n,),
+    for a state-dependent bound ``error`` (its traceable ``at(x, t)``) and a direction
+    w (n,) in [-1, 1]^n. Traceable.
+
+    ``zoh`` (the sampled loop): the error is the sample's, b = shrink * ebar(x, t).
+    Continuous: the error is held while the state moves, so b = shrink * min of ebar at
+    (x, t), (x, t + h), the predicted end state (one ``loop_step`` with w * shrink times the
+    first two) at t + h and the midpoint of x and that end at t + h/2. This makes the held
+    error admissible at the replay's dense states in all but sharp bounds; the replay
+    (``rovercore.replay``) checks every substep and confirms nothing else."""
+    at = error.at
+    if zoh:
+        return w * (shrink * at(x, t))
+    b0 = jnp.minimum(at(x, t), at(x, t + h))
+    xp = loop_step(dynamics, control, x, t, h, w * (shrink * b0), d)
+    b = jnp.minimum(b0, jnp.minimum(at(xp, t + h), at(0.5 * (x + xp), t + 0.5 * h)))
+    return w * (shrink * b)
 
 
 def loop_step(dynamics: "ControlAffineDynamics", control: Callable, x, t, h, e, d=None):

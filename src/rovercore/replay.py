@@ -9,6 +9,13 @@ times) integrated in float64 with classical RK4 at two resolutions, l at every s
 and every e_k admissible on a dense sampling of its piece. A witness is confirmed only when
 the replay's min l + (the two resolutions' difference) <= -margin.
 
+With a state-dependent bound ebar(x, t) (``rovercore.state_error``) the admissibility of
+e_k is checked on the replay's own float64 trajectory: |e_k| <= ebar(x(s), s) at the piece's
+start and at every substep end. In the sampled-data loop (``controller_period`` Δ s) the
+replay integrates the same zero-order hold: u = clip(pi(x(t_k) + e_k)) sampled at
+t_k = k Δ and held over the piece (substeps of the held u); the error belongs to the sample,
+|e_k| <= ebar(x(t_k), t_k) (ebar(t_k) for a bound of t only).
+
 ``confirm_candidates`` and ``confirm_candidates_into`` replay the candidates (min l <= 0) of
 a batch of states, the step every falsifier and ``rollout.confirm`` share.
 """
@@ -23,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._util import pad_indices
-from .dynamics import PieceSchedule, disturbance_count, piece_schedule, zero_disturbance
+from .dynamics import PieceSchedule, check_controller_period, disturbance_count, loop_pieces, piece_schedule, \
+    zero_disturbance
 from .perception import as_error, error_bound
 from .programs import program
 
@@ -121,9 +129,65 @@ def _replay_program(dynamics, controller, failure, T, dt, substeps):
     return program("replay", (dynamics, controller, failure), (float(T), float(dt), int(substeps)), build)
 
 
+def _replay_program_general(dynamics, controller, failure, error, sched: PieceSchedule, substeps: int, zoh: bool):
+    """The replay of ``_replay_program`` for a state-dependent bound ``error`` (or None: a
+    bound of t only, checked outside) and/or the zero-order hold (``zoh``: u sampled at the
+    piece start and held), ``substeps`` per piece: (min l, min l over every second substep
+    end, admissible (bool): |e_k| <= error.at(y, s) at the piece starts and, continuous, at
+    every substep end). Float64, written apart from the falsifiers' loop."""
+    starts, lengths = sched.starts, sched.lengths
+    kd = disturbance_count(dynamics)
+    sd = error is not None
+
+    def build():
+        u_lo = lambda: jnp.asarray(dynamics.u_lo, jnp.float64)
+        u_hi = lambda: jnp.asarray(dynamics.u_hi, jnp.float64)
+        ctrl = lambda xh: jnp.clip(controller.one(xh), u_lo(), u_hi())
+
+        def within(e, y, s):
+            return jnp.all(jnp.abs(e) <= error.at(y, s)) if sd else jnp.asarray(True)
+
+        def one(x0, es, ds):
+            def piece(carry, inp):
+                x, m, m2, ok = carry
+                e, d, t0, h = inp
+                hs = h / substeps
+                ok = ok & within(e, x, t0)
+                u_held = ctrl(x + e)
+                rhs = (lambda y, s: dynamics(y, u_held, s, d if kd else None)) if zoh else \
+                    (lambda y, s: dynamics(y, ctrl(y + e), s, d if kd else None))
+
+                def sub(c, j):
+                    y, mm, mm2, okk = c
+                    s = t0 + j * hs
+                    k1 = rhs(y, s)
+                    k2 = rhs(y + 0.5 * hs * k1, s + 0.5 * hs)
+                    k3 = rhs(y + 0.5 * hs * k2, s + 0.5 * hs)
+                    k4 = rhs(y + hs * k3, s + hs)
+                    y = y + hs / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+                    ly = failure(y)
+                    if not zoh:  # the error is held while the state moves: admissible all along
+                        okk = okk & within(e, y, s + hs)
+                    return (y, jnp.fmin(mm, ly), jnp.where(j % 2 == 1, jnp.fmin(mm2, ly), mm2), okk), None
+
+                (x, m, m2, ok), _ = jax.lax.scan(sub, (x, m, m2, ok), jnp.arange(substeps))
+                return (x, m, m2, ok), None
+
+            l0 = failure(x0)
+            (_, m, m2, ok), _ = jax.lax.scan(piece, (x0, l0, l0, jnp.asarray(True)),
+                                             (es, ds, jnp.asarray(starts), jnp.asarray(lengths)))
+            return m, m2, ok
+
+        return jax.jit(jax.vmap(one))
+
+    objects = (dynamics, controller, failure) + ((error,) if sd else ())
+    settings = (float(sched.horizon), float(sched.dt), int(substeps), bool(zoh), sd)
+    return program("replay_general", objects, settings, build)
+
+
 def replay(dynamics, controller, error, failure, states, errors, *, dt: float, horizon: float, disturbances=None,
            margin: float = REPLAY_MARGIN, substeps: int = 16, admissibility_samples: int = 17,
-           batch: int = 1024) -> Replay:
+           batch: int = 1024, controller_period: float | None = None) -> Replay:
     """Confirm witnesses independently of the falsifiers' loop.
 
     ``states`` (B, n), ``errors`` (B, K, n) and ``disturbances`` (B, K, k) (where the
@@ -134,16 +198,27 @@ def replay(dynamics, controller, error, failure, states, errors, *, dt: float, h
     estimate added to ``margin`` (l's units). Each piece's error is checked against
     ebar(t) at ``admissibility_samples`` instants of the piece (its ends included).
     ``batch``: states per compiled call.
+
+    A state-dependent bound (``rovercore.state_error``): |e_k| <= ebar(x(s), s) at the fine
+    replay's own states, at the piece start and every substep end (the two resolutions
+    differ there by the error estimate; the finer one decides).
+
+    ``controller_period`` Δ (s; None: the continuous loop): the sampled-data loop, pieces
+    of length Δ (the last ends at the horizon), u = clip(pi(x(t_k) + e_k)) sampled at each
+    piece start and held, ``substeps`` * ceil(Δ / dt) RK4 substeps per piece (``dt`` is the
+    falsifier's integration step); |e_k| <= ebar(x(t_k), t_k) at the sample only.
     """
     states = np.asarray(states, np.float64)
     if states.ndim != 2:
         raise ValueError(f"states must be (B, n), got shape {states.shape}")
     B, n = states.shape
-    sched = piece_schedule(horizon, dt)
+    period = check_controller_period(controller_period)
+    sched, per_piece = loop_pieces(horizon, dt, period)
     K = sched.K
     errors = np.asarray(errors, np.float64)
     if errors.shape != (B, K, n):
-        raise ValueError(f"errors must be (B, K, n) = {(B, K, n)} for {horizon} s at dt = {dt} s, got {errors.shape}")
+        at_ = f"dt = {dt} s" if period is None else f"a controller period of {period} s"
+        raise ValueError(f"errors must be (B, K, n) = {(B, K, n)} for {horizon} s at {at_}, got {errors.shape}")
     kd = disturbance_count(dynamics)
     if kd:
         lo, hi = np.asarray(dynamics.d_lo, np.float64), np.asarray(dynamics.d_hi, np.float64)
@@ -160,6 +235,11 @@ def replay(dynamics, controller, error, failure, states, errors, *, dt: float, h
         raise ValueError(f"substeps must be even and >= 2, got {substeps}")
     if not (np.isfinite(margin) and margin >= 0):
         raise ValueError(f"margin must be finite and >= 0, got {margin}")
+    err = as_error(error)
+    state_dep = bool(getattr(err, "state_dependent", False))
+    if state_dep or period is not None:
+        return _replay_general(dynamics, controller, err, failure, states, errors, disturbances, d_ok, sched,
+                               substeps * (per_piece or 1), period is not None, state_dep, margin, batch)
     bound = _dense_bound(error, sched, n, max(2, int(admissibility_samples)))
     admissible = np.all(np.isfinite(errors), axis=(1, 2)) & np.all(np.abs(errors) <= bound[None], axis=(1, 2)) & d_ok
     fine_m = np.full(B, np.nan)
@@ -179,6 +259,36 @@ def replay(dynamics, controller, error, failure, states, errors, *, dt: float, h
     return Replay(fine_m, est, admissible, confirmed, float(margin), int(substeps))
 
 
+def _replay_general(dynamics, controller, err, failure, states, errors, disturbances, d_ok, sched, substeps, zoh,
+                    state_dep, margin, batch) -> Replay:
+    """``replay`` for a state-dependent bound and/or the zero-order hold (``zoh``)."""
+    B, n = states.shape
+    admissible = np.all(np.isfinite(errors), axis=(1, 2)) & d_ok
+    if not state_dep:
+        # a bound of t only, in the sampled loop: the sample's error, at its instant t_k
+        if err.time_invariant:
+            bound = np.broadcast_to(error_bound(err, 0.0, n), (sched.K, n))
+        else:
+            bound = np.stack([error_bound(err, t, n) for t in sched.starts])
+        admissible &= np.all(np.abs(errors) <= bound[None], axis=(1, 2))
+    fine_m, est = np.full(B, np.nan), np.full(B, np.nan)
+    if B:
+        with jax.enable_x64(True):
+            bound_obj = err if state_dep else None
+            fine = _replay_program_general(dynamics, controller, failure, bound_obj, sched, substeps, zoh)
+            coarse = _replay_program_general(dynamics, controller, failure, bound_obj, sched, substeps // 2, zoh)
+            for c in range(0, B, batch):
+                ids = np.arange(c, min(c + batch, B))
+                full = pad_indices(ids, min(batch, 1 << max(3, (len(ids) - 1).bit_length())))
+                args = (jnp.asarray(states[full]), jnp.asarray(errors[full]), jnp.asarray(disturbances[full]))
+                mf, mf2, ok = (np.asarray(a)[:len(ids)] for a in fine(*args))
+                mc = np.asarray(coarse(*args)[0], np.float64)[:len(ids)]
+                fine_m[ids], est[ids] = mf, np.abs(np.asarray(mf2, np.float64) - mc)
+                admissible[ids] &= ok.astype(bool)
+    confirmed = admissible & np.isfinite(fine_m) & np.isfinite(est) & (fine_m + est <= -margin)
+    return Replay(fine_m, est, admissible, confirmed, float(margin), int(substeps))
+
+
 def check_replay_margin(margin) -> float:
     """``margin`` (l's units) as a float, or a ValueError unless it is finite and >= 0."""
     if not (np.isfinite(margin) and margin >= 0):
@@ -187,21 +297,22 @@ def check_replay_margin(margin) -> float:
 
 
 def confirm_candidates(dynamics, controller, error, failure, states, min_l, signals: Callable, *, dt: float,
-                       horizon: float, margin: float, idx=None) -> tuple[np.ndarray, np.ndarray]:
+                       horizon: float, margin: float, idx=None,
+                       controller_period: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Replay the candidates (min_l <= 0) among the indices ``idx`` (default all) of ``states``
     (B, n): (confirmed (B,) bool, replay_min_l (B,), NaN where nothing was replayed).
     ``signals(ids)`` gives the candidates' (errors (b, K, n), disturbances (b, K, k) or None);
-    ``dt``, ``horizon`` (s) and ``margin`` (l's units) go to ``replay``."""
+    ``dt``, ``horizon`` (s), ``margin`` (l's units) and ``controller_period`` (s) go to ``replay``."""
     B = len(min_l)
     confirmed, replay_min_l = np.zeros(B, bool), np.full(B, np.nan)
     confirm_candidates_into(confirmed, replay_min_l, dynamics, controller, error, failure, states, min_l, signals,
-                            dt=dt, horizon=horizon, margin=margin, idx=idx)
+                            dt=dt, horizon=horizon, margin=margin, idx=idx, controller_period=controller_period)
     return confirmed, replay_min_l
 
 
 def confirm_candidates_into(confirmed: np.ndarray, replay_min_l: np.ndarray, dynamics, controller, error, failure,
                             states, min_l, signals: Callable, *, dt: float, horizon: float, margin: float, idx=None,
-                            chunk: int = 4096) -> None:
+                            chunk: int = 4096, controller_period: float | None = None) -> None:
     """``confirm_candidates`` writing into ``confirmed`` (B,) and ``replay_min_l`` (B,) in place:
     only the candidates' entries change (a falsifier keeps one pair of arrays over its
     snapshots or starts). ``chunk``: candidates per ``replay`` call."""
@@ -211,5 +322,5 @@ def confirm_candidates_into(confirmed: np.ndarray, replay_min_l: np.ndarray, dyn
         ids = cand[c:c + chunk]
         e, d = signals(ids)
         r = replay(dynamics, controller, error, failure, np.asarray(states)[ids], e, dt=dt, horizon=horizon,
-                   disturbances=d, margin=margin)
+                   disturbances=d, margin=margin, controller_period=controller_period)
         confirmed[ids], replay_min_l[ids] = r.confirmed, r.min_l

@@ -18,6 +18,14 @@ re-evaluated at every RK4 stage with the dynamics at the stages' forward times
 Rollouts return times t_0 .. t_K (K+1,), x (K+1, n) at those times, and per piece x_hat
 = x_k + e_k (K, n), u (K, m) the control at the piece start (u varies inside the piece),
 e (K, n), d (K, k) (shape (0,) without Gd) and l (K+1,).
+
+A state-dependent bound ebar(x, t) (``rovercore.state_error``): the policy picks the error
+in the box ebar at the piece start and its direction is held at the size
+``dynamics.held_error`` gives along the trajectory. ``controller_period`` Δ (s): the
+sampled-data loop (the zero-order hold): pieces of Δ, u = clip(pi(x_k + e_k)) held over
+each (``dynamics.zoh_step``, ceil(Δ / dt) RK4 substeps; u is then the applied control
+exactly), e_k within the bound at the sampling instant, and l[k + 1] the minimum of l over
+piece k's substep ends (a collision between samples counts).
 """
 
 from __future__ import annotations
@@ -31,7 +39,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controllers.base import check_at_state
-from .dynamics import admissible_bounds, loop_step, piece_schedule
+from .dynamics import (admissible_bounds, check_controller_period, held_error, loop_pieces, loop_step, piece_schedule,
+                       sample_bounds, zoh_step)
 from .perception import as_error
 from .programs import program
 from .replay import REPLAY_MARGIN, replay
@@ -44,7 +53,8 @@ __all__ = ["Rollout", "rollout", "confirm", "counterexample", "worst_case_scan",
 class Rollout:
     """A simulated trajectory (see module docstring for shapes); ``collided`` is min l <= 0.
     ``confirmed``/``replay_min_l``: the independent replay's verdict, where one was run
-    (``counterexample``), else None / NaN."""
+    (``counterexample``), else None / NaN. ``controller_period`` (s): the zero-order hold's
+    period the trajectory was simulated with (None: the continuous loop)."""
 
     times: np.ndarray
     x: np.ndarray
@@ -56,6 +66,7 @@ class Rollout:
     d: np.ndarray = field(default_factory=lambda: np.empty((0,)))
     confirmed: bool | None = None
     replay_min_l: float = float("nan")
+    controller_period: float | None = None
 
     @property
     def collided(self) -> bool:
@@ -78,7 +89,7 @@ class Rollout:
         """JSON-ready arrays (as lists) and verdicts."""
         return {k: np.asarray(getattr(self, k)).tolist() for k in ("times", "x", "x_hat", "u", "e", "d", "l")} | {
             "policy": self.policy, "collided": self.collided, "confirmed": self.confirmed,
-            "replay_min_l": self.replay_min_l}
+            "replay_min_l": self.replay_min_l, "controller_period": self.controller_period}
 
 
 def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
@@ -96,13 +107,17 @@ def _zero_disturbance(dynamics):
     return jnp.clip(jnp.zeros_like(jnp.asarray(dynamics.d_lo, jnp.float32)), dynamics.d_lo, dynamics.d_hi)
 
 
-def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed):
+def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed, period=None):
     """The same simulation as a compiled lax.scan (worst-case corners [+ search], random or zero)."""
     x0 = jnp.asarray(x0, jnp.float32)
     n = x0.shape[0]
-    sched = piece_schedule(horizon, dt)
+    state_dep = bool(getattr(err, "state_dependent", False))
+    sched, sub = loop_pieces(horizon, dt, period)
     K = sched.K
-    ebar = jnp.asarray(admissible_bounds(err, sched, n))  # (K, n)
+    if state_dep:
+        ebar = jnp.zeros((K, n), jnp.float32)  # unused: the bound is read along the trajectory
+    else:
+        ebar = jnp.asarray(admissible_bounds(err, sched, n) if period is None else sample_bounds(err, sched, n))
     ts, hs = jnp.asarray(sched.starts, jnp.float32), jnp.asarray(sched.lengths, jnp.float32)
     grid = None
     if policy == "worst":
@@ -118,14 +133,21 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
     # one compiled program per (system, controller, failure, policy, grid): kept by identity
     # (``programs.program``) since it closes over the failure callable and a controller that
     # need not be a pytree
-    run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
-                  lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search))
+    if state_dep or period is not None:
+        run = program("rollout_loop", (dynamics, controller, failure) + ((err,) if state_dep else ()),
+                      (policy, grid, n, sub, state_dep),
+                      lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search,
+                                              error=err if state_dep else None, substeps=sub))
+    else:
+        run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
+                      lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search))
     xs, xh, us, es, ds, ls = run(x0, ebar, ts, hs, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
     label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
     D = np.asarray(ds, float) if dynamics.Gd is not None else np.empty((0,))
-    return Rollout(sched.times, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label, D)
+    return Rollout(sched.times, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label, D,
+                   controller_period=period)
 
 
 def worst_error(dynamics, pi, p, x, eb, signs, search: bool, t=0.0):
@@ -161,7 +183,8 @@ def corner_signs(n: int):
     return jnp.asarray(np.array(list(itertools.product((-1.0, 1.0), repeat=n))), jnp.float32)
 
 
-def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=None):
+def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar_max=None, error=None,
+                    substeps=None):
     """The compiled rollout ``run(x0 (n,), ebar (K, n), ts (K,), hs (K,), idx (K,), keys (K, 2),
     grads (n_saved, *grid.shape, n))`` -> per piece (x_{k+1}, x_k + e_k, u at the piece start,
     e_k, d_k, l(x_{k+1})), each stacked over the K pieces.
@@ -171,6 +194,11 @@ def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar
     ``ebar_max`` (n,): where ``controller.worst_error_program(ebar_max, u_lo, u_hi)`` gives an
     exact minimiser over boxes up to ebar_max (tables: ``bounds.table.box_argmin``), the worst
     case uses it instead of corners + search.
+    ``error``: a state-dependent bound; ``ebar`` is then ignored, the policy picks the error
+    in the box ebar at the piece start (at (x_k, t_k) and, continuous, (x_k, t_{k+1})) and
+    ``dynamics.held_error`` sizes its direction along the trajectory (``ebar_max`` must
+    bound ebar everywhere). ``substeps``: the zero-order hold (``dynamics.zoh_step``, l the
+    minimum over the substeps' ends); None: one ``loop_step`` per piece.
     """
     args = dynamics._args()
     u_lo, u_hi = jnp.asarray(dynamics.u_lo), jnp.asarray(dynamics.u_hi)
@@ -187,6 +215,8 @@ def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar
         def step(x, inp):
             eb, t, h, k, key = inp
             d = _zero_disturbance(dynamics)
+            if error is not None:
+                eb = error.at(x, t) if substeps is not None else jnp.minimum(error.at(x, t), error.at(x, t + h))
             if policy == "worst":
                 p = grid.interpolate(grads[k], x, out_of_bounds="nan")
                 p = jnp.where(jnp.isfinite(p), p, 0.0)
@@ -204,9 +234,18 @@ def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar
                     d = jnp.clip(lo + jax.random.uniform(kdk, (kd,)) * (hi - lo), lo, hi)
             else:
                 e = jnp.zeros(n, jnp.float32)
-            x_new = wrap(loop_step(dynamics, pi, x, t, h, e, d))
+            if error is not None:
+                # the chosen direction, held at the size the bound allows along the trajectory
+                w = jnp.clip(e / jnp.where(eb > 0, eb, 1.0), -1.0, 1.0)
+                e = held_error(dynamics, pi, error, w, x, t, h, d, zoh=substeps is not None)
+            if substeps is not None:
+                x_new, l_new = zoh_step(dynamics, pi, x, t, h, e, d, substeps, failure)
+                x_new = wrap(x_new)
+            else:
+                x_new = wrap(loop_step(dynamics, pi, x, t, h, e, d))
+                l_new = failure(x_new)
             dd = d if kd else jnp.zeros((0,), jnp.float32)
-            return x_new, (x_new, x + e, pi(x + e), e, dd, failure(x_new))
+            return x_new, (x_new, x + e, pi(x + e), e, dd, l_new)
 
         return jax.lax.scan(step, x0, (ebar, ts, hs, idx, keys))[1]
 
@@ -214,15 +253,41 @@ def worst_case_scan(dynamics, controller, failure, policy, grid, n, search, ebar
 
 
 def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, *, policy="worst",
-            verification=None, dt: float = 0.01, seed: int = 0, fast: bool = False) -> Rollout:
+            verification=None, dt: float = 0.01, seed: int = 0, fast: bool = False,
+            controller_period: float | None = None) -> Rollout:
     """Simulate from x0 for ``horizon`` s; see the module docstring for the policies.
 
     Where the controller gives errors beyond the corners (``controller.extreme_errors``:
     a table's exact extremes over the box) the worst case also tries them (a Python loop);
     ``fast=True`` uses the compiled corners + gradient search instead. Both step the
     loop with ``dynamics.loop_step``, as the falsifiers do.
+
+    ``controller_period`` Δ (s; None: the continuous loop, or the verification's
+    ``problem["controller_period"]`` when it has one): the zero-order-hold loop, ``dt``
+    its RK4 substep. With Δ or a state-dependent bound the worst case is the compiled one
+    (corners + search, or the controller's exact program; no extreme-error loop), and a
+    callable policy's e_k must lie in the bound at the piece start (ebar(x_k, t_k), and
+    for the continuous loop also ebar(x_k, t_{k+1})); whether it stays admissible along
+    the piece is the replay's to check (``confirm``).
     """
     err = as_error(error)
+    if controller_period is None and verification is not None:
+        controller_period = (getattr(verification, "problem", None) or {}).get("controller_period")
+    period = check_controller_period(controller_period)
+    state_dep = bool(getattr(err, "state_dependent", False))
+    if state_dep or period is not None:
+        if policy == "worst" and verification is None:
+            raise ValueError("policy='worst' needs the Verification whose value function defines it")
+        if not callable(failure):
+            raise ValueError("rollouts need the failure function l(x) as a callable (the grid array "
+                             "cannot be evaluated along a trajectory)")
+        check_at_state(controller, np.asarray(x0, float), dynamics)
+        if isinstance(policy, str):
+            if policy not in ("worst", "random", "zero"):
+                raise ValueError(f"policy must be 'worst', 'random', 'zero' or a callable, got {policy!r}")
+            return _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verification, dt, seed,
+                                period)
+        return _rollout_user(dynamics, controller, err, failure, x0, horizon, policy, dt, period)
     if policy == "worst" and verification is None:
         raise ValueError("policy='worst' needs the Verification whose value function defines it")
     if not callable(failure):
@@ -303,6 +368,57 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                    policy if isinstance(policy, str) else "user", np.array(ds) if kd else np.empty((0,)))
 
 
+def _rollout_user(dynamics, controller, err, failure, x0, horizon, policy, dt, period) -> Rollout:
+    """``rollout`` of a callable policy(t, x) -> e with a state-dependent bound and/or the
+    zero-order hold (``period`` s), one compiled piece per step."""
+    state_dep = bool(getattr(err, "state_dependent", False))
+    sched, sub = loop_pieces(horizon, dt, period)
+    x = jnp.asarray(x0, jnp.float32)
+    n = x.shape[0]
+    kd = 0 if dynamics.Gd is None else int(np.asarray(dynamics.d_lo).shape[0])
+    if not state_dep:
+        ebars = (admissible_bounds(err, sched, n) if period is None else sample_bounds(err, sched, n)).astype(float)
+    pi = lambda xh: jnp.clip(controller.one(xh), dynamics.u_lo, dynamics.u_hi)
+    d0 = None if not kd else _zero_disturbance(dynamics)
+
+    def piece(y, t, h, e):
+        if sub is not None:
+            return zoh_step(dynamics, pi, y, t, h, e, d0, sub, failure)
+        y = loop_step(dynamics, pi, y, t, h, e, d0)
+        return y, failure(y)
+
+    step = jax.jit(piece)
+    pi_j = jax.jit(pi)
+    at = jax.jit(err.at) if state_dep else None
+    xs, xhs, us, es, ls = [np.asarray(x, float)], [], [], [], [float(failure(x))]
+    for k in range(sched.K):
+        t, h = float(sched.starts[k]), float(sched.lengths[k])
+        xf = np.asarray(x, float)
+        if state_dep:
+            ebar = np.asarray(at(x, jnp.float32(t)), float)
+            if period is None:
+                ebar = np.minimum(ebar, np.asarray(at(x, jnp.float32(t + h)), float))
+        else:
+            ebar = ebars[k]
+        e = np.asarray(policy(t, xf), float)
+        if e.shape != (n,) or not np.all(np.isfinite(e)):
+            raise ValueError(f"the error policy returned {e.tolist()} at t={t}; it must give {n} finite values")
+        e32 = np.asarray(e, np.float32)
+        if np.any(np.abs(e32) > ebar):
+            raise ValueError(f"the error {e32.tolist()} on the piece [{t}, {t + h}] s lies outside the bound at the "
+                             f"piece's start, {ebar.tolist()}")
+        u = np.asarray(pi_j(x + e32), float)
+        x, lx = step(x, jnp.float32(t), jnp.float32(h), jnp.asarray(e32))
+        xhs.append(xf + e32)
+        us.append(u)
+        es.append(e32.astype(float))
+        xs.append(np.asarray(x, float))
+        ls.append(float(lx))
+    D = np.broadcast_to(np.asarray(d0, float), (sched.K, kd)).copy() if kd else np.empty((0,))
+    return Rollout(sched.times, np.array(xs), np.array(xhs), np.array(us), np.array(es), np.array(ls), "user", D,
+                   controller_period=period)
+
+
 def _candidate_errors(controller, x, ebar, ebar_max):
     """Errors to try for the worst case: the box corners, then the controller's own
     (``controller.extreme_errors``: for tables the points of the box where each control
@@ -314,10 +430,11 @@ def _candidate_errors(controller, x, ebar, ebar_max):
 
 
 def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, controller=None, error=None,
-                   failure=None, margin: float | None = None):
+                   failure=None, margin: float | None = None, controller_period: float | None = None):
     """The worst-case rollout from x0 if it enters the failure set and the independent
     replay (``replay.replay``) confirms it, else None. The returned rollout carries the
-    replay's verdict (``confirmed``, ``replay_min_l``).
+    replay's verdict (``confirmed``, ``replay_min_l``). ``controller_period`` (s): the
+    zero-order hold, default the verification's ``problem["controller_period"]``.
 
     A verification loaded from disk (``rovercore.load``) has no live problem: pass it back
     as ``dynamics=``, ``controller=``, ``error=``, ``failure=`` (the ones it was computed
@@ -330,7 +447,9 @@ def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, control
                          "problem (it was loaded from disk); pass them, e.g. counterexample(ver, x0, dynamics=dyn, "
                          "controller=ctrl, error=err, failure=l), or rerun verify()")
     r = rollout(prob["dynamics"], prob["controller"], prob["error"], prob["failure"], x0,
-                verification.horizon, policy="worst", verification=verification, dt=dt)
+                verification.horizon, policy="worst", verification=verification, dt=dt,
+                controller_period=controller_period if controller_period is not None else
+                prob.get("controller_period"))
     if not r.collided:
         return None
     r = confirm(r, prob["dynamics"], prob["controller"], prob["error"], prob["failure"], dt=dt, margin=margin)
@@ -339,9 +458,10 @@ def counterexample(verification, x0, dt: float = 0.01, *, dynamics=None, control
 
 def confirm(r: Rollout, dynamics, controller, error, failure, *, dt: float, margin: float | None = None) -> Rollout:
     """``r`` with the independent replay's verdict (``replay.replay`` of its e and d from
-    its x0 over its horizon): ``confirmed`` (min l <= -(margin + estimate), every piece
-    admissible) and ``replay_min_l``. A rollout that does not collide is replayed too."""
+    its x0 over its horizon, in its loop: ``r.controller_period``): ``confirmed`` (min l <=
+    -(margin + estimate), every piece admissible) and ``replay_min_l``. A rollout that does
+    not collide is replayed too."""
     rep = replay(dynamics, controller, error, failure, np.asarray(r.x[0])[None], np.asarray(r.e)[None],
-                         dt=dt, horizon=float(r.times[-1]), disturbances=r.d[None] if r.d.size else None,
-                         margin=REPLAY_MARGIN if margin is None else margin)
+                 dt=dt, horizon=float(r.times[-1]), disturbances=r.d[None] if r.d.size else None,
+                 margin=REPLAY_MARGIN if margin is None else margin, controller_period=r.controller_period)
     return replace(r, confirmed=bool(rep.confirmed[0]), replay_min_l=float(rep.min_l[0]))

@@ -9,11 +9,12 @@ import numpy as np
 
 from .._util import pad_indices, progress_bar
 from ..controllers.base import check_at_state
-from ..dynamics import admissible_bounds, disturbance_count, piece_schedule
+from ..dynamics import admissible_bounds, check_controller_period, disturbance_count, piece_schedule, sample_bounds
+from ..perception import as_error
 from ..programs import program
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates_into
-from .result import Falsification
-from .simulate import simulate
+from .result import Falsification, mode_label
+from .simulate import clipped_control, loop_arrays, piece_step, simulate
 
 __all__ = ["adversarial"]
 
@@ -22,7 +23,8 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
                 iterations: int = 100, dt: float = 0.01, seed: int = 0, temperature: float = 0.05,
                 step_size: float = 0.2, batch: int = 256, index_offset: int = 0,
                 stop_when_falsified: bool = True, init_errors=None, init_disturbances=None,
-                replay_margin: float = REPLAY_MARGIN, progress: bool = True) -> Falsification:
+                replay_margin: float = REPLAY_MARGIN, progress: bool = True,
+                controller_period: float | None = None) -> Falsification:
     """Projected gradient on a soft minimum of l along the rollout, multi-start, over the
     error signal and (where the dynamics has Gd) the disturbance signal; ``states`` (B, n),
     ``horizon`` and ``dt`` in s.
@@ -39,15 +41,32 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
     states agree with one run over all of them. ``stop_when_falsified``: a state whose
     witness is confirmed after a start gets no further starts, and a seed that already
     gives a confirmed witness is kept as it is, unsearched.
+
+    A state-dependent bound (``rovercore.state_error``): the search variable is the
+    direction w_k in [-1, 1]^n per piece and the error w_k times the bound along the
+    trajectory (``dynamics.held_error``); the returned ``errors`` are the errors held, and
+    ``init_errors`` enter as their signs (the corners of the bound, where a worst case
+    usually lies). ``controller_period`` Δ (s): the zero-order-hold loop (pieces of Δ,
+    ``dt`` the RK4 substep), e_k within the bound at the sampling instant.
     """
     states = jnp.asarray(states, jnp.float32)
     B, n = states.shape
     if B:  # a wrong output count or a missing state component: a clear error, not a shape error later
         check_at_state(controller, np.asarray(states[0]), dynamics)
     replay_margin = check_replay_margin(replay_margin)
-    sched = piece_schedule(horizon, dt)
+    period = check_controller_period(controller_period)
+    err = as_error(error)
+    state_dep = bool(getattr(err, "state_dependent", False))
+    if state_dep or period is not None:
+        sched, ts, hs, sub = loop_arrays(horizon, dt, period)
+    else:
+        sched = piece_schedule(horizon, dt)
     K = sched.K
-    ebar = jnp.asarray(admissible_bounds(error, sched, n))
+    if state_dep:
+        # the search runs over directions w in [-1, 1]; the bound is read along the trajectory
+        ebar = jnp.ones((K, n), jnp.float32)
+    else:
+        ebar = jnp.asarray(admissible_bounds(error, sched, n) if period is None else sample_bounds(error, sched, n))
     safe_ebar = jnp.where(ebar > 0, ebar, 1.0)
     kd = disturbance_count(dynamics)
     if kd:
@@ -55,7 +74,26 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
     else:
         d_lo = d_hi = jnp.zeros((0,), jnp.float32)
     d_mid, d_half = 0.5 * (d_lo + d_hi), 0.5 * (d_hi - d_lo)
-    sim = lambda x0, e, d: simulate(dynamics, controller, failure, x0, e, dt, d if kd else None, horizon=horizon)
+    if state_dep:
+        step = piece_step(dynamics, clipped_control(dynamics, controller), failure, sub, err)
+
+        def sim_held(x0, w, d):
+            """(min l, l per piece (K,), the errors held (K, n)) under directions w (K, n)."""
+            def body(carry, inp):
+                x, m = carry
+                wk, dk, t, h = inp
+                x, lx, e = step(x, t, h, wk, dk if kd else None)
+                return (x, jnp.fmin(m, lx)), (lx, e)
+
+            (_, m), (ls, es) = jax.lax.scan(body, (x0, failure(x0)), (w, d, ts, hs))
+            return m, ls, es
+
+        sim = lambda x0, w, d: sim_held(x0, w, d)[:2]
+        held = lambda x0, w, d: sim_held(x0, w, d)[2]
+    else:
+        sim = lambda x0, e, d: simulate(dynamics, controller, failure, x0, e, dt, d if kd else None, horizon=horizon,
+                                        controller_period=period)
+        held = lambda x0, e, d: e
 
     def soft(x0, e, d):
         _, ls = sim(x0, e, d)
@@ -79,12 +117,15 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
         es, ds = jnp.stack([e, e_bang, e0]), jnp.stack([d, d_bang, d0])
         ms = jax.vmap(lambda a, b: sim(x0, a, b)[0])(es, ds)
         b = jnp.argmin(jnp.where(jnp.isnan(ms), jnp.inf, ms))  # ties: the first (the searched signal)
-        return ms[b], es[b], ds[b]
+        return ms[b], held(x0, es[b], ds[b]), ds[b]
 
     # one compiled program per problem and settings: in_batches units and repeated calls reuse it
     settings = (K, float(dt), float(horizon), int(iterations), float(step_size), float(temperature),
                 np.asarray(ebar).tobytes())
     problem = (dynamics, controller, failure)
+    if state_dep or period is not None:
+        settings = settings + (period, state_dep)
+        problem = problem + ((err,) if state_dep else ())
     run = program("adversarial", problem, settings, lambda: jax.jit(jax.vmap(optimise)))
     key = jax.random.PRNGKey(seed)
 
@@ -104,14 +145,16 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
     conf = lambda ids: confirm_candidates_into(confirmed, rml, dynamics, controller, error, failure,
                                                np.asarray(states), best_l,
                                                lambda i: (best_e[i], best_d[i] if kd else None), dt=dt,
-                                               horizon=horizon, margin=replay_margin, idx=ids)
+                                               horizon=horizon, margin=replay_margin, idx=ids,
+                                               controller_period=period)
     if init_errors is not None:
         init_errors = np.asarray(init_errors, np.float32)
         if init_errors.shape != (B, K, n):
             raise ValueError(f"init_errors must be (B, K, n) = {(B, K, n)}, got {init_errors.shape}")
         if not np.all(np.isfinite(init_errors)):
             raise ValueError("init_errors contain non-finite values")
-        init_errors = np.clip(init_errors, -np.asarray(ebar), np.asarray(ebar))
+        # a state-dependent bound: the seeds' directions (their signs; the bound is the trajectory's)
+        init_errors = np.sign(init_errors) if state_dep else np.clip(init_errors, -np.asarray(ebar), np.asarray(ebar))
         if init_disturbances is None or not kd:
             init_d = best_d.copy()
         else:
@@ -121,14 +164,15 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
             init_d = np.clip(init_d, np.asarray(d_lo), np.asarray(d_hi))
         if stop_when_falsified:
             # a seed that already gives a confirmed witness is one as it is: no search from it
-            hard = program("adversarial_seeds", problem, settings[:3], lambda: jax.jit(jax.vmap(
-                lambda x0, e, d: sim(x0, e, d)[0])))
+            hard = program("adversarial_seeds", problem, settings[:3] + settings[7:], lambda: jax.jit(jax.vmap(
+                lambda x0, e, d: (sim(x0, e, d)[0], held(x0, e, d)))))
             for c in range(0, B, batch):
                 ids = np.arange(c, min(c + batch, B))
                 full = pad_indices(ids, batch)
-                m = np.asarray(hard(states[full], jnp.asarray(init_errors[full]), jnp.asarray(init_d[full])))[:len(ids)]
+                m, e_held = hard(states[full], jnp.asarray(init_errors[full]), jnp.asarray(init_d[full]))
+                m, e_held = np.asarray(m)[:len(ids)], np.asarray(e_held)[:len(ids)]
                 hit = ids[m <= 0]
-                best_l[hit], best_e[hit], best_d[hit] = m[m <= 0], init_errors[hit], init_d[hit]
+                best_l[hit], best_e[hit], best_d[hit] = m[m <= 0], e_held[m <= 0], init_d[hit]
             conf(np.flatnonzero(best_l <= 0))
             # an unconfirmed seed is searched like any start
             best_l[(best_l <= 0) & ~confirmed] = np.inf
@@ -167,6 +211,7 @@ def adversarial(dynamics, controller, error, failure, states, horizon: float, *,
             confirmed[ch], rml[ch] = False, np.nan
             conf(ch)
     bar.close()
-    return Falsification(np.asarray(states), best_l, best_e, "adversarial (projected gradient)", {}, dt,
+    return Falsification(np.asarray(states), best_l, best_e,
+                         "adversarial (projected gradient)" + mode_label(state_dep, period), {}, dt,
                          disturbances=best_d if kd else np.empty((0,)), confirmed=confirmed, replay_min_l=rml,
-                         replay_margin=replay_margin)
+                         replay_margin=replay_margin, controller_period=period)

@@ -8,7 +8,8 @@ problem. A kernel draws the same counter stream as the JAX path (``monte_carlo``
 ``_stream`` and ``_uniform_pm1``) and returns each rollout's min l; ``monte_carlo``
 replays each state's chosen sample through ``simulate`` and confirms it with ``replay``,
 so a kernel affects speed and which samples are chosen, never what is reported as
-falsified.
+falsified. A kernel takes one error box per piece of the continuous loop: a state-dependent
+bound or a controller period (the zero-order hold) always runs on JAX (``choose_kernel``).
 """
 
 from __future__ import annotations
@@ -75,15 +76,30 @@ def registered_kernels() -> tuple:
     return tuple(_KERNELS.values())
 
 
-def choose_kernel(backend: str, dynamics, controller, failure, dt) -> MonteCarloKernel | None:
+def choose_kernel(backend: str, dynamics, controller, failure, dt, *, error=None,
+                  controller_period: float | None = None) -> MonteCarloKernel | None:
     """The kernel ``monte_carlo(backend=backend)`` runs on, or None for the JAX path.
 
     "jax": None. "auto": the first registered kernel that is ``available()`` and supports
     the problem, else None. A registered kernel's name: that kernel, or a ValueError with
     its ``unsupported_reason``. Any other name: a ValueError listing the registered ones.
+    A state-dependent ``error`` or a ``controller_period`` (s) is no kernel's (the protocol's
+    ``minima`` takes a box per piece of the continuous loop): "auto" gives None, a name a
+    ValueError.
     """
     if backend == "jax":
         return None
+    mode = ("a state-dependent error bound" if getattr(error, "state_dependent", False) else
+            f"a controller period ({controller_period} s, the zero-order hold)" if controller_period is not None
+            else None)
+    if mode is not None:
+        if backend == "auto":
+            return None
+        if backend not in _KERNELS:
+            names = ", ".join(repr(k) for k in _KERNELS) or "none registered"
+            raise ValueError(f"backend must be 'auto', 'jax' or a registered kernel ({names}), got {backend!r}")
+        raise ValueError(f"backend={backend!r} cannot run {mode}: a kernel takes one error box per piece of the "
+                         "continuous loop; use backend='jax' (or 'auto')")
     if backend == "auto":
         for kernel in _KERNELS.values():
             if kernel.unsupported_reason(dynamics, controller, failure, dt) is None and kernel.available():

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import parallel
+from ..dynamics import check_controller_period
 from .adversarial import adversarial
 from .backends import choose_kernel, register_kernel
 from .monte_carlo import monte_carlo
@@ -42,7 +43,7 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
 
     The result equals one serial call on all states (the random signals are keyed by
     the global state index), replays and confirmations included. ``options`` go to the
-    falsifier (samples, dt, seed, replay_margin, ...). Unit files go to
+    falsifier (samples, dt, seed, replay_margin, controller_period, ...). Unit files go to
     ``<run_dir>/units/<method>-NNNNN.npz`` when run_dir is given; unit files without the
     replay's fields (written before it existed) are refused.
     """
@@ -65,7 +66,8 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
     # a kernel backend already runs on every core: "auto" keeps its units in this process (a local
     # cluster on the same cores would only add its start-up and a compile per worker)
     kernel = choose_kernel(options.get("backend", "auto"), dynamics, controller, failure,
-                           float(options.get("dt", 0.01))) if method == "monte_carlo" else None
+                           float(options.get("dt", 0.01)), error=error,
+                           controller_period=options.get("controller_period")) if method == "monte_carlo" else None
     shared["kernel"] = kernel
     res = parallel.run_units(_batch_unit, units, run_dir, key=key, shared=shared, scheduler=scheduler,
                              resume=resume, progress=progress, desc=method.replace("_", " "),
@@ -89,4 +91,5 @@ def in_batches(method: str, dynamics, controller, error, failure, states, horizo
                          confirmed=np.concatenate([p["confirmed"] for p in parts]),
                          replay_min_l=np.concatenate([p["replay_min_l"] for p in parts]),
                          replay_margin=float(max(float(p["replay_margin"]) for p in parts)),
-                         snapshot_confirmed=dict(sorted(snapc.items())))
+                         snapshot_confirmed=dict(sorted(snapc.items())),
+                         controller_period=check_controller_period(options.get("controller_period")))

@@ -15,12 +15,13 @@ import numpy as np
 
 from .._util import progress_bar
 from ..controllers.base import check_at_state
-from ..dynamics import admissible_bounds, disturbance_count, loop_step
+from ..dynamics import admissible_bounds, check_controller_period, disturbance_count, loop_step, sample_bounds
+from ..perception import as_error
 from ..programs import program
 from ..replay import REPLAY_MARGIN, check_replay_margin, confirm_candidates_into
 from .backends import choose_kernel
-from .result import Falsification
-from .simulate import clipped_control, piece_arrays, simulate
+from .result import Falsification, mode_label as _mode_label
+from .simulate import clipped_control, loop_arrays, piece_arrays, piece_step, simulate
 
 __all__ = ["monte_carlo"]
 
@@ -59,7 +60,8 @@ def _disturbance(dynamics, base, k, kd):
 def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *, samples: int = 1000,
                 dt: float = 0.01, seed: int = 0, batch: int = 32768, index_offset: int = 0,
                 stop_when_falsified: bool = True, backend: str = "auto", speed_bound: bool = True,
-                replay_margin: float = REPLAY_MARGIN, progress: bool = True) -> Falsification:
+                replay_margin: float = REPLAY_MARGIN, progress: bool = True,
+                controller_period: float | None = None) -> Falsification:
     """Uniform random errors (and disturbances) on every piece; snapshots of the running
     minimum at 10^k samples, each snapshot's candidates replayed (``replay``).
 
@@ -85,6 +87,14 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     and min_l is that (the float32 loop all falsifiers share), and ``speed_bound`` lets the
     kernel stop rollouts that can no longer fail. A bound that is not finite and >= 0 on
     every piece is refused.
+
+    A state-dependent bound (``rovercore.state_error``): the hash gives the direction w_k in
+    [-1, 1]^n and the error is w_k times the bound along the sample's own trajectory
+    (``dynamics.held_error``); ``controller_period`` Δ (s): the zero-order-hold loop
+    (pieces of Δ, ``dt`` the RK4 substep, ``dynamics.loop_pieces``), e_k within the bound
+    at the sampling instant. Either runs on JAX (a kernel backend takes a box per piece:
+    ``choose_kernel`` refuses these modes) and ``errors`` then holds the errors the loop drew,
+    which reproduce ``min_l`` through ``simulate`` up to float32 rounding.
     """
     states = jnp.asarray(states, jnp.float32)
     if states.ndim != 2:
@@ -95,10 +105,20 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
     if samples < 1:
         raise ValueError(f"samples must be >= 1, got {samples}")
     replay_margin = check_replay_margin(replay_margin)
-    sched, ts, hs = piece_arrays(horizon, dt)
+    period = check_controller_period(controller_period)
+    err = as_error(error)
+    state_dep = bool(getattr(err, "state_dependent", False))
+    general = state_dep or period is not None
+    if general:
+        sched, ts, hs, sub = loop_arrays(horizon, dt, period)
+    else:
+        sched, ts, hs = piece_arrays(horizon, dt)
     K = sched.K
-    kernel = choose_kernel(backend, dynamics, controller, failure, dt)
-    ebar = jnp.asarray(admissible_bounds(error, sched, n))
+    kernel = choose_kernel(backend, dynamics, controller, failure, dt, error=err, controller_period=period)
+    if state_dep:
+        ebar = jnp.zeros((K, n), jnp.float32)  # unused: the bound is read along each trajectory
+    else:
+        ebar = jnp.asarray(admissible_bounds(error, sched, n) if period is None else sample_bounds(error, sched, n))
     if not bool(jnp.all(jnp.isfinite(ebar))):
         raise ValueError("the error bound is not finite on some piece of the horizon; fix the bound")
     pi = clipped_control(dynamics, controller)
@@ -126,11 +146,41 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         return m
 
     settings = (K, float(dt), float(horizon), int(seed), np.asarray(ebar).tobytes())
-    signals_run = program("monte_carlo_signals", (dynamics,), settings, lambda: jax.jit(jax.vmap(signal)))
+    if general:
+        step = piece_step(dynamics, pi, failure, sub, err if state_dep else None)
 
-    def signals_of(ids, js):
-        e, d = signals_run(jnp.asarray(ids + index_offset), jnp.asarray(js))
-        return np.asarray(e), (np.asarray(d) if kd else None)
+        def loop(x0, sid, j):
+            base = _stream(seed, sid, j)
+
+            def body(carry, k):
+                x, m = carry
+                d = _disturbance(dynamics, base, k, kd) if kd else None
+                w = _uniform_pm1(base, k, n)
+                if state_dep:
+                    x, lx, e = step(x, ts[k], hs[k], w, d)
+                else:
+                    e = w * ebar[k]
+                    x, lx = step(x, ts[k], hs[k], e, d)
+                return (x, jnp.fmin(m, lx)), (e, d if kd else jnp.zeros((0,), jnp.float32))
+
+            (_, m), (es, ds) = jax.lax.scan(body, (x0, failure(x0)), jnp.arange(K))
+            return m, es, ds
+
+        one = lambda x0, sid, j: loop(x0, sid, j)[0]
+        settings = settings + (period, state_dep)
+        objects = (dynamics, controller, failure) + ((err,) if state_dep else ())
+        signals_run = program("monte_carlo_signals_loop", objects, settings,
+                              lambda: jax.jit(jax.vmap(lambda x0, sid, j: loop(x0, sid, j)[1:])))
+
+        def signals_of(ids, js):
+            e, d = signals_run(states[np.asarray(ids)], jnp.asarray(ids + index_offset), jnp.asarray(js))
+            return np.asarray(e), (np.asarray(d) if kd else None)
+    else:
+        signals_run = program("monte_carlo_signals", (dynamics,), settings, lambda: jax.jit(jax.vmap(signal)))
+
+        def signals_of(ids, js):
+            e, d = signals_run(jnp.asarray(ids + index_offset), jnp.asarray(js))
+            return np.asarray(e), (np.asarray(d) if kd else None)
 
     if kernel is not None:
         ebar64 = np.asarray(ebar, np.float64)
@@ -154,6 +204,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                 res[c:c + len(i)] = np.asarray(replay_run(states[i_p], jnp.asarray(i_p + index_offset),
                                                           jnp.asarray(j_p)))[:len(i)]
             return res
+    elif general:
+        run = program("monte_carlo_loop", objects, settings, lambda: jax.jit(jax.vmap(one)))
     else:
         # one compiled program per problem (units of in_batches and repeated calls reuse it)
         run = program("monte_carlo", (dynamics, controller, failure), settings, lambda: jax.jit(jax.vmap(one)))
@@ -221,7 +273,7 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
         confirmed[todo], rml[todo] = False, np.nan
         confirm_candidates_into(confirmed, rml, dynamics, controller, error, failure, np.asarray(states), reported,
                                 lambda ids: signals_of(ids, best[ids]), dt=dt, horizon=horizon, margin=replay_margin,
-                                idx=todo)
+                                idx=todo, controller_period=period)
         replayed[todo] = best[todo]
         snaps[mark] = reported.copy()
         snap_conf[mark] = confirmed.copy()
@@ -235,6 +287,8 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
             dists = d
     method = "monte carlo" + (f" ({kernel.description}{', speed-bound stop' if speed_bound else ''}; "
                               "chosen samples replayed through simulate)" if kernel is not None else " (jax)")
+    method += _mode_label(state_dep, period)
     return Falsification(np.asarray(states), reported, errs, method, snaps, dt, disturbances=dists,
                          confirmed=confirmed, replay_min_l=rml, replay_margin=replay_margin,
-                         snapshot_confirmed=snap_conf)
+                         snapshot_confirmed=snap_conf, controller_period=period)
+

@@ -23,7 +23,17 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
     local: one cell diagonal times |grad V| at each state (V's node gradient at time ``t``
     interpolated there: the value change across one cell, the order of the grid's numerical
     error); its largest value is reported.
+
+    The falsifier must have simulated the loop the verification analysed: a
+    ``Falsification.controller_period`` other than the verification's
+    ``problem["controller_period"]`` (None: the continuous loop) is a ValueError (checked
+    where the verification has its live problem; a loaded one is taken as given).
     """
+    prob = getattr(verification, "problem", None) or {}
+    if prob and prob.get("controller_period") != falsified.controller_period:
+        raise ValueError(f"the falsifier simulated controller_period={falsified.controller_period} s, the verification "
+                         f"controller_period={prob.get('controller_period')} s: a state unsafe in one loop need not "
+                         "be in the other; rerun the falsifier with the verification's controller_period")
     v = np.asarray(verification.at(falsified.states, t, out_of_bounds="nan"))
     rule = "given" if margin is not None else "one cell diagonal x |grad V| at the state"
     if margin is None:
@@ -49,5 +59,6 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
         "margin": float(np.max(margin)) if margin.size else 0.0,
         "margin_rule": rule,
         "replay_margin": float(falsified.replay_margin),
+        "controller_period": falsified.controller_period,
         "method": falsified.method,
     }

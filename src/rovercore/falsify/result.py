@@ -27,8 +27,9 @@ class Falsification:
     estimate)); ``replay_min_l`` (B,): the replay's min l (NaN where no candidate was
     replayed); ``replay_margin``: the margin used. ``snapshots``: N -> min_l after N
     samples (Monte Carlo), ``snapshot_confirmed``: N -> confirmed after N samples.
-    ``dt``: the pieces' length (s). Built without ``confirmed``, nothing is falsified (no
-    witness was confirmed).
+    ``dt``: the pieces' length (s), or with ``controller_period`` (s; None: the continuous
+    loop) the RK4 substep of the zero-order hold whose pieces are the periods. Built without
+    ``confirmed``, nothing is falsified (no witness was confirmed).
     """
 
     states: np.ndarray
@@ -42,6 +43,7 @@ class Falsification:
     replay_min_l: np.ndarray | None = None
     replay_margin: float = REPLAY_MARGIN
     snapshot_confirmed: dict = field(default_factory=dict)
+    controller_period: float | None = None
 
     def __post_init__(self):
         B = len(np.asarray(self.min_l))
@@ -67,6 +69,13 @@ class Falsification:
         return (np.asarray(self.snapshots[samples]) <= 0) & np.asarray(self.snapshot_confirmed[samples], bool)
 
 
+def mode_label(state_dep: bool, period: float | None) -> str:
+    """What a falsifier's method label adds for a state-dependent bound and the zero-order hold."""
+    parts = (["errors inside ebar(x(t), t)"] if state_dep else []) + \
+        ([f"zero-order hold, period {period:g} s"] if period is not None else [])
+    return f" [{'; '.join(parts)}]" if parts else ""
+
+
 def best_of(*runs: Falsification) -> Falsification:
     """Per state, a confirmed witness when a run has one (the lowest min_l among those), else
     the lowest min_l, with its signals and replay (every run must have kept its errors, or
@@ -76,6 +85,9 @@ def best_of(*runs: Falsification) -> Falsification:
     for r in runs[1:]:
         if r.states.shape != runs[0].states.shape or not np.array_equal(r.states, runs[0].states):
             raise ValueError("best_of: the falsifications were run on different states")
+        if r.controller_period != runs[0].controller_period:
+            raise ValueError(f"best_of: the falsifications simulated different loops (controller_period "
+                             f"{runs[0].controller_period} and {r.controller_period} s)")
     m = np.stack([r.min_l for r in runs]).astype(float)
     fals = np.stack([r.falsified for r in runs])
     m_eff = np.where(np.isnan(m), np.inf, m)
@@ -95,4 +107,5 @@ def best_of(*runs: Falsification) -> Falsification:
                          disturbances=stacked("disturbances"),
                          confirmed=np.stack([r.confirmed for r in runs])[pick, cols],
                          replay_min_l=np.stack([r.replay_min_l for r in runs])[pick, cols],
-                         replay_margin=max(r.replay_margin for r in runs))
+                         replay_margin=max(r.replay_margin for r in runs),
+                         controller_period=runs[0].controller_period)
