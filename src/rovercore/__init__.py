@@ -19,6 +19,7 @@ from . import perception as perception
 from . import refinement as refinement
 from . import replay as replay
 from . import rollout as rollout
+from . import state_error as state_error
 from . import systems as systems
 from . import value as value
 from . import verification as verification
@@ -41,6 +42,9 @@ from .perception import ErrorSamples as ErrorSamples
 from .perception import GrowingBoxError as GrowingBoxError
 from .refinement import Refinement as Refinement
 from .refinement import refine as refine
+from .state_error import GridError as GridError
+from .state_error import RegionError as RegionError
+from .state_error import StateDependentError as StateDependentError
 from .value import ValueFunction as ValueFunction
 from .verification import Verification as Verification
 from .verification import load as load
@@ -55,6 +59,8 @@ except PackageNotFoundError:  # running from a source tree that was never instal
 __all__ = [
     # problem description
     "Grid", "ControlAffineDynamics", "BoxError", "GrowingBoxError", "ErrorSamples",
+    # state-dependent error bounds ebar(x, t) of the true state
+    "StateDependentError", "GridError", "RegionError",
     # controllers: the protocol, the three kinds, their bound settings and what a range bound returns
     "Controller", "AnalyticController", "TabulatedController", "MLPController", "NetworkBounds",
     "TableBounds", "RangeBounds",
@@ -65,6 +71,6 @@ __all__ = [
     "Hamiltonian", "SolverSettings", "solve", "ValueFunction",
     # subpackages and modules
     "bounds", "controllers", "dynamics", "failure_sets", "falsify", "hj", "parallel", "perception",
-    "refinement", "replay", "rollout", "systems", "value", "verification",
+    "refinement", "replay", "rollout", "state_error", "systems", "value", "verification",
     "__version__",
 ]

@@ -26,6 +26,7 @@ from .closed_loop import closed_loop_hamiltonian
 from .dynamics import box_support
 from .perception import as_error, describe_error, error_bound, error_sup
 from .grid import Grid
+from .state_error import is_state_dependent
 from .hj.solve import FailureBoundary, SolverSettings, check_grid_array, solve, solve_values
 from .value import ValueFunction, open_dataset, save_dataset
 from . import rollout
@@ -318,9 +319,11 @@ def _monotone_boxes(err, T, n):
 def _corners_in_solve(dynamics, controller, err, grid, T, stacklevel: int):
     """(controller, m, in_solve): a controller declared monotone whose claim the samples at a
     few times (``_monotone_boxes``) do not refute has its corners evaluated in the solve;
-    refuted, it comes back ``without_monotone()`` (warned) and a control set is computed."""
+    refuted, it comes back ``without_monotone()`` (warned) and a control set is computed.
+    A state-dependent bound never has its corners in the solve (it would see one global box per
+    time): the per-node control set checks the claim on its own boxes."""
     m = check_controller(controller, grid, dynamics)
-    if not controller.monotone:
+    if not controller.monotone or is_state_dependent(err):
         return controller, m, False
     u_lo, u_hi = control_limits(dynamics, m)
     controller, claim = check_monotone_claim(controller, grid, _monotone_boxes(err, T, grid.ndim), u_lo, u_hi,
@@ -337,8 +340,11 @@ def _hamiltonian(dynamics, controller, error, grid, T, set_times, method):
     set_times = _check_control_set_times(set_times, T)
     if method == "corners" and not controller.monotone:
         raise ValueError("method='corners' needs a controller declared monotone")
+    if method == "corners" and is_state_dependent(err):
+        raise ValueError("method='corners' evaluates one global error box per time in the solve; a state-dependent "
+                         "bound needs a box per node: use method='auto' or 'control_set' (the per-node control set)")
     in_solve, refuted = False, False
-    if method in ("auto", "corners"):
+    if method in ("auto", "corners") and not is_state_dependent(err):
         declared = bool(controller.monotone)
         controller, m, in_solve = _corners_in_solve(dynamics, controller, err, grid, T, stacklevel=3)
         refuted = declared and not in_solve
@@ -364,14 +370,18 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
         controller: a Controller (``rovercore.controllers``): an analytic law, a table, a
             network or a user's subclass; None with a hand-made ``control_set`` (the set
             is then the model).
-        error: BoxError, GrowingBoxError or callable bound(t) -> (n,).
+        error: BoxError, GrowingBoxError, callable bound(t) -> (n,), or a state-dependent
+            bound ebar(x, t) of the true state (StateDependentError, GridError, RegionError).
         grid: the state Grid.
         failure: l(x) as a JAX function of one state, or an array on the grid (l <= 0 failure).
         horizon: T in s (> 0).
         times: forward output times in [0, T] (default: 0 only).
         accuracy: solver preset.
         method: "auto", "corners" (a law declared monotone: its corners in the solve, exact
-            for a scalar control) or "control_set" (``controller.range_bounds``).
+            for a scalar control) or "control_set" (``controller.range_bounds``). A
+            state-dependent bound (``rovercore.state_error``) always takes the per-node control
+            set (``control_set``: each node on the sup of ebar over its neighbourhood, rounded
+            up to levels; conservative); "corners" is refused for it.
         control_set_times: forward sample times of the control set (time-varying errors).
         control_set: a precomputed ControlSet of this controller and error (reused across
             horizons: its forward times must cover [0, horizon]).

@@ -30,13 +30,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._util import digest
 from ..grid import Grid
 from ..perception import as_error, describe_error, error_bound, error_sup
+from ..state_error import is_state_dependent
 from .range import corner_range
+from .state_sets import (MAX_LEVEL_BOXES, NEIGHBOURHOOD, STATE_LEVELS, StateProvenance, box_chunks, gather,
+                         node_boxes, quantise_up)
 
 __all__ = ["ControlSet", "control_set", "box_min", "to_arrays", "from_arrays", "slice_boxes",
            "controller_fingerprint", "check_provenance", "refute_monotone", "refute_range", "check_monotone_claim",
-           "check_controller", "control_limits", "pair_index", "StaleControlSet", "FORMAT", "MONOTONE_NOTE"]
+           "check_controller", "control_limits", "pair_index", "StaleControlSet", "FORMAT", "MONOTONE_NOTE",
+           "state_node_boxes", "STATE_METHOD"]
 
 # stored sets carry this marker: slice k stands for [t_k, t_{k+1}] (computed on the sup box).
 # Files without it were written under the old reading (the union of two neighbouring
@@ -124,6 +129,8 @@ def to_arrays(cs: ControlSet) -> dict:
     caches; ``from_arrays`` rebuilds it. Only JSON provenance travels (a network's bound
     statistics); a table's is rebuilt from its controller, so tables are refused here."""
     prov = cs.provenance
+    if isinstance(prov, StateProvenance):
+        prov = prov.as_json()  # TypeError where the inner provenance is not JSON (a table's)
     if prov is not None and not isinstance(prov, dict):
         raise TypeError(f"only JSON provenance can be stored, not {type(prov).__name__}; "
                         "recompute table control sets (they are cheap) instead of storing them")
@@ -173,8 +180,18 @@ def controller_fingerprint(controller) -> dict:
     return controller.fingerprint()
 
 
-def _built_for(err, times, boxes, grid: Grid, controller, u_lo, u_hi) -> str:
-    rec = {"error": describe_error(err), "time_invariant_error": bool(err.time_invariant),
+def state_node_boxes(error, grid: Grid, times) -> np.ndarray:
+    """The node boxes (``bounds.state_sets.node_boxes``) a state-dependent set is computed on:
+    (n_times, *grid.shape, n), or (1, *grid.shape, n) when the bound is time-invariant or there
+    is one time (every slice then has the same boxes)."""
+    nb = node_boxes(error, grid, times)
+    if len(np.atleast_1d(times)) == 1 or error.time_invariant:
+        return np.ascontiguousarray(nb[:1])
+    return nb
+
+
+def _built_for(err, times, boxes, grid: Grid, controller, u_lo, u_hi, extra: dict | None = None) -> str:
+    rec = {**(extra or {}),"error": describe_error(err), "time_invariant_error": bool(err.time_invariant),
            "times": np.asarray(times, float).tolist(), "boxes": np.asarray(boxes, float).tolist(),
            "grid": {"lo": list(map(float, grid.lo)), "hi": list(map(float, grid.hi)), "shape": list(grid.shape),
                     "periodic_dims": list(grid.periodic_dims)},
@@ -221,6 +238,8 @@ def check_provenance(cs: ControlSet, error, grid: Grid, controller, dynamics, ho
     if got.shape != boxes.shape or not np.allclose(got, boxes, rtol=1e-6, atol=1e-7):
         raise ValueError(f"control_set error: built for the error boxes {got.tolist()[:3]}..., the given bound gives "
                          f"{boxes.tolist()[:3]}... at its times ({rec['error']} vs {want})")
+    if is_state_dependent(err) or "state_dependent" in rec:
+        _check_node_boxes(rec, err, grid, times)
     g = rec["grid"]
     for name, mine, theirs in (("lo", grid.lo, g["lo"]), ("hi", grid.hi, g["hi"])):
         if not np.allclose(np.asarray(mine, float), np.asarray(theirs, float), rtol=0, atol=1e-9):
@@ -242,6 +261,21 @@ def check_provenance(cs: ControlSet, error, grid: Grid, controller, dynamics, ho
             if theirs.shape != np.shape(mine) or not np.allclose(theirs, np.asarray(mine, float), atol=1e-7):
                 raise ValueError(f"control_set control limits {name}: built for {theirs.tolist()}, the dynamics have "
                                  f"{np.asarray(mine).tolist()}")
+
+
+def _check_node_boxes(rec: dict, err, grid: Grid, times) -> None:
+    """Refuse a set whose per-node boxes differ from the state-dependent bound's (two bounds
+    with the same global sup differ here)."""
+    mine = rec.get("state_dependent")
+    if mine is None or not is_state_dependent(err):
+        raise ValueError("control_set error: built for a " + ("bound without" if mine is None else "state-dependent")
+                         + " per-node boxes, verifying with a " + ("state-dependent" if mine is None else "global")
+                         + " bound: recompute the control set for this bound")
+    got = digest(state_node_boxes(err, grid, times))
+    if got != mine["node_boxes_digest"]:
+        raise ValueError(f"control_set error: built for a state-dependent bound whose per-node boxes have digest "
+                         f"{mine['node_boxes_digest']}, the given bound's have {got} (the same kind and global sup, "
+                         "other values per state): recompute the control set for this bound")
 
 
 def _box_sample(ebars, max_boxes: int = 4):
@@ -361,7 +395,8 @@ def check_monotone_claim(controller, grid: Grid, ebars, u_lo, u_hi, *, stackleve
 
 
 def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, progress: bool = True,
-                parallel: dict | None = None) -> ControlSet:
+                parallel: dict | None = None, levels: int = STATE_LEVELS,
+                max_level_boxes: int = MAX_LEVEL_BOXES) -> ControlSet:
     """Compute U(x, t) for a controller and an error bound on a grid.
 
     The boxes come from ``controller.range_bounds`` (``rovercore.controllers.Controller``):
@@ -370,9 +405,18 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
     a table's or a network's own method by its settings (``ctrl.with_bounds(...)``:
     ``TableBounds``, ``NetworkBounds``).
 
+    A state-dependent bound (``rovercore.state_error``) gives every node its own error box:
+    the sup of ebar over the node's neighbourhood (``bounds.state_sets.NEIGHBOURHOOD``) and
+    the slice's interval (``bounds.state_sets.node_boxes``), rounded up to ``levels`` levels
+    per component (at most ``max_level_boxes`` distinct boxes: ``quantise_up``);
+    ``range_bounds`` runs once per distinct box over all nodes and each node takes its own
+    box's bounds. Such a set is labelled conservative (the neighbourhood sup and the rounding
+    up), and ``built_for`` records a digest of the node boxes (``check_provenance``).
+
     Args:
         controller: a Controller.
-        error: a BoxError, GrowingBoxError or callable bound(t) -> (n,).
+        error: a BoxError, GrowingBoxError, callable bound(t) -> (n,), or a state-dependent
+            bound (StateDependentError, GridError, RegionError).
         grid: the state grid.
         times: forward sample times (s); default (0,) for a constant box.
         dynamics: optional ControlAffineDynamics whose control limits clamp the law.
@@ -380,6 +424,8 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
         parallel: where a network's bound tiles run, {"scheduler": "inprocess" (default),
             "auto", "local" or an address, "run_dir": folder for tile files, "resume": bool}
             (``rovercore.parallel``); the window min/max runs here after gathering.
+        levels, max_level_boxes: the quantisation of a state-dependent bound's node boxes
+            (unused otherwise).
 
     Returns:
         ControlSet with lo, hi (n_times, *grid.shape, m).
@@ -396,10 +442,71 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
     if np.any(times < 0):
         raise ValueError(f"control-set times are forward times (>= 0 s), got {times.tolist()}")
     m = check_controller(controller, grid, dynamics)
-    ebars = slice_boxes(err, times, grid.ndim)
     u_lo, u_hi = control_limits(dynamics, m)
+    state = is_state_dependent(err)
+    if state:
+        quant = quantise_up(state_node_boxes(err, grid, times), levels, max_level_boxes)
+        ebars = quant.boxes.astype(float)
+    else:
+        ebars = slice_boxes(err, times, grid.ndim)
     controller, claim = check_monotone_claim(controller, grid, ebars, u_lo, u_hi, stacklevel=2)
     note = {None: "", True: f" ({MONOTONE_NOTE})", False: "; declared monotone, refuted by sampling"}[claim]
+    if state:
+        return _state_control_set(controller, err, grid, times, quant, m, u_lo, u_hi, note, progress, parallel)
+    rb = _checked_range_bounds(controller, grid, ebars, u_lo, u_hi, m, progress, parallel)
+    # exact: each box the exact range, a scalar control (the Hamiltonian's min over the box is
+    # then the min over errors) and a time-invariant bound (a slice holds its interval's sup box)
+    exact = bool(rb.exact) and m == 1 and bool(err.time_invariant)
+    how = rb.method + note
+    if len(times) > 1 and not err.time_invariant:
+        how += "; each slice on the sup of the bound over its interval [t_k, t_k+1] (conservative)"
+    return ControlSet(rb.lo, rb.hi, jnp.asarray(times, jnp.float32), exact=exact, method=how,
+                      provenance=rb.provenance, built_for=_built_for(err, times, ebars, grid, controller, u_lo, u_hi))
+
+
+STATE_METHOD = "state-dependent bound"
+"""The start of what a state-dependent control set's method adds to its range method."""
+
+
+def _state_control_set(controller, err, grid: Grid, times, quant, m, u_lo, u_hi, note, progress, parallel):
+    """The per-node set of a state-dependent bound from its quantised node boxes ``quant``:
+    ``range_bounds`` per chunk of level boxes (all nodes each), gathered per node and slice."""
+    N = int(np.prod(grid.shape))
+    index = quant.index.reshape(quant.index.shape[0], N)
+    out_lo = np.empty((index.shape[0], N, m), np.float32)
+    out_hi = np.empty((index.shape[0], N, m), np.float32)
+    parts, methods = [], []
+    for k0, k1 in box_chunks(quant.count, N, m):
+        rb = _checked_range_bounds(controller, grid, quant.boxes[k0:k1].astype(float), u_lo, u_hi, m, progress,
+                                   parallel)
+        gather(index, k0, np.asarray(rb.lo, np.float32).reshape(k1 - k0, N, m),
+               np.asarray(rb.hi, np.float32).reshape(k1 - k0, N, m), out_lo, out_hi)
+        parts.append((k0, rb.provenance))
+        if rb.method not in methods:
+            methods.append(rb.method)
+    shape = (index.shape[0],) + tuple(grid.shape) + (m,)
+    lo, hi = out_lo.reshape(shape), out_hi.reshape(shape)
+    if lo.shape[0] != len(times):  # one set of boxes for every slice
+        lo = np.broadcast_to(lo, (len(times),) + lo.shape[1:])
+        hi = np.broadcast_to(hi, (len(times),) + hi.shape[1:])
+    q = quant.describe()
+    varies = len(times) > 1 and not err.time_invariant
+    how = (" + ".join(methods) + note + f"; {STATE_METHOD}: each node on the sup of ebar over {NEIGHBOURHOOD}"
+           + (" and over its slice's interval [t_k, t_k+1]" if varies else "")
+           + f", rounded up to {'x'.join(map(str, q['levels_per_component']))} levels per component "
+           f"({q['distinct_boxes']} distinct error boxes) (conservative)")
+    index_full = np.broadcast_to(quant.index, (len(times),) + quant.index.shape[1:])
+    prov = StateProvenance(quant.boxes, index_full, tuple(parts), q)
+    extra = {"state_dependent": {"node_boxes_digest": quant.digest, "levels": q["levels_per_component"],
+                                 "neighbourhood": NEIGHBOURHOOD}}
+    return ControlSet(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(times, jnp.float32), exact=False, method=how,
+                      provenance=prov, built_for=_built_for(err, times, slice_boxes(err, times, grid.ndim), grid,
+                                                            controller, u_lo, u_hi, extra))
+
+
+def _checked_range_bounds(controller, grid: Grid, ebars, u_lo, u_hi, m: int, progress, parallel):
+    """``controller.range_bounds`` over the boxes ebars (K, n), refused when its shapes are wrong,
+    it gives NaN or lo > hi, or a sample of the law leaves it (``refute_range``)."""
     rb = controller.range_bounds(grid, ebars, u_lo, u_hi, progress=progress, parallel=parallel)
     want = (len(ebars),) + tuple(grid.shape) + (m,)
     if tuple(np.shape(rb.lo)) != want or tuple(np.shape(rb.hi)) != want:
@@ -417,14 +524,7 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
                          f"half-widths {found['ebar']} the estimate {found['sample']} gives u[{found['component']}] = "
                          f"{found['value']:.6g} outside its box {found['range']}; fix range_bounds (or drop it: the "
                          "default is the interval inclusion of one())")
-    # exact: each box the exact range, a scalar control (the Hamiltonian's min over the box is
-    # then the min over errors) and a time-invariant bound (a slice holds its interval's sup box)
-    exact = bool(rb.exact) and m == 1 and bool(err.time_invariant)
-    how = rb.method + note
-    if len(times) > 1 and not err.time_invariant:
-        how += "; each slice on the sup of the bound over its interval [t_k, t_k+1] (conservative)"
-    return ControlSet(rb.lo, rb.hi, jnp.asarray(times, jnp.float32), exact=exact, method=how,
-                      provenance=rb.provenance, built_for=_built_for(err, times, ebars, grid, controller, u_lo, u_hi))
+    return rb
 
 
 def check_controller(controller, grid: Grid, dynamics=None) -> int:
