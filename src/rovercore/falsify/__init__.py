@@ -27,6 +27,16 @@ each piece) confirms min l <= -margin. Every falsifier confirms its candidates
 * ``in_batches``: ``monte_carlo`` or ``adversarial`` over batches of states as units of
   ``rovercore.parallel.run_units``; ``soundness_report`` compares a BRT with a falsifier.
 
+A state-dependent bound ebar(x, t) (``rovercore.state_error``, x the true state): every
+falsifier draws its errors inside ebar(x(t), t) along its own trajectory (a direction w_k in
+[-1, 1]^n times the size ``dynamics.held_error`` gives: ebar at the piece's start, its
+predicted end and midpoint, times ``dynamics.STATE_BOUND_SHRINK``), and the replay confirms
+a witness only if each held e_k stays inside ebar at every substep of its own float64
+trajectory. ``controller_period`` Δ (s) on every falsifier: the sampled-data loop (the
+controller samples x_hat = x(t_k) + e_k at t_k = k Δ and holds u; ``dynamics.zoh_step``),
+replayed in the same loop; ``value_guided`` and ``soundness_report`` take it from the
+verification (``problem["controller_period"]``). Both modes run on JAX (kernels refuse them).
+
 All return a ``Falsification``: the lowest l found per state, the signals that achieved it
 and the replay's verdict.
 """
