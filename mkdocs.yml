@@ -70,6 +70,7 @@ nav:
       - Time: concepts/time.md
       - Numerical margin and stability: concepts/margin.md
       - Leaving the grid: concepts/domain.md
+      - Sampled-data controllers: concepts/sampled_data.md
   - Guide:
       - guide/index.md
       - Your own dynamics: guide/dynamics.md

@@ -249,3 +249,17 @@ def test_state_dependent_base_in_verify():
     samp = rc.verify(dyn, ctrl, base, GRID, fail, T, controller_period=0.005, progress=False)
     assert np.all(samp.brt()[cont.brt()]) and samp.brt().sum() > cont.brt().sum()
     assert samp.description["error"]["base"]["type"] == "StateDependentError"
+
+
+def test_concept_page_example_runs():
+    """The python block of docs/concepts/sampled_data.md runs (concept pages are not in test_docs)."""
+    import pathlib
+    import re
+
+    page = pathlib.Path(__file__).resolve().parents[1] / "docs" / "concepts" / "sampled_data.md"
+    blocks = re.findall(r"^```python\n(.*?)^```", page.read_text(), re.S | re.M)
+    assert blocks
+    for code in blocks:
+        ns: dict = {"__name__": "sampled_data_example"}
+        exec(compile(code, str(page), "exec"), ns)
+    assert np.all(ns["sampled"].brt()[ns["continuous"].brt()]) and not ns["sampled"].exact
