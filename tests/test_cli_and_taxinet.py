@@ -175,3 +175,135 @@ def test_synthetic_errors_are_labelled_and_calibrated():
     s, label = taxinet.load_errors(taxinet.TaxiNetConfig())
     assert "SYNTHETIC" in label
     assert centre.shape[0] > 0
+
+
+# ---------------------------------------------------------------- the state-dependent study
+SD_KEYS = {"global", "state-dependent", "alpha", "delta", "global_box", "region_boxes", "region_guarantee",
+           "global_guarantee", "partition", "error_source", "controller_period_s"}
+
+
+@pytest.fixture(scope="module")
+def sd_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("taxi_sd") / "run"
+    cfg = taxinet.TaxiNetConfig(grid=(41, 41), coverages=(0.9,), design=False, synthetic_samples=5000,
+                                progress=False, scheduler="inprocess", state_dependent=True, controller_period=0.05)
+    res = taxinet.run(cfg, out=str(out))
+    return cfg, res, res.to_json(), out
+
+
+def test_state_dependent_bounds_and_guarantees(sd_run):
+    cfg, res, js, out = sd_run
+    sd = js["state_dependent"]
+    assert SD_KEYS <= set(sd) and "SYNTHETIC state-dependent" in sd["error_source"]
+    g = sd["region_guarantee"]
+    regions = g["regions"]
+    assert [r["source"] for r in regions] == ["region"] * 3
+    assert sum(r["n_samples"] for r in regions) == cfg.synthetic_samples
+    assert g["alpha"] == sd["global_guarantee"]["alpha"] == cfg.calibration_alpha
+    assert g["delta"] == sd["global_guarantee"]["delta"] == cfg.calibration_delta
+    # the synthetic errors are several times larger off the centre line: the centre's box is
+    # below the pooled box, the outer ones above it (each component)
+    boxes, glob = np.asarray(sd["region_boxes"]), np.asarray(sd["global_box"])
+    assert np.all(boxes[1] < glob) and np.all(boxes[[0, 2]] > glob)
+    # the guarantee is worded as a statement about the data's distribution, and travels into the
+    # verification's description
+    assert "distribution the samples came from" in g["statement"]
+    ver = res.sd_verifications["state-dependent"]
+    assert ver.description["error"]["guarantee"] == g
+
+
+def test_state_dependent_values_budget_and_sampling(sd_run):
+    cfg, res, js, out = sd_run
+    sd = js["state_dependent"]
+    for name in ("global", "state-dependent"):
+        r = sd[name]
+        assert r["safe"] == (r["value_x0"] > 0) and 0.0 <= r["safe_fraction"] <= 1.0
+        # the per-node traced solve (the budget's) against verify(): the same box at every node for
+        # the global one; verify's state-dependent set rounds node boxes up, so it is no higher
+        if name == "global":
+            assert r["value_x0_traced"] == pytest.approx(r["value_x0"], abs=1e-3)
+        else:
+            assert r["value_x0"] <= r["value_x0_traced"] + 1e-3
+        b = r["budget"]
+        lo, hi = b["bracket"]
+        assert lo == b["scale"] < hi <= lo + 2e-3 * max(hi, 1.0)
+        assert b["value_x0"][0] > 0 >= b["value_x0"][1]
+        assert (b["scale"] >= 1.0) == (r["value_x0_traced"] > 0)
+        # sampling only adds error: the sampled loop's V(x0) is no higher, and never labelled exact
+        s = r["sampled"]
+        assert s["controller_period_s"] == 0.05 and s["value_x0"] <= r["value_x0"] + 1e-3
+        assert not s["exact"] and "sampled-data" in s["answer"]
+        assert res.sd_verifications[f"{name}, sampled"].problem["controller_period"] == 0.05
+    # the per-region bound is the smaller one where x0's trajectories live: a larger budget
+    assert sd["state-dependent"]["budget"]["scale"] > sd["global"]["budget"]["scale"]
+
+
+def test_state_dependent_outputs(sd_run):
+    cfg, res, js, out = sd_run
+    for name in ("state_bound.png", "safe_sets.png"):
+        assert name in js["figures"] and (out / name).stat().st_size > 1000
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["state_dependent"]["state-dependent"]["budget"] == js["state_dependent"]["state-dependent"]["budget"]
+    assert "State-dependent bound" in (out / "report.html").read_text()
+    lines = "\n".join(res.report_lines())
+    assert "state-dependent: V(x0)" in lines and "sampled at 0.05 s" in lines
+    import rovercore as rc
+
+    again = rc.load(out / js["saved"]["state_dependent: state-dependent"])
+    assert float(again.at(np.zeros(2))) == pytest.approx(js["state_dependent"]["state-dependent"]["value_x0"],
+                                                          abs=1e-5)
+
+
+def test_state_dependent_design_point_equals_the_traced_solve():
+    from rovercore.cases.taxinet import state
+
+    cfg = taxinet.TaxiNetConfig(design_n=(2, 2), design_grid=(31, 31), synthetic_samples=5000, progress=False,
+                                scheduler="inprocess", state_dependent=True)
+    samples, _ = taxinet.load_errors(cfg)
+    region, _ = state.calibrated_bounds(cfg, samples)
+    payload = state.region_payload(region)
+    sup = np.asarray(payload["boxes"]).reshape(-1, 2).max(0)
+    d = taxinet.design_sweep(cfg, sup, region=payload)
+    # a swept point (the high-gain corner, safe here: V(x0) away from the saturated +-10) equals
+    # verify() at those gains under the same bound, up to verify's rounding of the node boxes up
+    # to a few levels (never above)
+    a, b = d["a"][0], d["b"][0]
+    assert 0 < d["value_x0"][0][0] < 9
+    dyn, ctrl, grid, _, x0 = taxinet.problem(cfg, gains=(a, b), grid_shape=cfg.design_grid)
+    import rovercore as rc
+
+    ver = rc.verify(dyn, ctrl, region, grid, taxinet.failure_fn(cfg), cfg.horizon, progress=False)
+    assert float(ver.at(x0)) <= d["value_x0"][0][0] + 1e-4
+    assert float(ver.at(x0)) == pytest.approx(d["value_x0"][0][0], abs=0.05)
+
+
+def test_real_errors_with_states_via_cli(tmp_path, shared_dir):
+    csv = shared_dir / "data" / "taxinet" / "tinytaxinet_xplane_errors.csv"
+    r = runner.invoke(app, ["taxinet", "--errors", str(csv), "--state-columns", "cte_true_m,he_true_deg",
+                            "--region-edges", "-8,0,8", "--alpha", "0.1", "--delta", "none", "--grid", "31,31",
+                            "--coverages", "0.9", "--no-design", "--json", "--scheduler", "inprocess",
+                            "--out", str(tmp_path / "run")])
+    assert r.exit_code == 0, r.output
+    sd = json.loads(r.stdout)["state_dependent"]
+    regions = sd["region_guarantee"]["regions"]
+    # every true crosstrack of the CSV is within 4 m: no data beyond +-8 m, 20 rows below 0, 12 above
+    assert [x["n_samples"] for x in regions] == [0, 20, 12, 0]
+    assert [x["source"] for x in regions] == ["global fallback", "region", "region", "global fallback"]
+    assert regions[0]["box"] == regions[3]["box"] == sd["global_box"]
+    assert sd["region_guarantee"]["method"] == "split conformal per region" and sd["delta"] is None
+    assert "real: tinytaxinet_xplane_errors.csv" in sd["error_source"]
+
+
+def test_state_dependent_bad_options_are_clear_errors(shared_dir):
+    csv = str(shared_dir / "data" / "taxinet" / "tinytaxinet_xplane_errors.csv")
+    r = runner.invoke(app, ["taxinet", "--state-columns", "cte_true_m,he_true_deg", "--no-design"])
+    assert r.exit_code != 0 and "--errors" in r.output
+    r = runner.invoke(app, ["taxinet", "--controller-period", "0.05", "--no-design"])
+    assert r.exit_code != 0 and "add --state-dependent" in r.output
+    r = runner.invoke(app, ["taxinet", "--errors", csv, "--state-dependent", "--grid", "21,21", "--coverages", "0.9",
+                            "--no-design", "--scheduler", "inprocess"])
+    assert r.exit_code == 2 and "--state-columns" in r.output
+    r = runner.invoke(app, ["taxinet", "--errors", csv, "--state-columns", "cte_true_m,he_true_deg", "--fallback",
+                            "error", "--grid", "21,21", "--coverages", "0.9", "--no-design", "--scheduler",
+                            "inprocess", "--alpha", "0.1", "--delta", "none"])
+    assert r.exit_code == 2 and "has 0 samples" in r.output

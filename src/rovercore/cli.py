@@ -116,6 +116,27 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             design: bool = typer.Option(True, "--design/--no-design", help="Run the robust-design sweep."),
             design_n: str = typer.Option("21,21", help="Design sweep size: number of a values, b values."),
             design_coverage: float = typer.Option(0.997, help="Coverage of the design sweep's error bound."),
+            state_dependent: bool = typer.Option(
+                False, "--state-dependent",
+                help="Also verify a bound calibrated per region of p_x beside the global box at the same guarantee "
+                     "(errors with true states: --state-columns for a CSV, else the synthetic state-dependent mode)."),
+            state_columns: Optional[str] = typer.Option(
+                None, "--state-columns",
+                help="True-state columns CTE,HE of the --errors CSV (m, and the heading column's unit), e.g. "
+                     "cte_true_m,he_true_deg; implies --state-dependent."),
+            region_edges: str = typer.Option("-8,8", "--region-edges",
+                                             help="Interior edges (m) of the p_x regions, comma-separated."),
+            alpha: float = typer.Option(0.05, "--alpha", help="Calibration level: coverage >= 1 - alpha."),
+            delta: str = typer.Option("0.01", "--delta",
+                                      help="PAC confidence 1 - delta over the calibration set; 'none' for split "
+                                           "conformal."),
+            fallback: str = typer.Option("global", "--fallback",
+                                         help="A region with too few samples: global (the global box, recorded as "
+                                              "such) or error."),
+            controller_period: Optional[float] = typer.Option(
+                None, "--controller-period",
+                help="Camera period (s), e.g. 0.05 for 20 Hz: the state-dependent study also verifies the sampled-data "
+                     "loop (zero-order hold) to show the cost of sampling."),
             quick: bool = typer.Option(False, "--quick", help="Coarser grids and a smaller sweep."),
             out: Optional[str] = _out_option("taxinet"),
             scheduler: str = typer.Option("auto", "--scheduler", envvar="ROVERCORE_SCHEDULER", help=SCHEDULER_HELP),
@@ -129,13 +150,34 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
         covs = tuple(float(c) for c in coverages.split(","))
     except ValueError:
         raise typer.BadParameter("grid must be integers and coverages numbers, comma-separated")
+    cols = tuple(c.strip() for c in state_columns.split(",")) if state_columns else None
+    if cols is not None and len(cols) != 2:
+        raise typer.BadParameter(f"--state-columns must be 2 comma-separated column names (crosstrack, heading), got "
+                                 f"{state_columns!r}")
+    if cols is not None and not errors:
+        raise typer.BadParameter("--state-columns names columns of the --errors CSV: give --errors as well")
+    state_dependent = state_dependent or cols is not None
+    if controller_period is not None and not state_dependent:
+        raise typer.BadParameter("--controller-period compares the sampled and the continuous loop in the "
+                                 "state-dependent study: add --state-dependent")
+    try:
+        edges = tuple(float(v) for v in region_edges.split(",")) if region_edges.strip() else ()
+        delta_v = None if delta.strip().lower() == "none" else float(delta)
+    except ValueError:
+        raise typer.BadParameter(f"--region-edges must be numbers and --delta a number or 'none', got "
+                                 f"{region_edges!r} and {delta!r}")
+    if fallback not in ("global", "error"):
+        raise typer.BadParameter(f"--fallback must be global or error, got {fallback!r}")
     cfg = taxinet_case.TaxiNetConfig(gains=_floats(gains, 2, "--gains"), grid=shape, accuracy=accuracy,
                                      errors_csv=errors, cte_column=cte_column, he_column=he_column, coverages=covs,
                                      bound=_floats(bounds, 2, "--bounds") if bounds else None,
                                      max_safe_scale=max_safe_scale, scale_coverage=scale_coverage,
                                      he_in_degrees=not he_radians, design=design,
                                      design_n=tuple(int(v) for v in _floats(design_n, 2, "--design-n")),
-                                     design_coverage=design_coverage, scheduler=scheduler, resume=resume)
+                                     design_coverage=design_coverage, scheduler=scheduler, resume=resume,
+                                     state_dependent=state_dependent, state_columns=cols, region_edges=edges,
+                                     calibration_alpha=alpha, calibration_delta=delta_v, fallback=fallback,
+                                     controller_period=controller_period)
     if quick:
         cfg = taxinet_case.quick(cfg)
     out = _out(out, resume, "taxinet")

@@ -12,7 +12,10 @@ By default the solve is the exact 2-D reduction on (p_x, theta): nothing depends
 p_y, so V is constant along p_y (away from the p_y boundary of a 3-D grid).
 
 Errors: real ones from a CSV (crosstrack in m, heading in degrees, converted to rad)
-or a seeded *synthetic* TaxiNet-like generator (see ``synthetic_errors``).
+or a seeded *synthetic* TaxiNet-like generator (see ``synthetic_errors``). With
+``state_dependent`` the errors come with their true states (the CSV's true-state columns, or
+``state.synthetic_state_errors``) and the study also verifies a bound calibrated per region of
+p_x beside the global calibrated box at the same guarantee (``state.state_dependent_study``).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ from ...perception import BoxError, ErrorSamples
 from ...rollout import confirm, rollout
 from ...systems import taxiing_aircraft, taxiing_aircraft_2d
 from ...verification import from_arrays, max_safe_scale, outside_failure, to_arrays, verify
-from . import report
+from . import report, state
 from .result import OUTSIDE, CoverageStudy, TaxiNetResult
 
 __all__ = ["TaxiNetConfig", "TaxiNetResult", "CoverageStudy", "run", "quick", "taxi_law", "taxi_law_2d", "problem",
@@ -98,6 +101,18 @@ class TaxiNetConfig:
     design_n: tuple[int, int] = (21, 21)
     design_coverage: float = 0.997
     design_grid: tuple[int, int] = (61, 61)
+    # state-dependent bound (calibrated per region of p_x, beside the global box at the same
+    # guarantee): true-state columns of the CSV (crosstrack m, heading in the heading column's
+    # unit), the partition's interior edges on p_x (m), the calibration's alpha and delta (None:
+    # split conformal), what a region with too few samples gets ("global" or "error"), and the
+    # camera's period (s) for the sampled-data verification (None: the continuous loop only)
+    state_dependent: bool = False
+    state_columns: tuple[str, str] | None = None
+    region_edges: tuple[float, ...] = (-8.0, 8.0)
+    calibration_alpha: float = 0.05
+    calibration_delta: float | None = 0.01
+    fallback: str = "global"
+    controller_period: float | None = None
     # where the sweeps run (rovercore.parallel): "auto", "inprocess", "local" or an address
     scheduler: str = "auto"
     resume: bool = False  # reuse the finished units in the run directory
@@ -203,7 +218,11 @@ def synthetic_errors(n: int = 20000, seed: int = 0) -> np.ndarray:
 
 
 def load_errors(config: TaxiNetConfig) -> tuple[ErrorSamples, str]:
-    """(samples in (m, rad), a label saying whether they are real or synthetic)."""
+    """(samples in (m, rad), a label saying whether they are real or synthetic); with
+    ``state_dependent`` or ``state_columns`` the samples carry their true states
+    (``state.load_state_errors``)."""
+    if config.state_dependent or config.state_columns:
+        return state.load_state_errors(config)
     if config.errors_csv:
         scale = [1.0, DEG if config.he_in_degrees else 1.0]
         s = ErrorSamples.from_csv(config.errors_csv, [config.cte_column, config.he_column], scale=scale)
@@ -305,6 +324,20 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
                 scale = _scale(config, samples.bound(config.scale_coverage))
                 scale["coverage"] = config.scale_coverage
     exact, answer = _answer(verifications)
+    sd, sd_verifications = None, {}
+    if config.state_dependent:
+        if samples is None:
+            raise ValueError("--state-dependent calibrates a bound from errors: it cannot be combined with --bounds")
+
+        def sd_design(payload):
+            sup = np.asarray(payload["boxes"], float).reshape(-1, 2).max(0)
+            d = design_sweep(config, sup, out, region=payload)
+            # the bound is the calibrated one, not the coverage quantile of the main sweep
+            d["coverage"] = f"calibrated (alpha {config.calibration_alpha}, delta {config.calibration_delta})"
+            return d
+
+        sd, sd_verifications = state.state_dependent_study(config, samples, source, out, timings,
+                                                           design_fn=sd_design if config.design else None)
     design, trajectories = None, None
     if config.design:
         design_bound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))
@@ -317,7 +350,8 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
                            reduction="2-D (p_x, theta): nothing depends on p_y" if grid.ndim == 2 else "full 3-D",
                            error_source=source, bounds=bounds, value_x0=values, safe=[v > 0 for v in values],
                            coverage=coverage, max_safe_scale=scale, exact=exact, answer=answer, design=design,
-                           trajectories=trajectories, timings=timings, verifications=verifications)
+                           trajectories=trajectories, timings=timings, verifications=verifications,
+                           state_dependent=sd, sd_verifications=sd_verifications)
     if out is not None:
         result = write_run(out, result, samples, x0)
     return result
@@ -344,11 +378,16 @@ def _design_fns(config: TaxiNetConfig):
     return v_fn, jax.jit(jax.vmap(v_fn, in_axes=(None, 0)))
 
 
-def design_unit(config: TaxiNetConfig, bound, gains) -> dict:
-    """One unit of the design sweep: V(x0) for gains (G, 2) at one error bound (2,)."""
+def design_unit(config: TaxiNetConfig, bound, gains, region: dict | None = None) -> dict:
+    """One unit of the design sweep: V(x0) for gains (G, 2) at one error bound (2,), or with
+    ``region`` (``state.region_payload``) at that bound's per-node boxes on the design grid."""
     g = np.asarray(gains, np.float32).reshape(-1, 2)
     if not np.all(np.isfinite(g)):
         raise ValueError(f"controller gains must be finite, got {g.tolist()}")
+    if region is not None:
+        _, batched, grid = state._nodes_fns(_job_config(config), tuple(config.design_grid))
+        nb = jnp.asarray(state.node_boxes(state.from_payload(region), grid), jnp.float32)
+        return {"value_x0": np.asarray(batched(nb, jnp.asarray(g)))}
     _, batched = _design_fns(_job_config(config))
     return {"value_x0": np.asarray(batched(jnp.asarray(bound, jnp.float32), jnp.asarray(g)))}
 
@@ -361,28 +400,38 @@ def coverage_unit(config: TaxiNetConfig, bound) -> dict:
                             config.horizon, accuracy=config.accuracy, progress=False))
 
 
-def design_units(config: TaxiNetConfig, bound):
-    """The sweep's units: one per value of a (all b values batched in it)."""
+def design_units(config: TaxiNetConfig, bound, region: dict | None = None):
+    """The sweep's units: one per value of a (all b values batched in it); ``region`` as in
+    ``design_unit``."""
     a_vals = np.linspace(*config.design_a, config.design_n[0])
     b_vals = np.linspace(*config.design_b, config.design_n[1])
     job = _job_config(config)
+    extra = {} if region is None else {"region": region}
     units = [Unit(f"design-a{i:03d}", {"config": job, "bound": [float(v) for v in bound],
-                                       "gains": [[float(a), float(b)] for b in b_vals]})
+                                       "gains": [[float(a), float(b)] for b in b_vals], **extra})
              for i, a in enumerate(a_vals)]
     return a_vals, b_vals, units
 
 
-def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> dict:
-    """V(x0) over the (a, b) grid at one bound, unit by unit (rovercore.parallel)."""
-    a_vals, b_vals, units = design_units(config, bound)
-    res = parallel.run_units(design_unit, units, run_dir,
-                             key=parallel.job_key("taxinet-design", _job_config(config), list(map(float, bound))),
-                             scheduler=config.scheduler, resume=config.resume, progress=config.progress,
-                             desc="design sweep")
+def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None, region: dict | None = None) -> dict:
+    """V(x0) over the (a, b) grid at one bound, unit by unit (rovercore.parallel); with
+    ``region`` (``state.region_payload``) at that bound's per-node boxes (``bound`` is then its
+    global sup, for the record)."""
+    a_vals, b_vals, units = design_units(config, bound, region)
+    key = parallel.job_key("taxinet-design", _job_config(config), list(map(float, bound)),
+                           *([] if region is None else [region]))
+    res = parallel.run_units(design_unit, units, run_dir, key=key, scheduler=config.scheduler, resume=config.resume,
+                             progress=config.progress, desc="design sweep")
     res.raise_failed()
     out = np.concatenate([res.results[u.name]["value_x0"] for u in units])
-    v_fn = _design_fns(_job_config(config))[0]
-    bound_f32 = jnp.asarray(bound, jnp.float32)
+    if region is None:
+        v_fn = _design_fns(_job_config(config))[0]
+        bound_f32 = jnp.asarray(bound, jnp.float32)
+    else:
+        v_nodes, _, dgrid = state._nodes_fns(_job_config(config), tuple(config.design_grid))
+        v_fn = functools.partial(lambda nb, b, g: v_nodes(nb, g), jnp.asarray(
+            state.node_boxes(state.from_payload(region), dgrid), jnp.float32))
+        bound_f32 = None
     V = out.reshape(len(a_vals), len(b_vals))
     # A zero gain ignores that estimate; (0, 0) is open loop and "safe" from the aligned
     # x0 only because nothing ever turns it. The safest controller is chosen among
@@ -399,7 +448,7 @@ def design_sweep(config: TaxiNetConfig, bound, run_dir: str | None = None) -> di
             "best_rule": "largest V(x0) among controllers with a != 0 and b != 0 (zero gains ignore an "
                          "estimate; (0, 0) is open loop)",
             "original": {"a": config.gains[0], "b": config.gains[1], "value_x0": v_orig},
-            "units": res.report()}
+            **({} if region is None else {"region": region}), "units": res.report()}
 
 
 def design_trajectories(config: TaxiNetConfig, design: dict, bound) -> dict:
@@ -455,9 +504,12 @@ def write_run(out: str, result: TaxiNetResult, samples: ErrorSamples | None, x0)
     for label, ver in result.verifications.items():
         name = f"verification_cov{label}.nc" if label != "bound" else "verification_bound.nc"
         saved[str(label)] = os.path.basename(ver.save(os.path.join(out, name)))
+    for label, ver in result.sd_verifications.items():
+        name = "verification_sd_" + label.replace(", ", "_").replace("-", "_") + ".nc"
+        saved["state_dependent: " + label] = os.path.basename(ver.save(os.path.join(out, name)))
     result = replace(result, saved=saved)
     result = replace(result, figures=report.figures(out, result.config, result.to_json(), result.verifications,
-                                                    samples, x0))
+                                                    samples, x0, result.sd_verifications))
     result = replace(result, report=report.html(out, result.config, result.to_json()))
     result = replace(result, timings={**result.timings, "report_s": time.perf_counter() - t0}, run_dir=out)
     write_json(os.path.join(out, "summary.json"), result.to_json(), default=_default)

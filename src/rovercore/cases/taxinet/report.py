@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import html as _html
+import json
 import os
 
 import numpy as np
@@ -29,12 +30,15 @@ def _save(fig, out, name):
     return name
 
 
-def figures(out: str, config, summary: dict, verifications: dict, samples, x0) -> list[str]:
+def figures(out: str, config, summary: dict, verifications: dict, samples, x0,
+            sd_verifications: dict | None = None) -> list[str]:
     """Draw the study's figures into ``out`` and return their file names: the error samples and
     bound against coverage, the BRT boundaries across coverages (with ``samples``, an
     ``ErrorSamples`` in m and rad), the design sweep's V(x0) over the gains and the worst-case
-    trajectories (when the summary has them). ``verifications``: coverage -> Verification;
-    ``x0``: the initial state in the grid's coordinates (m, rad)."""
+    trajectories (when the summary has them), and with a state-dependent study the bounds
+    against p_x and the safe sets on the (p_x, theta) plane. ``verifications``: coverage ->
+    Verification; ``sd_verifications``: the study's label -> Verification; ``x0``: the initial
+    state in the grid's coordinates (m, rad)."""
     plt = _plt()
     names = []
     if samples is not None:
@@ -114,7 +118,86 @@ def figures(out: str, config, summary: dict, verifications: dict, samples, x0) -
         ax.set_title("worst-case error: true (solid) and perceived (dashed) trajectories")
         ax.legend(fontsize=7, ncol=2)
         names.append(_save(fig, out, "trajectories.png"))
+    sd = summary.get("state_dependent")
+    if sd:
+        names += _state_figures(plt, out, config, sd, sd_verifications or {}, samples, x0)
     return names
+
+
+def _state_figures(plt, out, config, sd, verifications, samples, x0) -> list[str]:
+    """The per-region bound against p_x beside the global box (with the samples' |e|), and the
+    safe sets (V > 0 at t = 0) on the (p_x, theta) plane of every verification of the study."""
+    names = []
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4))
+    lo, hi = config.lo[0], config.hi[0]
+    edges = [lo] + [e for e in sd["partition"]["edges_m"] if lo < e < hi] + [hi]
+    boxes = np.asarray(sd["region_boxes"], float)
+    k0 = int(np.searchsorted(np.asarray(sd["partition"]["edges_m"]), lo, side="right"))
+    for j, (unit, scale) in enumerate((("m", 1.0), ("deg", DEG))):
+        if samples is not None and samples.states is not None:
+            ax[j].plot(samples.states[:, 0], np.abs(samples.errors[:, j]) / scale, ".", ms=1.5, color="0.6",
+                       label="|e| of the samples")
+        for i in range(len(edges) - 1):
+            ax[j].plot(edges[i:i + 2], [boxes[k0 + i, j] / scale] * 2, color="tab:green", lw=2,
+                       label="per-region bound" if i == 0 else None)
+        ax[j].axhline(sd["global_box"][j] / scale, color="tab:red", ls="--", label="global box")
+        ax[j].set_xlabel("true p_x (m)")
+        ax[j].set_ylabel(("|e_px|" if j == 0 else "|e_theta|") + f" ({unit})")
+        ax[j].legend(fontsize=7)
+    d = sd["delta"]
+    fig.suptitle(f"calibrated at alpha = {sd['alpha']}" + (" (split conformal)" if d is None else f", delta = {d}")
+                 + f": {sd['error_source']}", fontsize=9)
+    names.append(_save(fig, out, "state_bound.png"))
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    styles = {"global": ("tab:red", "-"), "state-dependent": ("tab:green", "-"),
+              "global, sampled": ("tab:red", ":"), "state-dependent, sampled": ("tab:green", ":")}
+    for label, ver in verifications.items():
+        g = ver.grid
+        V = np.asarray(ver.value.values[-1])
+        if g.ndim == 3:
+            V = V[:, 0, :]
+        col, ls = styles.get(label, ("k", "-"))
+        empty = bool(np.all(V <= 0))
+        if not empty and np.any(V <= 0):
+            ax.contour(g.axes[0], g.axes[-1] / DEG, V.T, levels=[0.0], colors=[col], linestyles=[ls])
+        ax.plot([], [], color=col, ls=ls, label=label + (" (no safe state)" if empty else ""))
+    for e in sd["partition"]["edges_m"]:
+        if lo < e < hi:
+            ax.axvline(e, color="0.7", lw=0.8)
+    ax.plot(x0[0], x0[-1] / DEG, "r*", ms=12, label="x0")
+    ax.set_xlabel("p_x (m)")
+    ax.set_ylabel("theta (deg)")
+    ax.set_title("safe sets (V > 0 inside the curves) at the same guarantee")
+    ax.legend(fontsize=7, loc="upper right")
+    names.append(_save(fig, out, "safe_sets.png"))
+    return names
+
+
+def _state_html(sd: dict) -> str:
+    esc = _html.escape
+    rows = ""
+    for name in ("global", "state-dependent"):
+        r = sd[name]
+        best = r.get("design", {}).get("best")
+        best_txt = "" if best is None else f"a = {best['a']:.4f}, b = {best['b']:.3f} (V(x0) {best['value_x0']:.3f})"
+        sampled = r.get("sampled")
+        sampled_txt = "" if sampled is None else f"{sampled['value_x0']:.4f}"
+        rows += (f"<tr><td>{name}</td><td>{r['value_x0']:.4f}</td><td>{'safe' if r['safe'] else 'UNSAFE'}</td>"
+                 f"<td>{100 * r['safe_fraction']:.1f}%</td><td>{r['budget']['scale']:.3f}</td>"
+                 f"<td>{best_txt}</td><td>{sampled_txt}</td><td>{esc(r['answer'])}</td></tr>")
+    regions = "".join(f"<li>{esc(json.dumps(reg['state_bounds']))}: n = {reg['n_samples']}, box "
+                      f"({reg['box'][0]:.3f} m, {reg['box'][1]:.4f} rad), {esc(reg['source'])}: "
+                      f"{esc(reg['statement'])}</li>" for reg in sd["region_guarantee"]["regions"])
+    period = sd.get("controller_period_s")
+    return (f"<h2>State-dependent bound</h2><p>Errors: {esc(sd['error_source'])}. Calibrated per region of p_x "
+            f"(edges {sd['partition']['edges_m']} m) and globally at the same guarantee (alpha = {sd['alpha']}, "
+            f"delta = {sd['delta']}). {esc(sd['region_guarantee']['statement'])}</p><ul>{regions}</ul>"
+            f"<p>Global box ({sd['global_box'][0]:.3f} m, {sd['global_box'][1]:.4f} rad): "
+            f"{esc(sd['global_guarantee']['statement'])}</p><p>{esc(sd['neighbourhood'])}.</p>"
+            "<table><tr><th>bound</th><th>V(x0)</th><th>verdict</th><th>safe set</th><th>error budget</th>"
+            f"<th>design best</th><th>V(x0) sampled{'' if period is None else f' at {period} s'}</th><th>label</th>"
+            f"</tr>{rows}</table>")
 
 
 def html(out: str, config, summary: dict) -> str:
@@ -169,7 +252,7 @@ accuracy {esc(summary['accuracy'])} (WENO5 + TVD-RK3 for very_high), BRT mode.</
 <p>Errors: {esc(summary.get('error_source', ''))}. Coverage definition: {esc(summary.get('coverage_definition', 'n/a'))}.</p>
 {warn}
 <table><tr><th>coverage</th><th>e_px (m)</th><th>e_theta (rad)</th><th>V(x0)</th><th>verdict</th></tr>{rows}</table>
-{safe_limits}{design}{figs}
+{safe_limits}{design}{_state_html(summary["state_dependent"]) if summary.get("state_dependent") else ""}{figs}
 <p>Timings (s): {esc(', '.join(f'{k} {v:.1f}' for k, v in t.items()))}</p></body></html>"""
     write_text(os.path.join(out, "report.html"), doc)
     return "report.html"

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any, Mapping
 
-__all__ = ["TaxiNetResult", "CoverageStudy", "OUTSIDE", "COVERAGE_DEFINITION"]
+__all__ = ["TaxiNetResult", "CoverageStudy", "OUTSIDE", "COVERAGE_DEFINITION", "state_lines"]
 
 OUTSIDE = ("failure: leaving the grid (heading beyond its theta range, crosstrack beyond its p_x range) counts as "
            "failure, in every solve of the study (the range is a truncation of the problem, not one of its rules)")
@@ -57,6 +57,13 @@ class TaxiNetResult:
             figure file names and report file name, or None without a run directory.
         run_dir: the run directory written, or None.
         verifications: label (coverage or "bound") -> Verification; not part of the JSON.
+        state_dependent: with ``config.state_dependent``, the study under the bound calibrated
+            per region of p_x beside the global calibrated box at the same guarantee
+            (``state.state_dependent_study``: per bound V(x0), the safe set's fraction and area on
+            the (p_x, theta) grid, the error budget, the design sweep, the sampled-data loop), or
+            None.
+        sd_verifications: "global" / "state-dependent" (and ", sampled") -> Verification; not
+            part of the JSON.
     """
 
     config: Any
@@ -78,6 +85,8 @@ class TaxiNetResult:
     report: str | None = None
     run_dir: str | None = None
     verifications: Mapping = field(default_factory=dict, repr=False, compare=False)
+    state_dependent: dict | None = None
+    sd_verifications: Mapping = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def max_safe_coverage(self) -> float | None:
@@ -109,6 +118,8 @@ class TaxiNetResult:
         if self.design is not None:
             summary["design"] = self.design
             summary["trajectories"] = self.trajectories
+        if self.state_dependent is not None:
+            summary["state_dependent"] = self.state_dependent
         summary["timings"] = self.timings
         summary["config"] = asdict(cfg)
         for name in ("saved", "figures", "report", "run_dir"):
@@ -139,6 +150,8 @@ class TaxiNetResult:
                          f"a = {d['best']['a']:.4f}, b = {d['best']['b']:.3f}, V(x0) = {d['best']['value_x0']:.3f} "
                          f"(original: {d['original']['value_x0']:.3f})")
             lines.append("  " + units_line(d["units"]))
+        if self.state_dependent is not None:
+            lines += state_lines(self.state_dependent)
         lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in self.timings.items()))
         if self.run_dir is not None:
             lines.append(f"results, figures and report: {self.run_dir}/report.html")
@@ -152,3 +165,34 @@ def units_line(units: dict) -> str:
     return (f"{units['units']} units ({units['resumed']} resumed, {units['computed']} computed) on "
             f"{units['scheduler']}: {t['total_s']:.1f} s wall, {t['setup_s']:.1f} s cluster start, "
             f"{t['compute_sum_s']:.1f} s summed over units, slowest {t['slowest_unit']} ({t['slowest_unit_s']:.1f} s)")
+
+
+def state_lines(sd: dict) -> list[str]:
+    """Report lines of the state-dependent study: the calibration, then per bound (global box,
+    per-region bound) V(x0), the safe set, the error budget, the design's best gains and the
+    sampled-data loop."""
+    d = sd["delta"]
+    how = "split conformal" if d is None else f"PAC, delta = {d}"
+    lines = [f"state-dependent bound: calibrated per region of p_x (edges {sd['partition']['edges_m']} m), "
+             f"alpha = {sd['alpha']} ({how}), componentwise; beside the global box at the same guarantee",
+             f"  errors: {sd['error_source']}",
+             f"  global box ({sd['global_box'][0]:.3f} m, {sd['global_box'][1]:.4f} rad)"]
+    for reg in sd["region_guarantee"]["regions"]:
+        lo, hi = reg["state_bounds"][next(iter(reg["state_bounds"]))]
+        lines.append(f"  region p_x in [{lo}, {hi}): n = {reg['n_samples']}, box ({reg['box'][0]:.3f} m, "
+                     f"{reg['box'][1]:.4f} rad) [{reg['source']}]")
+    for name in ("global", "state-dependent"):
+        r = sd[name]
+        b = r["budget"]
+        line = (f"  {name:>15}: V(x0) = {r['value_x0']:8.4f} {'safe' if r['safe'] else 'UNSAFE'}, safe set "
+                f"{100 * r['safe_fraction']:.1f}% of the (p_x, theta) grid, error budget {b['scale']:.3f} x")
+        if "design" in r:
+            best = r["design"]["best"]
+            line += f", design best a = {best['a']:.4f}, b = {best['b']:.3f} (V(x0) {best['value_x0']:.3f})"
+        lines.append(line)
+        if "sampled" in r:
+            sm = r["sampled"]
+            lines.append(f"  {'':>15}  sampled at {sm['controller_period_s']} s: V(x0) = {sm['value_x0']:8.4f} "
+                         f"{'safe' if sm['safe'] else 'UNSAFE'}, safe set {100 * sm['safe_fraction']:.1f}% "
+                         f"({sm['answer']})")
+    return lines
