@@ -16,6 +16,11 @@ slice covers a whole interval's largest box: conservative). Otherwise the set is
 over-approximation ("conservative"). ``built_for`` (JSON) records what the set was
 computed for (the error bound's boxes, the grid, the controller's fingerprint, the
 control limits); ``verify(control_set=...)`` refuses a set built for something else.
+
+A state-dependent bound ebar(x, t) (``rovercore.state_error``) gives each node its own box:
+the sup of ebar over the node's neighbourhood and the slice's interval, rounded up to a few
+levels (``bounds.state_sets``); such a set is conservative, and ``built_for`` also holds a
+digest of the node boxes, so two bounds with one global sup are told apart.
 """
 
 from __future__ import annotations
