@@ -16,7 +16,7 @@ from rovercore import falsify
 from rovercore.dynamics import STATE_BOUND_SHRINK
 from rovercore.falsify.backends import choose_kernel, register_kernel
 from rovercore.replay import replay
-from rovercore.state_error import StateDependentError
+from rovercore.state_error import GridError, RegionError, StateDependentError
 
 K_GAIN, A, B, C, T = 1.0, 0.1, 1.5, 1.0, 1.0
 DT = 0.05
@@ -189,3 +189,32 @@ def test_kernels_refuse_state_bounds_and_the_hold():
         choose_kernel("fake-b", dyn, ctrl, fail, 0.01, error=bound())
     with pytest.raises(ValueError, match="zero-order hold"):
         choose_kernel("fake-b", dyn, ctrl, fail, 0.01, controller_period=0.1)
+
+
+def test_grid_and_region_bounds():
+    """A GridError with nodes at the kink of a + b|x| interpolates it exactly (the closed form
+    holds); a RegionError jumps between regions (0.3 for |x| < 0.5, 1.2 beyond), the sharp
+    case for a held error: every confirmed witness must stay in its region's box all along."""
+    dyn, ctrl = scalar()
+    g = rc.Grid([-3], [3], [61])
+    grid_err = GridError(g, (A + B * np.abs(g.axes[0]))[:, None])
+    states = STATES[::2]
+    adv = falsify.adversarial(dyn, ctrl, grid_err, fail, states, T, dt=DT, iterations=25, starts=2, progress=False)
+    assert np.all(worst_reach(states[adv.falsified, 0], T) >= C)
+    deep = np.abs(states[:, 0]) >= threshold(A * STATE_BOUND_SHRINK, B * STATE_BOUND_SHRINK) + 0.05
+    assert deep.any() and adv.falsified[deep].all()
+
+    region = RegionError([0], [[-0.5, 0.5]], [[1.2], [0.3], [1.2]])
+    mc = falsify.monte_carlo(dyn, ctrl, region, fail, states, T, dt=DT, samples=100, progress=False)
+    adv2 = falsify.adversarial(dyn, ctrl, region, fail, states, T, dt=DT, iterations=25, starts=2, progress=False)
+    assert adv2.falsified.sum() >= 2  # beyond |x| = 0.5 the bound is 1.2: pushing out reaches |x| = 1
+    for res in (mc, adv2):
+        f = res.falsified
+        fine = replay(dyn, ctrl, region, fail, states[f], res.errors[f], dt=DT, horizon=T, substeps=128)
+        assert fine.admissible.all() and fine.confirmed.all()
+        for x0, es in zip(states[f, 0], res.errors[f, :, 0]):
+            x = x0
+            for e in es:  # the exact flow of x' = -(x + e) on each piece, 200 instants
+                xs = -e + (x + e) * np.exp(-K_GAIN * np.linspace(0.0, DT, 200))
+                assert np.all(np.abs(e) <= np.where(np.abs(xs) < 0.5, 0.3, 1.2))
+                x = xs[-1]
