@@ -27,7 +27,7 @@ from rovercore.systems import dubins_car
 # the summary's entries, in order (RoverResult.to_json with a run directory)
 SUMMARY_KEYS = ["grid", "table_grid", "accuracy", "outside", "max_principle", "brt_volume", "nn_mse", "nn_training",
                 "mc", "adversarial", "value_guided", "gap", "exact_range_brt", "solver_path", "counterexamples",
-                "nn_nominal", "rollouts", "lights", "cache", "answer", "unstable_solves", "config", "timings", "saved",
+                "nn_nominal", "rollouts", "lights", "cache", "answer", "unstable_solves", "refinement", "config", "timings", "saved",
                 "run_dir"]
 
 
@@ -184,10 +184,33 @@ SMALL = dict(grid=(17, 17, 12), time_slices=3, horizons=(1.0, 2.0), accuracy="lo
              exact_range_guide=False, lights=False, nominal_duration=2.0)
 
 
+def check_refinement(s, result, run_dir):
+    """The refinement's counts on the run's grid: every node in one class, the slice's falsified
+    states counted by their grid class and none of them "safe", its files written."""
+    r = s["refinement"]
+    n = r["counts"]
+    assert sum(n.values()) == int(np.prod(s["grid"]["shape"]))
+    assert n["safe"] > 0 and n["unsafe"] + n["unresolved"] > 0
+    ref = result.refinement.refinement
+    assert n["safe"] == int((ref.classes == 1).sum())
+    # "safe" is at most the coarse grid's own safe set beyond its margin
+    v0, m0 = ref.values[0], ref.margins[0]
+    assert np.all(v0[ref.classes == 1] > m0[ref.classes == 1])
+    best = result.falsifiers.best
+    assert r["soundness"]["falsified"] == int(best.falsified.sum())
+    assert r["soundness"]["falsified_in_safe"] == 0
+    assert sum(r["slice_states"].values()) == len(result.falsifiers.states)
+    for f in ("refinement.png", "refinement.npz", "refinement.json"):
+        assert os.path.isfile(os.path.join(run_dir, f)), f
+    with open(os.path.join(run_dir, "report.html")) as fh:
+        assert "Three-valued verdict by refinement" in fh.read()
+
+
 def test_small_run_end_to_end(tmp_path, capfd):
     """run() composes the stages into a RoverResult whose to_json() is the summary (also in
     summary.json), whose report_lines() are the CLI's, and whose files reload and agree."""
-    cfg = replace(rover.quick(), **SMALL, cache_dir=str(tmp_path / "cache"), scheduler="inprocess")
+    # one refinement factor (two grids: the classes without the convergence order) keeps it light
+    cfg = replace(rover.quick(), **SMALL, cache_dir=str(tmp_path / "cache"), scheduler="inprocess", refine=(1.5,))
     run_dir = str(tmp_path / "run")
     result = rover.run(cfg, out=run_dir)
     check_stage_lines(capfd.readouterr().err, ("mpc table", "nn training", "monte carlo", "adversarial",
@@ -216,8 +239,12 @@ def test_small_run_end_to_end(tmp_path, capfd):
         assert os.path.isfile(os.path.join(run_dir, f)), f
     assert not os.path.exists(os.path.join(run_dir, "lights_runs.json"))
     check_saved(s, run_dir, cfg)
+    check_refinement(s, result, run_dir)
     # what the CLI prints
     lines = result.report_lines()
+    refined = result.refinement.refinement.describe()
+    assert lines[-2 - len(refined):-2] == refined
+    lines = lines[:-2 - len(refined)] + lines[-2:]
     assert len(lines) == 2 + 3 + 1 + 3
     assert lines[0].startswith("MPC BRT volume (m^2 rad): T=1.0: ") and s["answer"]["mpc"] in lines[0]
     assert lines[2] == (f"mc: {s['mc']['falsified']}/{s['mc']['states']} states falsified, 0 outside the BRT "

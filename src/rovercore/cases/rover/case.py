@@ -24,6 +24,7 @@ from .config import GOAL, OBSTACLES, OUTSIDE_NOTE, RoverConfig, RoverProblem, pr
 from .diagnostics import SolverModel, solver_model
 from .lights import LightsPolicy, lights_policy
 from .policy import Imitation, NominalRuns, imitation, nominal_runs
+from .refine import RoverRefinement, figure_refinement, refine_reported
 from .tables import ExpertTable, expert_table
 
 __all__ = ["RoverResult", "run"]
@@ -43,6 +44,7 @@ class RoverResult:
         counterexamples: the worst-case rollouts from the starts.
         nominal: the NN under perfect estimation.
         lights: {"mpc" | "nn": LightsPolicy} (empty when ``config.lights`` is off).
+        refinement: the reported BRT's three-valued verdict (``config.refine``), or None.
         timings: {stage + "_s": seconds}, "total_s" and, with a run directory, "report_s".
         saved: {what: path relative to the run directory} of the data files, or None.
         run_dir: the run directory, or None.
@@ -58,6 +60,7 @@ class RoverResult:
     counterexamples: Counterexamples
     nominal: NominalRuns
     lights: dict
+    refinement: RoverRefinement | None = None
     timings: dict = field(default_factory=dict)
     saved: dict | None = None
     run_dir: str | None = None
@@ -88,6 +91,7 @@ class RoverResult:
             # solves whose values fell far below l's range (verification.check_stable)
             "unstable_solves": [u for b in brts.values() for u in b["unstable_solves"]]
             + [u for L in lights.values() for u in L.get("unstable_solves", [])],
+            "refinement": None if self.refinement is None else self.refinement.to_json(),
             "config": asdict(self.config),
             "timings": self.timings,
         }
@@ -125,6 +129,8 @@ class RoverResult:
         nom = s["nn_nominal"]
         lines.append(f"NN validation MSE {s['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 reach "
                      f"the goal, {nom['collisions']}/6 collide; cache {s['cache']}")
+        if self.refinement is not None:
+            lines.extend(self.refinement.refinement.describe())
         lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items()))
         if self.run_dir is not None:
             lines.append(f"results: {self.run_dir}/report.html, {self.run_dir}/summary.json and the PNG figures "
@@ -161,6 +167,9 @@ def _write(result: RoverResult, out: str) -> RoverResult:
                                                  OBSTACLES, GOAL))
     if result.lights:
         figures.append(report.figure_lights(out, result.lights, OBSTACLES, GOAL, prob.grid))
+    if result.refinement is not None:
+        figures.append(figure_refinement(out, result.refinement))
+        result.refinement.refinement.save(os.path.join(out, "refinement"))
     saved = report.write_results(
         out, brts, {"monte_carlo": falsifiers.monte_carlo, "value_guided": falsifiers.value_guided,
                     "adversarial": falsifiers.adversarial}, falsifiers.best,
@@ -191,6 +200,11 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> RoverResult
     # the falsifiers on the theta = 0 slice: MPC controller, longest horizon
     reported = brts["mpc"].verifications[prob.horizon]
     falsifiers = falsify_slice(cfg, prob, expert.controller, reported, out, timings)
+    refined = None
+    if cfg.refine:
+        # the slice's falsified states (the best of the falsifiers) must not land in "safe"
+        with _util.stage(timings, "refinement", echo):
+            refined = refine_reported(cfg, reported, falsifiers.states, falsifiers.best)
     with _util.stage(timings, "solver_model", echo):
         diagnosis = solver_model(cfg, prob, expert.controller, reported, falsifiers)
     # worst-case rollouts from the six start states (MPC: table provenance; NN: search in the box)
@@ -208,5 +222,5 @@ def run(cfg: RoverConfig = RoverConfig(), out: str | None = None) -> RoverResult
     timings["total_s"] = time.perf_counter() - t_all
     result = RoverResult(config=cfg, problem=prob, expert=expert, imitation=nn, brts=brts, falsifiers=falsifiers,
                          solver_model=diagnosis, counterexamples=rollouts, nominal=nominal, lights=lights,
-                         timings=timings)
+                         refinement=refined, timings=timings)
     return result if out is None else _write(result, out)

@@ -88,6 +88,10 @@ class RoverConfig:
     goal_radius: float = 0.5  # m: a rollout that comes this close to the goal reaches it
     nn_figure_time: float = 1.5  # s: the time slice of the NN bound figure (the paper's)
     exact_counterexamples: bool = True  # MPC: the table's extreme nodes (exact provenance), not corners + search
+    # the reported MPC BRT solved again on grids finer by these factors (rovercore.refine; () for none):
+    # its states classified safe / unsafe / unresolved; refine_band solves them on boxes around V = 0 only
+    refine: tuple[float, ...] = ()
+    refine_band: bool = False
     cache_dir: str | None = "runs/cache"
     seed: int = 0
     # where the units run (rovercore.parallel): "auto", "inprocess", "local" or an address

@@ -15,6 +15,7 @@ import numpy as np
 
 from ... import _util
 from ...value import grid_dataset, save_dataset
+from ..refinement_report import classes_table
 from .config import OBSTACLES
 
 __all__ = ["figure_brts", "figure_rollouts", "figure_nn", "figure_mc", "figure_solver_path", "figure_lights",
@@ -355,6 +356,14 @@ def write_html(out, summary: dict, figures: list[str]) -> str:
             f"{b['controller']} " + (f"T = {b['horizon']} s" if "horizon" in b else "lights on" if b.get("lights_on")
                                      else f"lights-off tau = {b['lights_off_tau']} s") + f" (min V {b['min_value']:.3g})"
             for b in bad)) + "</p>")
+    ref = summary.get("refinement")
+    refined = "" if not ref else (
+        f"<h2>Three-valued verdict by refinement (MPC, T = {ref['horizon']:g} s)</h2>"
+        + classes_table({"MPC, all states at t = 0": ref}, "m^2 rad")
+        + f"<p>The slice's {ref['soundness']['falsified']} falsified states: {ref['soundness']['falsified_in_safe']} "
+        f"inside 'safe' (must be 0), {ref['soundness']['falsified_in_unresolved']} unresolved, "
+        f"{ref['soundness']['falsified_in_unsafe']} unsafe. The slice's states by the grids alone: "
+        f"{esc(str(ref['slice_states']))}.</p>")
     saved = "".join(f"<li>{esc(k)}: <code>{esc(v)}</code></li>" for k, v in summary.get("saved", {}).items())
     t = summary["timings"]
     imgs = "".join(f'<p><img src="{esc(os.path.basename(f))}" style="max-width:100%"></p>' for f in figures)
@@ -372,6 +381,7 @@ Both BRTs are conservative (sound over-approximations) up to the grid's numerica
 <ul><li>Monte Carlo: {esc(counts(summary['mc']))}</li><li>value-guided worst case: {esc(counts(summary['value_guided']))}</li>
 <li>adversarial ({esc(summary['adversarial'].get('starts', ''))}): {esc(counts(summary['adversarial']))}</li>
 <li>Monte Carlo falsified after 10^k samples: {esc(str(summary['mc']['snapshots_falsified']))}; ran as {esc(summary['mc'].get('method', 'monte carlo'))}</li></ul>
+{refined}
 {exact_range}
 {gaps}
 {path_text}
