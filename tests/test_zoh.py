@@ -13,6 +13,7 @@ import rovercore as rc
 from rovercore import falsify
 from rovercore.dynamics import check_controller_period, loop_pieces
 from rovercore.replay import replay
+from rovercore.state_error import StateDependentError
 
 # a pendulum-like loop outside the case studies: x1' = x2, x2' = u - 0.8 sin(x1) + 0.3 cos(t) (a time-varying drift),
 # u = clip(-2 x1_hat - 1.2 x2_hat, -1.5, 1.5)
@@ -142,6 +143,27 @@ def test_sampled_falsifiers_against_the_closed_form():
     # the continuous loop with the same bound falsifies nothing: the hold is what breaks it
     cont = falsify.monte_carlo(dyn, ctrl, err, fail, STATES, T_S, samples=300, progress=False)
     assert cont.falsified.sum() == 0 and cont.controller_period is None
+
+
+def test_sampled_loop_with_a_state_dependent_bound():
+    """The same sampled loop with |e_k| <= 0.2 + 0.2 |x(t_k)|: max |x_1| = 0.5 |x_0| + 1.5 (0.2 + 0.2 |x_0|)
+    = 0.8 |x_0| + 0.3 and max |x(0.75)| = 0.4 |x_1| + 0.15, so x_0 is unsafe iff |x_0| >= 0.875 (the
+    continuous loop contracts to |x| <= 0.25). The falsifier holds 0.95 of the bound at the sample:
+    its own threshold is 0.911, which the outer states +-0.95 pass."""
+    dyn, ctrl, fail = sampled_scalar()
+    err = StateDependentError(lambda x, t: 0.2 + 0.2 * jnp.abs(x), [-3.0], [3.0])
+    mc = falsify.monte_carlo(dyn, ctrl, err, fail, STATES, T_S, samples=300, progress=False,
+                             controller_period=PERIOD)
+    adv = falsify.adversarial(dyn, ctrl, err, fail, STATES, T_S, iterations=20, starts=2, progress=False,
+                              controller_period=PERIOD)
+    for res in (mc, adv):
+        assert np.all(np.abs(STATES[res.falsified, 0]) >= 0.875), res.method
+        # the sample's error is within the bound at the sample's true state
+        f = res.falsified
+        assert np.all(np.abs(res.errors[f, 0, 0]) <= 0.2 + 0.2 * np.abs(STATES[f, 0]))
+    assert mc.falsified[np.abs(STATES[:, 0]) > 0.94].all()
+    cont = falsify.monte_carlo(dyn, ctrl, err, fail, STATES, T_S, samples=100, progress=False)
+    assert cont.falsified.sum() == 0
 
 
 def test_value_guided_reads_the_period_from_the_verification():
