@@ -166,3 +166,39 @@ def test_bad_input_is_a_clear_error(coarse, tmp_path):
     loaded = rc.load(coarse.save(str(tmp_path / "v.nc")))
     with pytest.raises(ValueError, match="problem record"):
         R.refine(loaded, (1.5,), progress=False)
+
+
+def test_taxinet_cli_refine_counts(tmp_path):
+    """`rovercore taxinet --refine 1.5` on a small grid with one bound: three grids, every node
+    in one class, x0's class, the files and the summary entry."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from rovercore.cli import app
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["taxinet", "--bounds", "2.0,0.08", "--grid", "31,31", "--no-design",
+                                   "--refine", "1.5", "--json", "--out", str(out), "--no-cache"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.output[res.output.index("{"):])
+    ref = s["refinement"]
+    assert ref["factors"] == [1.5, 2.25] and not ref["band"]
+    run = ref["runs"]["bound"]
+    assert [g["shape"] for g in run["grids"]] == [[31, 31], [46, 46], [69, 69]]
+    assert sum(run["counts"].values()) == 31 * 31
+    assert run["counts"]["safe"] > 0 and run["counts"]["unsafe"] > 0
+    # x0's class agrees with its values and margins on the three grids
+    r = np.load(out / "refinement_bound.npz", allow_pickle=False)
+    assert r["classes"].shape == (31, 31)
+    v0 = run["x0_values"]
+    assert v0[0] == pytest.approx(s["value_x0"][0], abs=1e-4)
+    assert run["x0_class"] in ("safe", "unresolved", "unsafe")
+    if run["x0_class"] == "safe":
+        assert min(v0) > 0
+    for f in ("refinement.png", "refinement.html", "refinement_bound.json", "summary.json"):
+        assert (out / f).is_file(), f
+    assert json.loads((out / "summary.json").read_text())["refinement"]["runs"]["bound"]["counts"] == run["counts"]
+    bad = CliRunner().invoke(app, ["taxinet", "--bounds", "2.0,0.08", "--grid", "31,31", "--no-design",
+                                   "--refine", "0.5", "--out", str(tmp_path / "bad")])
+    assert bad.exit_code != 0 and "ratio > 1" in bad.output

@@ -5,6 +5,7 @@ result's ``report_lines()`` (or, with ``--json``, its ``to_json()``)."""
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -18,6 +19,8 @@ from . import __version__
 from .cases import rover as rover_case
 from .cases import set_comparison as set_comparison_case
 from .cases import taxinet as taxinet_case
+from .cases.refinement_report import parse_factors
+from .cases.taxinet import refine as taxinet_refine
 from .parallel import UnitFailed
 from .programs import default_compilation_cache_dir, persistent_compilation_cache
 
@@ -43,6 +46,17 @@ SCHEDULER_HELP = ("Where sweeps, tiles and batches run: auto (DASK_SCHEDULER_ADD
                   "Dask cluster when a job has many heavy units, in-process otherwise), inprocess, local, or a "
                   "scheduler address such as tcp://host:8786.")
 RESUME_HELP = "Reuse the finished units in --out (a run that was stopped part-way) and compute only the rest."
+REFINE_HELP = ("Solve again on grids finer by this ratio and its square (three grids: the convergence order), or by "
+               "the comma-separated factors given, and classify the states safe / unsafe / unresolved "
+               "(docs/concepts/refinement.md).")
+REFINE_BAND_HELP = "Refine only boxes around the coarse zero level set (with --refine)."
+
+
+def _factors(text):
+    try:
+        return parse_factors(text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc))
 
 
 def _run_case(run, cfg, out, compile_cache: bool):
@@ -116,6 +130,8 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
             design: bool = typer.Option(True, "--design/--no-design", help="Run the robust-design sweep."),
             design_n: str = typer.Option("21,21", help="Design sweep size: number of a values, b values."),
             design_coverage: float = typer.Option(0.997, help="Coverage of the design sweep's error bound."),
+            refine: Optional[str] = typer.Option(None, "--refine", help=REFINE_HELP),
+            refine_band: bool = typer.Option(False, "--refine-band", help=REFINE_BAND_HELP),
             state_dependent: bool = typer.Option(
                 False, "--state-dependent",
                 help="Also verify a bound calibrated per region of p_x beside the global box at the same guarantee "
@@ -180,8 +196,10 @@ def taxinet(errors: Optional[str] = typer.Option(None, "--errors", help="CSV of 
                                      controller_period=controller_period)
     if quick:
         cfg = taxinet_case.quick(cfg)
+    factors = _factors(refine)
     out = _out(out, resume, "taxinet")
-    _print(_run_case(taxinet_case.run, cfg, out, compile_cache=not no_cache), as_json)
+    run = functools.partial(taxinet_refine.run, factors=factors, band=refine_band) if factors else taxinet_case.run
+    _print(_run_case(run, cfg, out, compile_cache=not no_cache), as_json)
 
 
 @app.command()
@@ -195,6 +213,8 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
           mc_states: Optional[int] = typer.Option(None, "--mc-states", min=2,
                                                   help="Monte Carlo states per axis of the theta = 0 slice "
                                                        "(default 100; --quick 12)."),
+          refine: Optional[str] = typer.Option(None, "--refine", help=REFINE_HELP + " The MPC's longest-horizon BRT."),
+          refine_band: bool = typer.Option(False, "--refine-band", help=REFINE_BAND_HELP),
           as_json: bool = JSON_OPTION):
     """Rover in the dark: MPC and NN BRTs for T = 1..5 s, Monte Carlo and adversarial baselines,
     counterexamples, the lights policy."""
@@ -205,6 +225,9 @@ def rover(quick: bool = typer.Option(False, "--quick", help="Coarser grid, fewer
         cfg = replace(cfg, mc_samples=mc_samples)
     if mc_states is not None:
         cfg = replace(cfg, mc_states=mc_states)
+    factors = _factors(refine)
+    if factors:
+        cfg = replace(cfg, refine=factors, refine_band=refine_band)
     out = _out(out, resume, "rover")
     _print(_run_case(rover_case.run, cfg, out, compile_cache=not no_cache), as_json)
 

@@ -197,9 +197,9 @@ class Refinement:
         """Volume per class (node count x the coarse cell volume, state units)."""
         return {name: n * self.grid.cell_volume for name, n in self.counts().items()}
 
-    def classify(self, x) -> np.ndarray:
-        """Class codes (...) of states x (..., n) by the same rule as the nodes (V and
-        margins interpolated on each grid); falsified states are not looked up here."""
+    def values_at(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """(V, margin), each (K, ...): every grid's V at states x (..., n) and its margin there
+        (multilinear on that grid; NaN where a band solve does not reach), V's units."""
         x = np.asarray(x, float)
         flat = x.reshape(-1, self.grid.ndim)
         vals, margins = [], []
@@ -208,7 +208,16 @@ class Refinement:
             v, m = _value_and_margin(pieces, flat, diag, self.extra_margin)
             vals.append(v)
             margins.append(m)
-        return _classes(np.stack(vals), np.stack(margins)).reshape(x.shape[:-1])
+        shape = (len(self.pieces),) + x.shape[:-1]
+        return np.stack(vals).reshape(shape), np.stack(margins).reshape(shape)
+
+    def classify(self, x) -> np.ndarray:
+        """Class codes (...) of states x (..., n) by the same rule as the nodes (V and
+        margins interpolated on each grid); falsified states are not looked up here."""
+        x = np.asarray(x, float)
+        v, m = self.values_at(x)
+        k = v.shape[0]
+        return _classes(v.reshape(k, -1), m.reshape(k, -1)).reshape(x.shape[:-1])
 
     def is_safe(self, x) -> np.ndarray:
         """True only where the states x (..., n) are in the safe class."""
