@@ -71,6 +71,7 @@ nav:
       - Numerical margin and stability: concepts/margin.md
       - Leaving the grid: concepts/domain.md
       - Sampled-data controllers: concepts/sampled_data.md
+      - Three-valued verdicts by refinement: concepts/refinement.md
   - Guide:
       - guide/index.md
       - Your own dynamics: guide/dynamics.md

@@ -49,8 +49,12 @@ from .verification import Verification, _hamiltonian, check_stable, failure_on_g
 
 __all__ = ["Refinement", "refine", "refined_grid", "observed_order", "CLASSES", "SAFE", "UNSAFE", "UNRESOLVED"]
 
-SAFE, UNRESOLVED, UNSAFE = 1, 0, -1
-"""The class codes of ``Refinement.classes``: 1 safe, 0 unresolved, -1 unsafe."""
+SAFE = 1
+"""Class code of a safe state (``Refinement.classes``): V above its margin on every grid."""
+UNRESOLVED = 0
+"""Class code of an unresolved state: the grids disagree or |V| lies within a margin."""
+UNSAFE = -1
+"""Class code of an unsafe state: in the BRT on every grid, or falsified."""
 CLASSES = {SAFE: "safe", UNSAFE: "unsafe", UNRESOLVED: "unresolved"}
 """Class code -> name."""
 
