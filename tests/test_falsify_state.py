@@ -79,6 +79,19 @@ def test_falsified_states_are_truly_unsafe_and_deep_ones_found(runs):
     assert np.all(np.abs(adv.errors) <= A + B * 3.0)
 
 
+def test_falsified_states_lie_in_the_verified_brt(runs):
+    """verify() with the state-dependent bound (per-node control sets) against the falsifiers:
+    no confirmed witness outside its BRT, and the BRT's inner edge near the closed form's."""
+    dyn, ctrl, err, adv, mc = runs
+    ver = rc.verify(dyn, ctrl, err, rc.Grid([-3], [3], [121]), fail, T, progress=False)
+    for res in (adv, mc):
+        rep = falsify.soundness_report(ver, res)
+        assert rep["falsified_outside_brt"] == 0 and rep["controller_period"] is None, rep
+    assert falsify.soundness_report(ver, adv)["falsified"] >= 6
+    v = np.asarray(ver.at(STATES, 0.0))
+    assert np.all(v[np.abs(STATES[:, 0]) >= threshold() + 0.05] <= 0)
+
+
 def test_global_inf_falsifies_nothing_where_the_state_bound_does(runs):
     """The sound but weak old behaviour: with only the global inf (ebar = a) the loop
     contracts to |x| <= a, so nothing in (-c, c) is falsified."""

@@ -140,6 +140,11 @@ def test_sampled_falsifiers_against_the_closed_form():
     # 300 samples find the whole outer band (probability of a miss < 1e-2 each at 0.85; fixed seed)
     outer = np.abs(STATES[:, 0]) >= 0.85
     assert mc.falsified[outer].all()
+    # the sampled-data verification (the continuous loop under the inflated error) contains them
+    ver = rc.verify(dyn, ctrl, err, rc.Grid([-3], [3], [121]), fail, T_S, progress=False, controller_period=PERIOD)
+    for res in (mc, adv):
+        rep = falsify.soundness_report(ver, res)
+        assert rep["falsified_outside_brt"] == 0 and rep["controller_period"] == PERIOD, rep
     # the continuous loop with the same bound falsifies nothing: the hold is what breaks it
     cont = falsify.monte_carlo(dyn, ctrl, err, fail, STATES, T_S, samples=300, progress=False)
     assert cont.falsified.sum() == 0 and cont.controller_period is None
