@@ -233,3 +233,86 @@ def test_step_count_of_a_time_varying_solve_does_not_grow_with_saved_slices():
         steps[s] = ver.value.metadata["steps"]
     assert steps[2] >= 50  # the cap binds: 1 s / 50
     assert steps[11] <= steps[2] + 10, steps
+
+
+# --------------------------------------------------------------------------- merged layout
+def _air3d_like(params=None):
+    """A 3-D pursuit-evasion loop whose G depends on the state (coefficients are node arrays)."""
+    return rc.ControlAffineDynamics(
+        lambda x, t: jnp.array([-2.0 + 2.0 * jnp.cos(x[2]), 2.0 * jnp.sin(x[2]), 0.0 * x[0]]),
+        lambda x, t: jnp.array([[x[1]], [-x[0]], [-1.0 + 0.0 * x[0]]]), [-1.0], [1.0],
+        Gd=lambda x, t: jnp.array([[0.0], [0.0], [1.0]]), d_lo=[-0.8], d_hi=[0.8], control="max",
+        disturbance="min")
+
+
+@pytest.mark.parametrize("accuracy, shape, periodic, mode", [
+    ("low", (13, 11, 13), (2,), "brt"), ("medium", (13, 11, 13), (2,), "brt"), ("high", (13, 11, 13), (2,), "brt"),
+    ("very_high", (13, 11, 13), (2,), "brt"), ("very_high", (11, 13, 13), (0, 1), "brs"),
+    ("very_high", (7, 6, 5, 13), (3,), "brt")])
+def test_merged_layout_gives_the_grid_layouts_answer(accuracy, shape, periodic, mode):
+    """Every scheme, periodic axes anywhere, BRS/BRT, 3 and 4 axes, obstacle and failure
+    ghosts: the merged layout (chosen automatically) reproduces the per-axis layout."""
+    from rovercore.hj.solve import FailureBoundary, FixedTerms, _alpha, _max_step, _merged_layout
+
+    nd = len(shape)
+    lo = [-4.0, -3.0, -np.pi, -2.0][:nd]
+    hi = [4.0, 3.0, np.pi, 2.0][:nd]
+    if nd == 4:  # a fourth, uncoupled axis with its own drift
+        base = _air3d_like()
+        dyn = rc.ControlAffineDynamics(
+            lambda x, t: jnp.concatenate([base.f0(x[:3], t), jnp.array([jnp.sin(x[3]) + 0.3 * x[0]])]),
+            lambda x, t: jnp.concatenate([base.G(x[:3], t), jnp.zeros((1, 1))]), [-1.0], [1.0])
+    else:
+        dyn = _air3d_like()
+    g = rc.Grid(lo, hi, shape, periodic_dims=periodic)
+    xs = g.states()
+    l = np.hypot(xs[..., 0], xs[..., 1]) - 1.5
+    obstacle = 0.7 - np.hypot(xs[..., 0] - 2.5, xs[..., 1] + 1.0)
+    mask = np.zeros(shape, bool)
+    mask[0], mask[:, -1], mask[..., 0] = True, True, True  # failure beyond these faces (bounded axes)
+    fb = FailureBoundary(jnp.asarray(mask), jnp.float32(-1.0))
+    vals, used = {}, None
+    for layout in ("auto", "grid"):
+        s = rc.SolverSettings.with_accuracy(accuracy, mode=mode, layout=layout)
+        vf = rc.solve(dyn, g, l, [0.0, -0.4, -0.8], settings=s, obstacle=obstacle, failure_boundary=fb,
+                      progress=False)
+        vals[layout] = np.asarray(vf.values)
+        if layout == "auto":
+            ham = dyn.hamiltonian(nd)
+            x = g.coordinates()
+            pre = None if ham.precompute is None else ham.precompute(x, ham.params)
+            c = ham.coefficients(jnp.float32(0), x, ham.params, pre)
+            a = _alpha(s, ham, c)
+            used = _merged_layout(s, g, ham, FixedTerms.every_term(c, a, _max_step(g, a, s.cfl)))
+    assert used is not None  # the test exercises the merged path
+    a, b = vals["auto"], vals["grid"]
+    assert np.isfinite(a).all()
+    assert np.abs(a - b).max() <= 1e-5 * (1.0 + np.abs(b).max())
+    assert ((a <= 0) == (b <= 0)).all()
+
+
+def test_merged_layout_only_where_it_applies():
+    """The grid's layout where the merged one would not pay (a last axis of 8k nodes) or could
+    misread the coefficients (a (*grid, k) leaf on a cubic grid, a time-varying Hamiltonian)."""
+    from rovercore.hj.solve import FixedTerms, _merged_layout
+
+    s = rc.SolverSettings()
+    ham = rc.hj.Hamiltonian(lambda t, x, p, pre: {"a": x[0]}, lambda c, p, prm: c["a"] * p[0],
+                            lambda c, prm: (jnp.abs(c["a"]), 0.0, 0.0), time_invariant=True)
+
+    def layout(shape, coeffs, settings=s, invariant=True):
+        g = rc.Grid([0.0] * 3, [1.0] * 3, shape)
+        c = {k: jnp.broadcast_to(jnp.float32(1.0), v) for k, v in coeffs(g.shape).items()}
+        alpha = (jnp.ones(g.shape), 0.0, 0.0)
+        fixed = FixedTerms.every_term(c, alpha, 0.1) if invariant else FixedTerms.state_only(None)
+        return _merged_layout(settings, g, ham, fixed)
+
+    assert layout((9, 9, 13), lambda sh: {"a": sh}) is not None
+    assert layout((9, 9, 16), lambda sh: {"a": sh}) is None  # no remainder to save
+    assert layout((13, 13, 13), lambda sh: {"a": sh + (13,)}) is None  # (*grid, k) or (k, *grid)?
+    assert layout((9, 9, 13), lambda sh: {"a": sh[1:]}) is None  # broadcast along an axis
+    assert layout((9, 9, 13), lambda sh: {"a": sh}, invariant=False) is None
+    assert layout((9, 9, 13), lambda sh: {"a": sh}, settings=rc.SolverSettings(layout="grid")) is None
+    assert layout((9, 9, 13), lambda sh: {"a": sh}, settings=rc.SolverSettings(max_principle=True)) is None
+    with pytest.raises(ValueError, match="layout"):
+        rc.SolverSettings(layout="merged").validate(rc.Grid([0.0] * 3, [1.0] * 3, (9, 9, 13)))

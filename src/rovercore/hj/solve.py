@@ -25,6 +25,14 @@ stencil is a handful of whole-array slices; the Hamiltonian's coefficients (drif
 control bounds) and alpha are computed once when the Hamiltonian is time invariant,
 and so is the CFL step; the time loop is one ``lax.while_loop`` per output interval,
 compiled once for all parameter values.
+
+Merged layout: XLA's CPU backend vectorises a fused loop along the last axis only and runs
+the remainder of that axis (76 = 9 * 8 + 4 float32 lanes) one node at a time, which cost a
+third of a 76^3 WENO5 stage. With a time-invariant Hamiltonian on 3 or more axes the loop
+therefore carries V, the coefficients and alpha with the last axis widened by the ghost
+width on each side and merged with the axis before it (``_MergedLayout``); the stencils are
+the same functions (``upwind.STENCILS``) on other slices, so the answer is the same to float32
+rounding (``SolverSettings.layout="grid"`` turns it off).
 """
 
 from __future__ import annotations
@@ -32,7 +40,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import jax
@@ -44,7 +52,7 @@ from ..grid import Grid
 from ..value import ValueFunction
 from . import boundary as bc
 from .hamiltonian import Hamiltonian, global_alpha, lax_friedrichs
-from .upwind import MIN_NODES, SCHEMES
+from .upwind import MIN_NODES, SCHEMES, STENCIL_WIDTH, STENCILS
 
 __all__ = ["SolverSettings", "ACCURACY", "solve_values", "advance", "tube_form", "FailureBoundary", "FixedTerms"]
 
@@ -85,6 +93,10 @@ class SolverSettings:
             switches from "turn left" to "turn right"), and there the broken bound can feed
             on itself (V falls exponentially). Off by default: at smooth extrema it clips
             the true O(dx^2) overshoot of every step, which makes the error there first order.
+        layout: how a step lays out its arrays (the answer is the same, to float32 rounding):
+            "auto" (default) uses the merged layout (module docstring) where it applies (3 or
+            more axes, a time-invariant Hamiltonian whose coefficients are node arrays, no
+            max_principle) and the grid's own layout otherwise; "grid" always the latter.
     """
 
     upwind: str = "weno5"
@@ -96,6 +108,7 @@ class SolverSettings:
     dtype: str = "float32"
     max_step: float | None = None
     max_principle: bool = False
+    layout: str = "auto"
 
     @classmethod
     def with_accuracy(cls, accuracy: str = "very_high", **kwargs) -> "SolverSettings":
@@ -121,6 +134,8 @@ class SolverSettings:
             raise ValueError(f"mode must be 'brt' or 'brs', got {self.mode!r}")
         if self.max_step is not None and not (self.max_step > 0 and math.isfinite(self.max_step)):
             raise ValueError(f"max_step must be a positive finite time (s), got {self.max_step}")
+        if self.layout not in ("auto", "grid"):
+            raise ValueError(f"layout must be 'auto' or 'grid', got {self.layout!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.dtype == "float64" and not jax.config.jax_enable_x64:
@@ -175,6 +190,8 @@ class FixedTerms:
     max_step: Any = None
     pre: Any = None
     time_invariant: bool = False
+    merged: Any = None
+    """(coeffs, alpha) in the solve's ``MergedLayout``, when it uses one (else None)."""
 
     @classmethod
     def every_term(cls, coeffs, alpha, max_step) -> "FixedTerms":
@@ -247,6 +264,143 @@ def _dvdt(settings: SolverSettings, grid: Grid, ham: Hamiltonian, coeffs, alpha,
     return -rate
 
 
+@dataclass(frozen=True)
+class _MergedLayout:
+    """The merged layout of a grid of shape (*lead, m, n) for a scheme of ghost width g.
+
+    A node array becomes (*lead, L), L = m W - 2g, W = n + 2g: the last axis is widened by
+    g columns each side (the last axis's ghosts while a stage reads them, unused otherwise)
+    and merged with the one before it; state entry u is merged position u + g. A shift
+    along the last axis is then an offset of 1 and along the one before it an offset of W,
+    so every stencil is still a static slice, and XLA's vectorised loop runs over L entries
+    (8 float32 lanes) instead of n, whose remainder (76 = 9 * 8 + 4) it runs one node at
+    a time: about a third of a 76^3 stage went to that scalar tail.
+    """
+
+    shape: tuple
+    width: int
+
+    @property
+    def padded(self) -> int:
+        return self.shape[-1] + 2 * self.width
+
+    @property
+    def length(self) -> int:
+        return self.shape[-2] * self.padded - 2 * self.width
+
+    def to_state(self, a):
+        """(..., *shape) -> (..., *lead, L); the extra columns repeat the edge nodes."""
+        g = self.width
+        a = jnp.asarray(a)
+        a = jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(g, g)], mode="edge")
+        a = a.reshape(a.shape[:-2] + (self.shape[-2] * self.padded,))
+        return a[..., g:g + self.length]
+
+    def to_grid(self, s):
+        """(*lead, L) -> (*shape): the node values of a merged array."""
+        g = self.width
+        s = jnp.pad(s, [(0, 0)] * (s.ndim - 1) + [(g, g)])
+        s = s.reshape(s.shape[:-1] + (self.shape[-2], self.padded))
+        return s[..., g:g + self.shape[-1]]
+
+
+_VECTOR_BYTES = 32  # the 256-bit vectors XLA's CPU backend targets (8 float32 lanes)
+
+
+def _merged_layout(settings: SolverSettings, grid: Grid, ham: Hamiltonian, fixed):
+    """The ``_MergedLayout`` a solve under these settings uses, or None (the grid's layout).
+
+    Only for time-invariant terms (they are converted once) on 3 or more axes without the
+    limiter, where the last axis's remainder costs more than the widening (not when its
+    length is a multiple of 8, say), and only where every coefficient is a node array (trailing shape the grid's,
+    not also readable as (*grid, k) on a cubic grid) or a single number, and the
+    Hamiltonian returns H at every node of the merged arrays: anything else keeps the
+    grid's layout, which is always right.
+    """
+    if settings.layout != "auto" or grid.ndim < 3 or settings.max_principle or fixed is None \
+            or not fixed.time_invariant:
+        return None
+    nd = grid.ndim
+    n, g = grid.shape[-1], STENCIL_WIDTH[settings.upwind]
+    lanes = _VECTOR_BYTES // jnp.dtype(settings.dtype).itemsize
+    # A row costs about one vector iteration per `lanes` nodes plus one scalar one per node
+    # of the remainder; merged rows are longer by 2g but have no remainder.
+    if -(-(n + 2 * g) // lanes) >= n // lanes + n % lanes:
+        return None
+    for leaf in jax.tree_util.tree_leaves(fixed.coeffs):
+        shape = tuple(np.shape(leaf))
+        if int(np.prod(shape)) == 1:
+            continue
+        if shape[-nd:] != grid.shape or shape[-nd - 1:-1] == grid.shape:
+            return None
+    lay = _MergedLayout(grid.shape, g)
+    try:
+        coeffs, alpha = _merge_terms(lay, grid, fixed.coeffs, fixed.alpha)
+        p = tuple(jax.ShapeDtypeStruct(grid.shape[:-2] + (lay.length,), a.dtype) for a in alpha)
+        out = jax.eval_shape(lambda c, p: ham.value(c, p, ham.params), coeffs, p)
+    except (TypeError, ValueError):
+        return None
+    return lay if tuple(out.shape) == p[0].shape else None
+
+
+def _merge_terms(lay: _MergedLayout, grid: Grid, coeffs, alpha):
+    """Coefficients and alpha in the merged layout (single numbers stay as they are)."""
+    def merged(leaf):
+        return leaf if int(np.prod(np.shape(leaf))) == 1 else lay.to_state(leaf)
+    alpha = tuple(lay.to_state(jnp.broadcast_to(a, grid.shape)) for a in alpha)
+    return jax.tree_util.tree_map(merged, coeffs), alpha
+
+
+def _dvdt_merged(settings: SolverSettings, grid: Grid, lay: _MergedLayout, ham: Hamiltonian, coeffs, alpha,
+                 state, direction, restrict: bool, faces=None):
+    """``_dvdt`` on a state (*lead, L) in the merged layout ``lay`` (coefficients and alpha too).
+
+    The same stencils (``upwind.STENCILS``), boundary conditions and flux as ``_dvdt``; only
+    the slices differ. The last axis is padded on the node values, every other axis on that
+    widened array (whose extra columns it pads too, unread)."""
+    g, W, L = lay.width, lay.padded, lay.length
+    nd = grid.ndim
+    last, mid = nd - 1, nd - 2
+    stencil = STENCILS[settings.upwind]
+    pads = list(settings.boundaries(grid))
+    if faces is not None:
+        for axis, face in enumerate(faces):
+            if face is None:
+                continue
+            lo, hi, level = face
+            if axis != last:  # the face masks of the widened array: the extra columns never fail
+                widen = [(0, 0)] * (nd - 1) + [(g, g)]
+                lo, hi = jnp.pad(lo, widen), jnp.pad(hi, widen)
+            pads[axis] = bc.failure_ghosts(pads[axis], lo, hi, level)
+    wide = pads[last](lay.to_grid(state), g, last)  # (*lead, m, W)
+    lead, m = grid.shape[:-2], grid.shape[-2]
+    left, right = [], []
+    for axis, dx in enumerate(grid.spacing):
+        inv = 1.0 / dx
+        if axis == last:
+            p = wide.reshape(lead + (m * W,))
+            d = (p[..., 1:] - p[..., :-1]) * inv
+            s = [d[..., k:k + L] for k in range(2 * g)]
+        elif axis == mid:
+            p = pads[axis](wide, g, axis).reshape(lead + ((m + 2 * g) * W,))
+            d = (p[..., W:] - p[..., :-W]) * inv
+            s = [d[..., g + k * W:g + k * W + L] for k in range(2 * g)]
+        else:
+            p = pads[axis](wide, g, axis)
+            n = grid.shape[axis]
+            p = p.reshape(p.shape[:-2] + (m * W,))
+            d = (bc.take(p, 1, n + 2 * g, axis) - bc.take(p, 0, n + 2 * g - 1, axis)) * inv
+            s = [bc.take(d, k, n + k, axis)[..., g:g + L] for k in range(2 * g)]
+        l, r = stencil(s)
+        left.append(l)
+        right.append(r)
+    hnum = lax_friedrichs(lambda p: ham.value(coeffs, p, ham.params), left, right, alpha, direction)
+    rate = direction * hnum
+    if restrict:
+        rate = jnp.minimum(rate, 0.0)
+    return -rate
+
+
 def _alpha(settings, ham, coeffs):
     alpha = tuple(jnp.abs(a) for a in ham.dissipation(coeffs, ham.params))
     if settings.dissipation == "global":
@@ -313,8 +467,17 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
         return coeffs, alpha, _max_step(grid, alpha, settings.cfl)
 
     restrict = settings.mode == "brt" and target is None
+    lay = _merged_layout(settings, grid, ham, fixed)
+    if lay is not None:
+        # the loop carries merged arrays (module docstring); every elementwise term with them
+        merged = fixed.merged if fixed.merged is not None else _merge_terms(lay, grid, fixed.coeffs, fixed.alpha)
+        values = lay.to_state(values)
+        obstacle = None if obstacle is None else lay.to_state(obstacle)
+        target = None if target is None else lay.to_state(target)
 
     def stage(t, v, h):
+        if lay is not None:
+            return v + h * direction * _dvdt_merged(settings, grid, lay, ham, *merged, v, direction, restrict, faces)
         coeffs, alpha, _ = terms(t)
         return v + h * direction * _dvdt(settings, grid, ham, coeffs, alpha, v, direction, restrict, faces)
 
@@ -371,7 +534,8 @@ def advance(settings: SolverSettings, grid: Grid, ham: Hamiltonian, x, values, t
     t1 = jnp.asarray(t1, values.dtype)
     bounds = (values, values) if settings.max_principle else (None, None)  # clip(values, values, values) = values
     _, raw, lo, hi, steps = jax.lax.while_loop(cond, body, (t0, values, *bounds, jnp.asarray(0, jnp.int32)))
-    return settle(raw, lo, hi), steps
+    out = settle(raw, lo, hi)
+    return (out if lay is None else lay.to_grid(out)), steps
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "grid", "progress"))
@@ -392,6 +556,9 @@ def solve_values(settings: SolverSettings, grid: Grid, ham: Hamiltonian, initial
         coeffs = ham.coefficients(times[0], x, ham.params, pre)
         alpha = _alpha(settings, ham, coeffs)
         fixed = FixedTerms.every_term(coeffs, alpha, _max_step(grid, alpha, settings.cfl))
+        lay = _merged_layout(settings, grid, ham, fixed)
+        if lay is not None:  # converted once, not per output interval
+            fixed = replace(fixed, merged=_merge_terms(lay, grid, coeffs, alpha))
     else:
         fixed = FixedTerms.state_only(pre)
     obst = None if obstacle is None else jnp.asarray(obstacle, dtype)

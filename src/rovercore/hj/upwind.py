@@ -18,7 +18,7 @@ import jax.numpy as jnp
 
 from .boundary import take
 
-__all__ = ["first_order", "eno2", "weno3", "weno5", "SCHEMES", "STENCIL_WIDTH"]
+__all__ = ["first_order", "eno2", "weno3", "weno5", "SCHEMES", "STENCILS", "STENCIL_WIDTH"]
 
 WENO_EPS = 1e-6
 
@@ -30,12 +30,23 @@ def _differences(values, spacing, axis, boundary, width):
     return (take(v, 1, m, axis) - take(v, 0, m - 1, axis)) * (1.0 / spacing), v
 
 
+def _apply(stencil, width, values, spacing, axis, boundary):
+    """A scheme on whole arrays: pad once, take the 2 ``width`` shifted first differences
+    D_{i-width} ... D_{i+width-1} as slices, and combine them node by node."""
+    n = values.shape[axis]
+    d, _ = _differences(values, spacing, axis, boundary, width)
+    return stencil([take(d, k, n + k, axis) for k in range(2 * width)])
+
+
+def _first_order_stencil(s):
+    """(D^-, D^+) from the first differences ``s`` = [D_{i-1}, D_i] (``STENCIL_WIDTH`` 1)."""
+    return s[0], s[1]
+
+
 def first_order(values, spacing, axis, boundary):
     """(D^-, D^+) of ``values`` (*shape) along ``axis`` at node spacing ``spacing`` (state units):
     the one-sided first differences, first order; ``boundary`` pads the axis (``hj.boundary``)."""
-    n = values.shape[axis]
-    d, _ = _differences(values, spacing, axis, boundary, 1)
-    return take(d, 0, n, axis), take(d, 1, n + 1, axis)
+    return _apply(_first_order_stencil, 1, values, spacing, axis, boundary)
 
 
 def _minmod_select(a, b):
@@ -43,19 +54,21 @@ def _minmod_select(a, b):
     return jnp.where(jnp.abs(a) <= jnp.abs(b), a, b)
 
 
-def eno2(values, spacing, axis, boundary):
-    """(D^-, D^+) of ``values`` (*shape) along ``axis``, second-order ENO: each side adds half
-    the second difference of smaller magnitude to its first difference."""
-    n = values.shape[axis]
-    d, _ = _differences(values, spacing, axis, boundary, 2)
-    # d has n + 3 entries; node i (original) sits between d[i+1] (left) and d[i+2] (right).
-    dm, dc, dp = take(d, 0, n, axis), take(d, 1, n + 1, axis), take(d, 2, n + 2, axis)
-    dpp = take(d, 3, n + 3, axis)
+def _eno2_stencil(s):
+    """(D^-, D^+) from ``s`` = [D_{i-2}, ..., D_{i+1}]: each side adds half the second
+    difference of smaller magnitude to its first difference."""
+    dm, dc, dp, dpp = s
     # Second differences (times dx) centred at i-1, i, i+1.
     s_left, s_mid, s_right = dc - dm, dp - dc, dpp - dp
     left = dc + 0.5 * _minmod_select(s_left, s_mid)
     right = dp - 0.5 * _minmod_select(s_mid, s_right)
     return left, right
+
+
+def eno2(values, spacing, axis, boundary):
+    """(D^-, D^+) of ``values`` (*shape) along ``axis``, second-order ENO: each side adds half
+    the second difference of smaller magnitude to its first difference."""
+    return _apply(_eno2_stencil, 2, values, spacing, axis, boundary)
 
 
 def _weno3_combine(v1, v2, v3):
@@ -66,14 +79,16 @@ def _weno3_combine(v1, v2, v3):
     return (a0 * p0 + a1 * p1) / (a0 + a1)
 
 
+def _weno3_stencil(s):
+    """(D^-, D^+) from ``s`` = [D_{i-2}, ..., D_{i+1}]: two two-point stencils per side."""
+    # Left derivative at i uses D^-_{i-1}, D^-_i, D^+_i = s0, s1, s2; right mirrors: s3, s2, s1.
+    return _weno3_combine(s[0], s[1], s[2]), _weno3_combine(s[3], s[2], s[1])
+
+
 def weno3(values, spacing, axis, boundary):
     """(D^-, D^+) of ``values`` (*shape) along ``axis``, third-order WENO: two two-point
     stencils per side blended by Jiang-Shu smoothness weights."""
-    n = values.shape[axis]
-    d, _ = _differences(values, spacing, axis, boundary, 2)
-    s = [take(d, k, n + k, axis) for k in range(4)]  # D_{i-2}, D_{i-1}, D_i, D_{i+1} (padded indexing)
-    # Left derivative at i uses D^-_{i-1}, D^-_i, D^+_i = s0, s1, s2; right mirrors: s3, s2, s1.
-    return _weno3_combine(s[0], s[1], s[2]), _weno3_combine(s[3], s[2], s[1])
+    return _apply(_weno3_stencil, 2, values, spacing, axis, boundary)
 
 
 def _weno5_correction(a, b, c, d):
@@ -93,17 +108,19 @@ def _weno5_correction(a, b, c, d):
     return (1.0 / 3.0) * (a0 * inv) * (a - 2.0 * b + c) + (1.0 / 6.0) * (a2 * inv - 0.5) * (b - 2.0 * c + d)
 
 
-def weno5(values, spacing, axis, boundary):
-    """WENO5 in Shu's form: a fourth-order central part shared by both sides plus a
-    one-sided correction (algebraically the Jiang-Peng scheme, fewer operations)."""
-    n = values.shape[axis]
-    d, _ = _differences(values, spacing, axis, boundary, 3)
-    s = [take(d, k, n + k, axis) for k in range(6)]  # D_{i-3} ... D_{i+2} (first differences)
+def _weno5_stencil(s):
+    """(D^-, D^+) from ``s`` = [D_{i-3}, ..., D_{i+2}] (the first differences around node i)."""
     q = [s[k + 1] - s[k] for k in range(5)]  # second differences centred at i-2 ... i+2
     central = (1.0 / 12.0) * (-s[1] + 7.0 * s[2] + 7.0 * s[3] - s[4])
     left = central - _weno5_correction(q[0], q[1], q[2], q[3])
     right = central + _weno5_correction(q[4], q[3], q[2], q[1])
     return left, right
+
+
+def weno5(values, spacing, axis, boundary):
+    """WENO5 in Shu's form: a fourth-order central part shared by both sides plus a
+    one-sided correction (algebraically the Jiang-Peng scheme, fewer operations)."""
+    return _apply(_weno5_stencil, 3, values, spacing, axis, boundary)
 
 
 SCHEMES: dict[str, Callable] = {
@@ -114,6 +131,18 @@ SCHEMES: dict[str, Callable] = {
 }
 """The upwind schemes by name (``SolverSettings.upwind``), each ``scheme(values, spacing, axis,
 boundary) -> (left, right)``."""
+
+STENCILS: dict[str, Callable] = {
+    "first_order": _first_order_stencil,
+    "eno2": _eno2_stencil,
+    "weno3": _weno3_stencil,
+    "weno5": _weno5_stencil,
+}
+"""The node-by-node arithmetic of each scheme, ``stencil(s) -> (left, right)``: ``s`` the list of
+the 2 w first differences D_{i-w} ... D_{i+w-1} around a node (w = ``STENCIL_WIDTH``), each an
+array of any common shape. ``SCHEMES`` apply them to slices of one padded axis; the solver's
+merged layout (``hj.solve``) applies the same functions to its own slices.
+"""
 
 STENCIL_WIDTH = {"first_order": 1, "eno2": 2, "weno3": 2, "weno5": 3}
 """Ghost nodes each scheme needs on either side of an axis."""
