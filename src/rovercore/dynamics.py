@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .hj.hamiltonian import Hamiltonian
+from .interval import depends_on_time
 from .perception import as_error, error_bound, error_inf
 
 __all__ = ["ControlAffineDynamics", "depends_on_time", "box_support", "rk4", "PieceSchedule", "piece_schedule",
@@ -248,24 +249,6 @@ def zero_disturbance(dynamics: "ControlAffineDynamics"):
     if dynamics.Gd is None:
         return None
     return jnp.clip(jnp.zeros_like(jnp.asarray(dynamics.d_lo, jnp.float32)), dynamics.d_lo, dynamics.d_hi)
-
-
-def depends_on_time(fn: Callable, n: int, params=None) -> bool:
-    """Whether ``fn(x, t[, params])`` (x (n,), t a scalar in s) structurally depends on t (a
-    sound over-approximation: False only when no output can depend on t).
-
-    Walks the jaxpr: an output depends on t if any equation on a path from t to it
-    consumes it. Higher-order primitives count as depending on all their inputs.
-    """
-    x = jnp.zeros((n,), jnp.float32)
-    args = () if params is None else (params,)
-    closed = jax.make_jaxpr(lambda t: fn(x, t, *args))(jnp.float32(0.0))
-    jaxpr = closed.jaxpr
-    dep = {id(jaxpr.invars[0])}
-    for eqn in jaxpr.eqns:
-        if any(id(v) in dep for v in eqn.invars if not hasattr(v, "val")):
-            dep.update(id(v) for v in eqn.outvars)
-    return any(id(v) in dep for v in jaxpr.outvars if not hasattr(v, "val"))
 
 
 def box_support(c, lo, hi, mode: str):

@@ -674,3 +674,21 @@ def interval_bounds(fn, lo, hi):
     # outward rounding: the rules evaluate endpoints in floating point
     pad = lambda v: 4 * jnp.finfo(dt).eps * (1 + jnp.abs(v))
     return olo - pad(olo), ohi + pad(ohi)
+
+
+def depends_on_time(fn, n: int, params=None) -> bool:
+    """Whether ``fn(x, t[, params])`` (x (n,), t a scalar in s) structurally depends on t (a
+    sound over-approximation: False only when no output can depend on t).
+
+    Walks the jaxpr: an output depends on t if any equation on a path from t to it
+    consumes it. Higher-order primitives count as depending on all their inputs.
+    """
+    x = jnp.zeros((n,), jnp.float32)
+    args = () if params is None else (params,)
+    closed = jax.make_jaxpr(lambda t: fn(x, t, *args))(jnp.float32(0.0))
+    jaxpr = closed.jaxpr
+    dep = {id(jaxpr.invars[0])}
+    for eqn in jaxpr.eqns:
+        if any(id(v) in dep for v in eqn.invars if not hasattr(v, "val")):
+            dep.update(id(v) for v in eqn.outvars)
+    return any(id(v) in dep for v in jaxpr.outvars if not hasattr(v, "val"))

@@ -40,6 +40,7 @@ import numpy as np
 from scipy import stats
 
 from .interval import UnsupportedPrimitive, interval_bounds
+from .state_error import RegionError
 
 __all__ = ["BoxError", "GrowingBoxError", "ErrorSamples", "error_bound", "error_sup", "error_inf", "as_error",
            "describe_error"]
@@ -417,9 +418,6 @@ class ErrorSamples:
 
     def _calibrated_regions(self, a: float, delta, r, regions, fallback: str):
         """``calibrated`` with a partition of the states: a RegionError (see ``calibrated``)."""
-        # deferred: state_error imports dynamics, which imports this module
-        from .state_error import RegionError
-
         if fallback not in ("global", "error"):
             raise ValueError(f"fallback must be 'global' or 'error', got {fallback!r}")
         if self.states is None:

@@ -44,9 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import depends_on_time
 from .grid import Grid
-from .interval import UnsupportedPrimitive, interval_bounds
+from .interval import UnsupportedPrimitive, depends_on_time, interval_bounds
 
 __all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent"]
 
