@@ -231,3 +231,31 @@ def test_grid_and_region_bounds():
                 xs = -e + (x + e) * np.exp(-K_GAIN * np.linspace(0.0, DT, 200))
                 assert np.all(np.abs(e) <= np.where(np.abs(xs) < 0.5, 0.3, 1.2))
                 x = xs[-1]
+
+
+def test_table_controller_worst_case_under_the_state_bound():
+    """A non-monotone table (its exact worst case over boxes, ``worst_error_program``): the
+    value-guided falsifier and the worst-case rollout agree under a state-dependent bound, and
+    their confirmed witnesses are admissible on a finer replay."""
+    dyn, _ = scalar()
+    g = rc.Grid([-6], [6], [121])  # the table's grid; the verification's is inside it by the error's margin
+    rng = np.random.default_rng(1)
+    table = (-g.axes[0] + 0.4 * rng.standard_normal(121)).astype(np.float32)[:, None]
+    ctrl = rc.TabulatedController(g, table)
+    err = StateDependentError(lambda x, t: A + B * jnp.abs(x), [-2.0], [2.0])
+    ver = rc.verify(dyn, ctrl, rc.BoxError([A + 2 * B]), rc.Grid([-2], [2], [41]), fail, T, progress=False)
+    states = np.linspace(-0.9, 0.9, 7)[:, None]
+    vg = falsify.value_guided(dyn, ctrl, err, fail, states, ver, dt=DT, keep_errors=True, progress=False)
+    assert ctrl.worst_case_label in vg.method
+    for i in (0, 3, 6):
+        r = rc.rollout.rollout(dyn, ctrl, err, fail, states[i], T, policy="worst", verification=ver, dt=DT)
+        assert ctrl.worst_case_label in r.policy
+        np.testing.assert_allclose(r.e, vg.errors[i], atol=1e-6)
+    f = vg.falsified
+    assert f.sum() >= 2
+    fine = replay(dyn, ctrl, err, fail, states[f], vg.errors[f], dt=DT, horizon=T, substeps=128)
+    assert fine.admissible.all() and fine.confirmed.all()
+    # the errors held never exceed the bound at the piece start's state
+    xs = np.stack([rc.rollout.rollout(dyn, ctrl, err, fail, s, T, policy="worst", verification=ver, dt=DT).x[:-1]
+                   for s in states[:2]])
+    assert np.all(np.abs(vg.errors[:2]) <= A + B * np.abs(xs) + 1e-6)

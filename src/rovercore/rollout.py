@@ -41,7 +41,7 @@ import numpy as np
 from .controllers.base import check_at_state
 from .dynamics import (admissible_bounds, check_controller_period, held_error, loop_pieces, loop_step, piece_schedule,
                        sample_bounds, zoh_step)
-from .perception import as_error
+from .perception import as_error, error_sup
 from .programs import program
 from .replay import REPLAY_MARGIN, replay
 
@@ -130,21 +130,27 @@ def _rollout_jax(dynamics, controller, err, failure, x0, horizon, policy, verifi
         idx = jnp.zeros(K, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(seed), K)
     search = controller.worst_case_search
+    label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
     # one compiled program per (system, controller, failure, policy, grid): kept by identity
     # (``programs.program``) since it closes over the failure callable and a controller that
     # need not be a pytree
     if state_dep or period is not None:
+        # as value_guided: the controller's exact worst case, where it has one, over boxes up to
+        # the largest of the horizon (a state-dependent bound's global sup), so both agree
+        ebar_max = (np.asarray(error_sup(err, 0.0, float(horizon), n), np.float32) if state_dep
+                    else np.asarray(ebar).max(0))
         run = program("rollout_loop", (dynamics, controller, failure) + ((err,) if state_dep else ()),
-                      (policy, grid, n, sub, state_dep),
+                      (policy, grid, n, sub, state_dep, ebar_max.tobytes()),
                       lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search,
-                                              error=err if state_dep else None, substeps=sub))
+                                              ebar_max=ebar_max, error=err if state_dep else None, substeps=sub))
+        if policy == "worst" and controller.worst_error_program(ebar_max, dynamics.u_lo, dynamics.u_hi) is not None:
+            label = f"worst ({controller.worst_case_label})"
     else:
         run = program("rollout", (dynamics, controller, failure), (policy, grid, n),
                       lambda: worst_case_scan(dynamics, controller, failure, policy, grid, n, search))
     xs, xh, us, es, ds, ls = run(x0, ebar, ts, hs, idx, keys, grads)
     X = np.concatenate([np.asarray(x0)[None], np.asarray(xs)], 0).astype(float)
     L = np.concatenate([[float(failure(x0))], np.asarray(ls)]).astype(float)
-    label = policy + (" (corners + gradient search)" if policy == "worst" and search else "")
     D = np.asarray(ds, float) if dynamics.Gd is not None else np.empty((0,))
     return Rollout(sched.times, X, np.asarray(xh, float), np.asarray(us, float), np.asarray(es, float), L, label, D,
                    controller_period=period)
