@@ -178,8 +178,9 @@ def test_taxinet_cli_refine_counts(tmp_path):
     from rovercore.cli import app
 
     out = tmp_path / "run"
+    # first order: the wiring and the counts, with the smallest programs to compile
     res = CliRunner().invoke(app, ["taxinet", "--bounds", "2.0,0.08", "--grid", "31,31", "--no-design",
-                                   "--refine", "1.5", "--json", "--out", str(out), "--no-cache"])
+                                   "--accuracy", "low", "--refine", "1.5", "--json", "--out", str(out)])
     assert res.exit_code == 0, res.output
     s = json.loads(res.output[res.output.index("{"):])
     ref = s["refinement"]

@@ -356,3 +356,26 @@ def test_full_default_nn_reaches_the_goal_without_collision(tmp_path):
         d = np.hypot(x[:, 0] - rover.GOAL[0], x[:, 1] - rover.GOAL[1])
         assert d.min() <= cfg.goal_radius  # reaches the goal ...
         assert l[:np.argmax(d <= cfg.goal_radius) + 1].min() > 0  # ... without touching an obstacle
+
+
+@pytest.mark.slow  # minutes: `rover --quick --refine 1.5` (three grids, 41x41x32 up to 91x91x72)
+def test_quick_cli_refine(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    res = CliRunner().invoke(app, ["rover", "--quick", "--json", "--out", "run", "--scheduler", "inprocess",
+                                   "--refine", "1.5"])
+    assert res.exit_code == 0, res.output
+    s = json.loads(res.stdout)
+    r = s["refinement"]
+    assert r["factors"] == [1.5, 2.25] and [g["shape"] for g in r["grids"]] == [[41, 41, 32], [61, 61, 48],
+                                                                                 [91, 91, 72]]
+    n = r["counts"]
+    assert sum(n.values()) == 41 * 41 * 32 and min(n.values()) > 0
+    # no falsified state of the slice is "safe"; the falsifiers' count is the refinement's
+    assert r["soundness"]["falsified_in_safe"] == 0
+    assert r["soundness"]["falsified"] >= max(s[k]["falsified"] for k in ("mc", "value_guided", "adversarial"))
+    assert sum(r["slice_states"].values()) == s["mc"]["states"]
+    for f in ("refinement.png", "refinement.npz", "refinement.json"):
+        assert os.path.isfile(os.path.join("run", f)), f
+    print(json.dumps({"counts": n, "volumes": r["volumes"], "convergence": r["convergence"],
+                      "soundness": r["soundness"], "slice_states": r["slice_states"],
+                      "refinement_s": s["timings"]["refinement_s"], "total_s": s["timings"]["total_s"]}))

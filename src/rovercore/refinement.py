@@ -134,14 +134,13 @@ def _value_and_margin(pieces, x, diag, extra):
 
 
 def _classes(values, margins) -> np.ndarray:
-    """Codes (B,) from values and margins (K, B), grid 0 the coarse one. A state no finer grid
-    answers (outside the band) keeps the coarse grid's verdict."""
+    """Codes (B,) from values and margins (K, B), grid 0 the coarse one. Every grid that
+    answers at a state votes (a band solve may not reach it): a state no finer grid answers
+    (outside the band) keeps the coarse grid's verdict."""
     v, m = np.asarray(values), np.asarray(margins)
-    refined = np.all(np.isfinite(v[1:]), axis=0)
-    vv = np.where(refined[None], v, v[:1])
-    mm = np.where(refined[None], m, m[:1])
-    safe = np.all(vv > mm, axis=0)
-    unsafe = np.all(vv <= 0, axis=0)
+    answered = np.isfinite(v)
+    safe = np.all(~answered | (v > m), axis=0)
+    unsafe = np.all(~answered | (v <= 0), axis=0)
     out = np.full(v.shape[1], UNRESOLVED, np.int8)
     out[safe] = SAFE
     out[unsafe] = UNSAFE
