@@ -15,7 +15,11 @@
     margin), and V(x0) <= that margin if it reaches failure anywhere (where V is finite).
 
 The replay follows the contract's loop model: pieces t_k = k dt, K = ceil(T / dt) (1e-9
-relative slack), the last piece ending at T exactly.
+relative slack), the last piece ending at T exactly. A sampled-data problem (``problem.period``
+Δ) replays the zero-order hold: pieces of Δ (the last ending at T), u_k = clip(pi(x(t_k) + e_k))
+held over the piece, e_k admissible at the sample (|e_k| <= ebar(x(t_k), t_k)); a continuous
+loop under a state-dependent bound has each e_k checked against ebar(x(s), s) at PIECE_SAMPLES
+instants s of the twin's own trajectory in its piece.
 """
 
 from __future__ import annotations
@@ -41,9 +45,54 @@ def contract_pieces(horizon: float, dt: float) -> int:
 
 
 # ------------------------------------------------------------------------- (a) control sets
+def _drift_at(problem: Problem, X, t) -> np.ndarray:
+    """max of |f(x, u, d, t)| over the corners of the control and disturbance boxes, per state
+    X (N, n) -> (N, n): a lower bound of the drift term of the sampled-data bound at x."""
+    u_lo, u_hi = problem.u_lo, problem.u_hi
+    us = np.array(np.meshgrid(*[[a, b] for a, b in zip(u_lo, u_hi)], indexing="ij")).reshape(len(u_lo), -1).T
+    if problem.dynamics.Gd is not None:
+        dl, dh = np.asarray(problem.dynamics.d_lo, float), np.asarray(problem.dynamics.d_hi, float)
+        ds = np.array(np.meshgrid(*[[a, b] for a, b in zip(dl, dh)], indexing="ij")).reshape(len(dl), -1).T
+    else:
+        ds = [None]
+    out = np.zeros(np.shape(X))
+    for i, x in enumerate(np.asarray(X, float)):
+        for u in us:
+            for d in ds:
+                out[i] = np.maximum(out[i], np.abs(problem.twin.f(x, t, u, d)))
+    return out
+
+
+def _node_errors(problem: Problem, X, t, rng, corners, random_points: int, neighbours: int, inflate: bool):
+    """Errors (N, S, n) at the nodes X (N, n): the corners of the box and random points inside
+    it, for the box ebar(t) (time-only bound) or, state-dependent, ebar at the node and at
+    ``neighbours`` random states of its neighbourhood (x +- spacing cut at the faces: the states a
+    node's set stands for). ``inflate`` (sampled data): each box grown by the period times
+    ``_drift_at`` there (what the effective bound holds at least)."""
+    N, n = X.shape
+    if not problem.state_dependent:
+        pts = [X]
+    else:
+        dx = np.asarray(problem.grid.spacing, float)
+        lo, hi = np.asarray(problem.grid.lo, float), np.asarray(problem.grid.hi, float)
+        pts = [X] + [np.clip(X + rng.uniform(-1.0, 1.0, X.shape) * dx, lo, hi) for _ in range(neighbours)]
+    blocks = []
+    for P in pts:
+        eb = twin_bound(problem, t, P) if problem.state_dependent else np.broadcast_to(twin_bound(problem, t)[0],
+                                                                                      (N, n))
+        if inflate:
+            eb = eb + problem.period * _drift_at(problem, P, t)
+        units = np.concatenate([np.broadcast_to(corners, (N,) + corners.shape),
+                                rng.uniform(-1.0, 1.0, (N, random_points, n))], axis=1)
+        blocks.append(units * eb[:, None, :])
+    return np.concatenate(blocks, axis=1).astype(np.float32)
+
+
 def control_set_violations(problem: Problem, cs, label: str, seed: int, random_instants: int = 4,
-                           random_points: int = 6) -> list[str]:
-    """clip(pi(x + e)) in cs.at(t) at every node x, for e in the box ebar(t)."""
+                           random_points: int = 6, neighbours: int = 2, inflate: bool = False) -> list[str]:
+    """clip(pi(x + e)) in cs.at(t) at every node x, for e in the box ebar(t) (state-dependent:
+    ebar at the node and at random states of its neighbourhood; ``inflate``: grown by the drift
+    over one period, for a sampled-data verification's set)."""
     rng = np.random.default_rng(seed)
     T, n = problem.horizon, problem.n
     X = np.asarray(problem.grid.states(np.float32), np.float32).reshape(-1, n)
@@ -56,10 +105,7 @@ def control_set_violations(problem: Problem, cs, label: str, seed: int, random_i
     out = []
     for t in ts:
         lo, hi = (np.asarray(a, float).reshape(-1, problem.u_lo.size) for a in cs.at(float(t)))
-        eb = twin_bound(problem, t)[0]
-        units = np.concatenate([np.broadcast_to(corners, (len(X),) + corners.shape),
-                                rng.uniform(-1.0, 1.0, (len(X), random_points, n))], axis=1)
-        E = (units * eb).astype(np.float32)  # (N, S, n)
+        E = _node_errors(problem, X.astype(float), float(t), rng, corners, random_points, neighbours, inflate)
         u = controls(problem, X[:, None, :] + E)  # (N, S, m)
         tol = U_TOL * np.maximum(1.0, np.abs(u))
         excess = np.maximum(lo[:, None, :] - u, u - hi[:, None, :]) - tol  # > 0: outside the box
@@ -68,7 +114,7 @@ def control_set_violations(problem: Problem, cs, label: str, seed: int, random_i
             i, s, j = np.unravel_index(int(np.argmax(excess)), excess.shape)
             out.append(f"{label}: at t = {t:.4f} s, {int(bad.any(axis=(1, 2)).sum())} of {len(X)} nodes have "
                        f"controls outside their box; worst: node x = {X[i].tolist()}, e = {E[i, s].tolist()} "
-                       f"(ebar(t) = {eb.tolist()}), u_{j} = {u[i, s, j]:.6g} not in "
+                       f"(sample {s}), u_{j} = {u[i, s, j]:.6g} not in "
                        f"[{lo[i, j]:.6g}, {hi[i, j]:.6g}] (exact label: {cs.exact})")
     return out
 
@@ -89,17 +135,30 @@ def outside_brt_violations(problem: Problem, ver, runs: dict) -> list[str]:
 
 
 # ------------------------------------------------------------------------- (c) replay
-def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int = 4, path: list | None = None):
+def piece_edges(problem: Problem, K: int, dt: float) -> np.ndarray:
+    """t_0 .. t_K (s) of K pieces of length dt (the period in a sampled-data problem), the last
+    ending at T when K is the contract's count."""
+    T = problem.horizon
+    edges = np.minimum(np.arange(K + 1) * dt, T)
+    edges[-1] = T if K == contract_pieces(T, dt) else edges[-1]
+    return edges
+
+
+def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int = 4, path: list | None = None,
+           samples: list | None = None):
     """Replay one witness on the twin: returns (min l over piece ends and ``interior`` instants
     inside every piece, the same over piece ends only, edges of the pieces).
 
     errors (K, n), disturbances (K, k) or None (no disturbance acts). ``path``, if given, gets
-    every sampled state (n,) appended in time order (x0 first).
+    every sampled state (n,) appended in time order (x0 first); ``samples``, if given, gets
+    (k, t, x) for every instant sampled in piece k, its start included. A sampled-data problem
+    (``problem.period``) replays the zero-order hold: pieces of the period, u held at
+    clip(pi(x(t_k) + e_k)); ``dt`` is then ignored.
     """
     T = problem.horizon
     K = errors.shape[0]
-    edges = np.minimum(np.arange(K + 1) * dt, T)
-    edges[-1] = T if K == contract_pieces(T, dt) else edges[-1]
+    period = problem.period
+    edges = piece_edges(problem, K, dt if period is None else period)
     x = np.asarray(x0, float)
     f, pi, l = problem.twin.f, problem.twin.pi, problem.twin.l
     u_lo, u_hi = problem.u_lo, problem.u_hi
@@ -113,11 +172,17 @@ def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int 
             break
         e = np.asarray(errors[k], float)
         d = None if disturbances is None else np.asarray(disturbances[k], float)
-        rhs = lambda t, y: f(y, t, np.clip(pi(y + e), u_lo, u_hi), d)
+        if period is None:
+            rhs = lambda t, y: f(y, t, np.clip(pi(y + e), u_lo, u_hi), d)
+        else:  # the zero-order hold: the control of the sample at t_k, held
+            u_k = np.clip(pi(x + e), u_lo, u_hi)
+            rhs = lambda t, y: f(y, t, u_k, d)
         sol = solve_ivp(rhs, (t0, t1), x, method="DOP853", rtol=RTOL, atol=ATOL,
                         t_eval=np.linspace(t0, t1, interior + 2))
         if not sol.success or not np.all(np.isfinite(sol.y)):
             return float("nan"), float("nan"), edges
+        if samples is not None:
+            samples.extend((k, float(tt), y.copy()) for tt, y in zip(sol.t, sol.y.T))
         x = sol.y[:, -1]
         l_ends.append(l(x))
         l_all.extend(l(y) for y in sol.y.T)
@@ -126,13 +191,28 @@ def replay(problem: Problem, x0, errors, disturbances, dt: float, interior: int 
     return float(min(l_all)), float(min(l_ends)), edges
 
 
-def _admissibility(problem: Problem, errors, disturbances, edges) -> list[str]:
-    """Each piece's e_k inside ebar at PIECE_SAMPLES instants of its piece; d_k in its box."""
+def _admissibility(problem: Problem, errors, disturbances, edges, samples=None) -> list[str]:
+    """Each piece's e_k inside ebar at PIECE_SAMPLES instants of its piece (a sampled-data
+    problem: at its sample t_k only); d_k in its box. A state-dependent bound reads ebar at the
+    twin's states: ``samples`` (k, t, x) from ``replay`` (PIECE_SAMPLES instants a piece)."""
     out = []
     worst = None
+    by_piece = {}
+    for k, t, x in samples or ():
+        by_piece.setdefault(k, []).append((t, x))
     for k in range(len(edges) - 1):
         t0, t1 = float(edges[k]), float(edges[k + 1])
-        eb = twin_bound(problem, np.linspace(t0, t1, PIECE_SAMPLES)).min(0)
+        if problem.state_dependent:
+            pts = by_piece.get(k, [])
+            if not pts:
+                continue  # the replay stopped before this piece (a NaN replay is reported apart)
+            if problem.period is not None:
+                pts = pts[:1]  # the sample
+            eb = np.min([twin_bound(problem, t, x[None])[0] for t, x in pts], axis=0)
+        elif problem.period is not None:
+            eb = twin_bound(problem, [t0])[0]
+        else:
+            eb = twin_bound(problem, np.linspace(t0, t1, PIECE_SAMPLES)).min(0)
         excess = np.abs(np.asarray(errors[k], float)) - (eb * (1.0 + E_REL) + 1e-12)
         if np.any(excess > 0) and (worst is None or excess.max() > worst[0]):
             worst = (float(excess.max()), k, t0, t1, np.asarray(errors[k], float).tolist(), eb.tolist())
@@ -174,10 +254,14 @@ def replay_violations(problem: Problem, runs: dict, max_replays: int = 6, seed: 
             out.append(f"{name}: {fals.size} falsified states but no error signals to replay "
                        f"(errors shape {errors.shape})")
             continue
-        K, Kc = errors.shape[1], contract_pieces(T, res.dt)
+        piece = res.dt if problem.period is None else problem.period
+        K, Kc = errors.shape[1], contract_pieces(T, piece)
         if K != Kc:
-            out.append(f"{name}: signals have {K} pieces of dt = {res.dt} s; the horizon {T} s needs "
-                       f"ceil(T / dt) = {Kc} (contract 2: the last piece ends at T)")
+            out.append(f"{name}: signals have {K} pieces of {piece} s; the horizon {T} s needs "
+                       f"ceil(T / piece) = {Kc} (contract 2: the last piece ends at T)")
+        if getattr(res, "controller_period", None) != problem.period:
+            out.append(f"{name}: the falsifier simulated controller_period {getattr(res, 'controller_period', None)}, "
+                       f"the problem's is {problem.period}")
         dist = getattr(res, "disturbances", None)
         has_d = problem.dynamics.Gd is not None
         if has_d and (dist is None or np.asarray(dist).ndim != 3):
@@ -192,14 +276,17 @@ def replay_violations(problem: Problem, runs: dict, max_replays: int = 6, seed: 
             x0 = np.asarray(res.states[b], float)
             e = errors[b]
             d = np.asarray(dist)[b] if has_d else None
-            edges = np.minimum(np.arange(K + 1) * res.dt, T)
-            edges[-1] = T if K == Kc else edges[-1]
-            probs = _admissibility(problem, e, d, edges)
-            if problem.twin.l(x0) <= 0:
+            edges = piece_edges(problem, K, piece)
+            samples = [] if problem.state_dependent else None
+            if problem.twin.l(x0) <= 0 and samples is None:
                 m_all = m_end = problem.twin.l(x0)
-            else:
-                m_all, m_end, _ = replay(problem, x0, e, d, res.dt)
-                replayed += 1
+            else:  # a state-dependent bound needs the trajectory for admissibility, even from failure
+                m_all, m_end, _ = replay(problem, x0, e, d, res.dt, interior=PIECE_SAMPLES - 2, samples=samples)
+                if problem.twin.l(x0) <= 0:
+                    m_all = m_end = min(m_all, problem.twin.l(x0))
+                else:
+                    replayed += 1
+            probs = _admissibility(problem, e, d, edges, samples)
             if not (m_all <= 0):
                 rl = getattr(res, "replay_min_l", None)
                 probs.append(f"replay min l = {m_all:.6g} > 0 (piece ends {m_end:.6g}); the falsifier "

@@ -19,8 +19,19 @@ The drift is linear and unstable (A has eigenvalues with positive real part), so
 bounded control has to work against it and the error and disturbance can defeat it: the
 BRT is neither empty nor everything.
 
+Two kinds are never drawn (every seed's draws stay as they were), only forced:
+- ``state_bound`` ("fn", "grid" or "region"; default None): the error bound is state-dependent
+  (``rovercore.state_error``) instead of the drawn time-only one: "fn" a JAX function
+  ebar(x, t) = b0 + b1 x_0^2 (1 + a sin(w t)) on [-4, 4]^n (0 outside), "grid" values on a
+  7^n grid over [-2.5, 2.5]^n (multilinear between nodes, 0 outside), "region" piecewise
+  constant in x_0 on three bins (edges -0.7, 0.4). Their numbers come from a third stream
+  (``default_rng([seed, 3])``); ``kinds["bound"]`` then reads "state".
+- ``period`` (a float in s; default None): the controller is sampled every ``period`` s and
+  its control held (zero-order hold): verify(controller_period=), the falsifiers' loop and the
+  twin's replay are the sampled-data loop.
+
 The twin (``Problem.twin``) is the same problem written again in float64 NumPy (and
-SciPy for a table): the dynamics f(x, t, u, d), the law pi(x_hat), the bound ebar(t) and
+SciPy for a table): the dynamics f(x, t, u, d), the law pi(x_hat), the bound ebar(x, t) and
 l(x). The witness replay integrates the twin, so it shares no code with the library's
 rollouts. ``test_twins_match_the_library`` checks twin against library on random inputs.
 
@@ -41,6 +52,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 import rovercore as rc
 from rovercore.controllers.mlp import ACTIVATIONS
+from rovercore.state_error import GridError, RegionError, StateDependentError
 
 DT = 0.01  # the falsifiers' default piece length (s)
 LAWS = ("monotone_linear", "monotone_tanh", "sin", "pwl", "lookup", "square", "table", "mlp")
@@ -50,6 +62,10 @@ GRID_NODES = {1: (41,), 2: (31, 31)}
 LOOKUP_LO, LOOKUP_H, LOOKUP_N = -3.0, 1.0, 7  # the lookup law's entries at -3, -2, ..., 3
 LO, HI = -2.0, 2.0
 FAILURES = ("outer_ball", "beyond_face")
+STATE_BOUNDS = ("fn", "grid", "region")
+STATE_DOMAIN = 4.0  # "fn": the bound's domain [-4, 4]^n
+BOUND_GRID = (-2.5, 2.5, 7)  # "grid": the bound's own grid, per axis
+REGION_EDGES = (-0.7, 0.4)  # "region": the bins of x_0
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -183,12 +199,14 @@ def _bump(b0, b1, T):
 @dataclass(frozen=True)
 class Twin:
     """Float64 NumPy versions: f(x (n,), t, u (m,), d (k,) or None) -> (n,), pi(x_hat (n,)) ->
-    (m,) before the actuator clip, ebar(t) -> (n,), l(x) -> float."""
+    (m,) before the actuator clip, ebar(t) -> (n,) (time-only bounds; None for a state bound),
+    l(x) -> float, and ebar_x(X (N, n), t) -> (N, n), the bound at states (every kind)."""
 
     f: Callable
     pi: Callable
-    ebar: Callable
+    ebar: Callable | None
     l: Callable
+    ebar_x: Callable
 
 
 @dataclass(frozen=True)
@@ -210,6 +228,15 @@ class Problem:
     @property
     def n(self) -> int:
         return self.grid.ndim
+
+    @property
+    def period(self) -> float | None:
+        """The zero-order hold's period (s), None for the continuous loop."""
+        return self.kinds["period"]
+
+    @property
+    def state_dependent(self) -> bool:
+        return self.kinds["state_bound"] is not None
 
     @property
     def u_lo(self) -> np.ndarray:
@@ -240,6 +267,8 @@ def make_problem(seed: int, **forced) -> Problem:
     rng = np.random.default_rng(seed)
     kinds = draw_kinds(rng)
     kinds["failure"] = "outer_ball"  # not drawn: the draws of every seed stay as they were
+    kinds["state_bound"] = None  # not drawn either
+    kinds["period"] = None
     unknown = set(forced) - set(kinds)
     if unknown:
         raise ValueError(f"unknown kinds {sorted(unknown)}; the kinds are {sorted(kinds)}")
@@ -250,6 +279,10 @@ def make_problem(seed: int, **forced) -> Problem:
         kinds["activation"] = None
     if kinds["failure"] not in FAILURES:
         raise ValueError(f"failure={kinds['failure']!r}; the kinds of failure set are {FAILURES}")
+    if kinds["state_bound"] not in (None,) + STATE_BOUNDS:
+        raise ValueError(f"state_bound={kinds['state_bound']!r}; the kinds are {STATE_BOUNDS} (or None)")
+    if kinds["period"] is not None and not (float(kinds["period"]) > 0):
+        raise ValueError(f"period={kinds['period']!r} must be None or a positive time in s")
     n, m, T = kinds["n"], kinds["m"], kinds["horizon"]
     beyond = kinds["failure"] == "beyond_face"
     # the family's own numbers come from a second stream, so the main draws stay the seed's
@@ -349,6 +382,15 @@ def make_problem(seed: int, **forced) -> Problem:
         ebar = lambda t, b0=b0, b1=b1: b0 + b1 * (4.0 * float(t) * (T - float(t)) / (T * T))
         numbers.update(bump_b0=b0, bump_b1=b1)
 
+    ebar_x = lambda X, t, ebar=ebar: np.broadcast_to(np.asarray(ebar(t), float), np.shape(X)).copy()
+    sb = kinds["state_bound"]
+    if sb is not None:
+        # after every main draw (r and the states follow): the seed's other numbers stay as they were
+        error, ebar_x, extra = _state_bound(sb, n, np.random.default_rng([seed, 3]))
+        ebar = None
+        kinds["bound"] = "state"
+        numbers.update(extra)
+
     r = float(rng.uniform(1.2, 1.6))
     grid = rc.Grid([LO] * n, [HI] * n, GRID_NODES[n])
     if beyond:
@@ -383,15 +425,66 @@ def make_problem(seed: int, **forced) -> Problem:
             outside = rng.uniform(-1.95, 1.95, (64, 2))
             outside = outside[np.linalg.norm(outside, axis=1) > r][:4]
             states = np.concatenate([inside, outside])
-    cs_times = None if bound == "box" else np.linspace(0.0, T, 11)
-    twin = Twin(_twin_dynamics(p, tv), pi, ebar, l_np)
+    # verify's control-set times where the (effective) bound varies in time: a time-only bound
+    # other than a box, the "fn" state bound, or the sampled-data bound of time-varying dynamics
+    varies = (bound != "box" and sb is None) or sb == "fn" or (kinds["period"] is not None and tv)
+    cs_times = np.linspace(0.0, T, 11) if varies else None
+    twin = Twin(_twin_dynamics(p, tv), pi, ebar, l_np, ebar_x)
     return Problem(int(seed), kinds, tuple(sorted(forced)), numbers, grid, dynamics, controller, error, failure,
                    float(T), states.astype(np.float32), cs_times, twin)
 
 
-def twin_bound(problem: Problem, ts) -> np.ndarray:
-    """ebar at forward times ts (k,) -> (k, n), from the twin."""
+def twin_bound(problem: Problem, ts, X=None) -> np.ndarray:
+    """From the twin: without X, ebar at forward times ts (k,) -> (k, n) (time-only bounds);
+    with states X (N, n), ebar(X, t) at the one time ts -> (N, n)."""
+    if X is not None:
+        return np.asarray(problem.twin.ebar_x(np.atleast_2d(np.asarray(X, float)), float(ts)), float)
+    if problem.twin.ebar is None:
+        raise ValueError("a state-dependent bound: give the states X")
     return np.stack([np.asarray(problem.twin.ebar(t), float) for t in np.atleast_1d(ts)])
+
+
+def _state_bound(kind: str, n: int, rng):
+    """(library bound, twin ebar_x(X, t), numbers) of a state-dependent bound kind."""
+    f32 = lambda a: jnp.asarray(np.asarray(a, float), jnp.float32)
+    if kind == "fn":
+        b0, b1 = rng.uniform(0.03, 0.12, n), rng.uniform(0.01, 0.06, n)
+        a, w = float(rng.uniform(0.0, 0.5)), float(rng.uniform(3.0, 9.0))
+        b0j, b1j = f32(b0), f32(b1)
+
+        def fn(x, t):  # smooth in x: a held error's admissibility does not hinge on a kink
+            return b0j + b1j * (x[0] * x[0]) * (1.0 + a * jnp.sin(w * t))
+
+        fn.__qualname__ = f"state_fn(b0={np.round(b0, 4).tolist()}, b1={np.round(b1, 4).tolist()}, a={a:.4f})"
+        error = StateDependentError(fn, [-STATE_DOMAIN] * n, [STATE_DOMAIN] * n)
+
+        def ebar_x(X, t):
+            inside = np.all(np.abs(X) <= STATE_DOMAIN, axis=-1, keepdims=True)
+            return np.where(inside, b0 + b1 * X[:, :1] ** 2 * (1.0 + a * np.sin(w * t)), 0.0)
+
+        return error, ebar_x, {"sb_b0": b0, "sb_b1": b1, "sb_a": a, "sb_w": w}
+    if kind == "grid":
+        lo, hi, N = BOUND_GRID
+        bg = rc.Grid([lo] * n, [hi] * n, [N] * n)
+        vals = rng.uniform(0.02, 0.22, (N,) * n + (n,))
+        error = GridError(bg, vals.astype(np.float32))
+        v32 = np.asarray(error.values, float)[0]
+        axes = tuple(np.asarray(a, float) for a in bg.axes)
+        interps = [RegularGridInterpolator(axes, v32[..., j], method="linear", bounds_error=False, fill_value=0.0)
+                   for j in range(n)]
+
+        def ebar_x(X, t):
+            return np.stack([f(X) for f in interps], -1)
+
+        return error, ebar_x, {"sb_grid_values": vals}
+    boxes = rng.uniform(0.03, 0.22, (len(REGION_EDGES) + 1, n))
+    error = RegionError((0,), (REGION_EDGES,), boxes.astype(np.float32))
+    b32 = np.asarray(error.boxes, float)
+
+    def ebar_x(X, t):  # a state on an edge belongs to the bin above it
+        return b32[np.searchsorted(np.asarray(REGION_EDGES), X[:, 0], side="right")]
+
+    return error, ebar_x, {"sb_region_boxes": boxes}
 
 
 def controls(problem: Problem, xhat) -> np.ndarray:

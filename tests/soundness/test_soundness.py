@@ -3,7 +3,8 @@
 Default suite: the problems of FAST (chosen to cover the kinds in a few seconds each).
 ``-m slow``: seeds 0 .. SLOW_PROBLEMS - 1, every kind drawn from the seed (failure set outside a
 ball), and seeds SLOW_PROBLEMS .. SLOW_PROBLEMS + SLOW_BEYOND - 1 with failure="beyond_face"
-(failure beyond the grid's upper x_0 face, the rest drawn).
+(failure beyond the grid's upper x_0 face, the rest drawn); seeds 300 .. 379 with state-dependent
+bounds and / or sampled-data loops (``_state_specs``; issue 28).
 A failure message starts with the problem's description, whose first words rebuild it:
 ``make_problem(seed=..., ...)`` from tests/soundness/soundness_problems.py.
 """
@@ -26,11 +27,16 @@ from rovercore.interval import UnsupportedPrimitive
 
 from soundness_checks import (control_set_violations, outside_brt_violations, replay, replay_violations,
                                value_bound_violations)
-from soundness_problems import ACTIVATIONS, BOUNDS, FAILURES, LAWS, Problem, make_problem, twin_bound
+from soundness_problems import ACTIVATIONS, BOUNDS, FAILURES, LAWS, STATE_BOUNDS, Problem, make_problem, twin_bound
 
 CHECKS = ("control_sets", "outside_brt", "replay", "value_bound")
 SLOW_PROBLEMS = 200
 SLOW_BEYOND = 40
+# state-dependent bounds and sampled data (issue 28): seeds 300 on, the bound kind and the period
+# cycling (a period of 0.03 s does not divide the horizons: the last hold is shorter)
+SLOW_STATE = 60
+SLOW_SAMPLED = 20  # seeds 360 on: time-only bounds, sampled at 0.05 or 0.03 s
+PERIODS = (None, 0.05, 0.03)
 
 # the fast subset: a few problems that between them cover 1-D / 2-D, one / two controls,
 # every bound, both kinds of dynamics, a disturbance, a table, an MLP and a non-monotone law
@@ -44,6 +50,13 @@ FAST = [
          horizon=0.3),
     # failure just beyond the upper face, a push towards it: verify's outside="failure" rule
     BEYOND,
+    # issue 28: state-dependent bounds (a JAX function of x and t, values on a grid, regions) and
+    # sampled-data loops (verify(controller_period=), the falsifiers' zero-order hold)
+    dict(seed=106, n=2, m=1, law="sin", dynamics="ti", disturbance=True, horizon=0.3, state_bound="fn"),
+    dict(seed=107, n=1, m=1, law="monotone_linear", dynamics="tv", disturbance=False, horizon=0.345,
+         state_bound="grid", period=0.05, failure="beyond_face"),
+    dict(seed=108, n=2, m=2, law="table", dynamics="ti", disturbance=True, horizon=0.3, state_bound="region",
+         period=0.03),
 ]
 
 # batch: the falsifiers pad every chunk of states to their batch size; the default (256, 2048)
@@ -76,15 +89,17 @@ class Case:
         P = self.problem
         return self._once("verification", lambda: rc.verify(
             P.dynamics, P.controller, P.error, P.grid, P.failure, P.horizon,
-            control_set_times=P.control_set_times, progress=False))
+            control_set_times=P.control_set_times, controller_period=P.period, progress=False))
 
     @property
     def runs(self) -> dict:
         P = self.problem
         args = (P.dynamics, P.controller, P.error, P.failure, P.states, P.horizon)
+        zoh = {"controller_period": P.period}
         return self._once("runs", lambda: {
-            "monte_carlo": falsify.monte_carlo(*args, progress=False, **FALSIFIER_OPTIONS["monte_carlo"]),
-            "adversarial": falsify.adversarial(*args, progress=False, **FALSIFIER_OPTIONS["adversarial"]),
+            "monte_carlo": falsify.monte_carlo(*args, progress=False, **zoh, **FALSIFIER_OPTIONS["monte_carlo"]),
+            "adversarial": falsify.adversarial(*args, progress=False, **zoh, **FALSIFIER_OPTIONS["adversarial"]),
+            # value_guided reads the period from the verification (problem["controller_period"])
             "value_guided": falsify.value_guided(P.dynamics, P.controller, P.error, P.failure, P.states,
                                                  self.verification, keep_errors=True, progress=False,
                                                  **FALSIFIER_OPTIONS["value_guided"]),
@@ -124,11 +139,14 @@ def _run_check(c: Case, P: Problem, check: str) -> str:
     """Runs one check (fails the test on a violation); returns what it looked at."""
     try:
         if check == "control_sets":
-            times = None if P.kinds["bound"] == "box" else np.linspace(0.0, P.horizon, 6)
+            fixed = P.kinds["bound"] == "box" or P.kinds["state_bound"] in ("grid", "region")
+            times = None if fixed else np.linspace(0.0, P.horizon, 6)
             cs = rc.control_set(P.controller, P.error, P.grid, times, dynamics=P.dynamics, progress=False)
             found = control_set_violations(P, cs, "control_set()", P.seed)
             if c.verification.control_set is not None:
-                found += control_set_violations(P, c.verification.control_set, "verify's control set", P.seed + 1)
+                # a sampled-data verification's set holds the errors grown by the drift over a period
+                found += control_set_violations(P, c.verification.control_set, "verify's control set", P.seed + 1,
+                                                inflate=P.period is not None)
         elif check == "outside_brt":
             found = outside_brt_violations(P, c.verification, c.runs)
         elif check == "replay":
@@ -152,7 +170,8 @@ def _run_check(c: Case, P: Problem, check: str) -> str:
 
 
 def _id(spec: dict) -> str:
-    return "-".join(str(spec[k]) for k in ("seed", "n", "m", "law", "bound", "dynamics", "failure") if k in spec)
+    keys = ("seed", "n", "m", "law", "bound", "dynamics", "failure", "state_bound", "period")
+    return "-".join(str(spec[k]) for k in keys if k in spec)
 
 
 def _params(specs):
@@ -172,6 +191,32 @@ def test_random_problem(spec, check):
     run_check(spec, check)
 
 
+def _state_specs():
+    """Seeds 300 on: the state bound cycles fn / grid / region, the period None / 0.05 / 0.03
+    s every three seeds, and every fourth problem has the beyond_face failure set."""
+    out = []
+    for i in range(SLOW_STATE):
+        s = 300 + i
+        spec = {"seed": s, "state_bound": STATE_BOUNDS[i % 3]}
+        if PERIODS[(i // 3) % 3] is not None:
+            spec["period"] = PERIODS[(i // 3) % 3]
+        if i % 4 == 3:
+            spec["failure"] = "beyond_face"
+        out.append(spec)
+    for i in range(SLOW_SAMPLED):
+        spec = {"seed": 300 + SLOW_STATE + i, "period": PERIODS[1 + i % 2]}
+        if i % 4 == 3:
+            spec["failure"] = "beyond_face"
+        out.append(spec)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec, check", _params(_state_specs()))
+def test_random_state_or_sampled_problem(spec, check):
+    run_check(spec, check)
+
+
 # ----------------------------------------------------------------------------- the harness itself
 def test_fast_subset_covers_the_kinds():
     kinds = [make_problem(**s).kinds for s in FAST]
@@ -182,6 +227,9 @@ def test_fast_subset_covers_the_kinds():
     laws = {k["law"] for k in kinds}
     assert {"table", "mlp"} <= laws and laws & {"sin", "pwl", "lookup", "square"} and laws & {"monotone_linear",
                                                                                                 "monotone_tanh"}
+    assert set(STATE_BOUNDS) <= {k["state_bound"] for k in kinds}
+    sampled = [k for k in kinds if k["period"] is not None]
+    assert sampled and {k["failure"] for k in sampled} == set(FAILURES)
 
 
 def test_slow_seeds_cover_every_kind():
@@ -220,6 +268,13 @@ def test_twins_match_the_library(seed):
             np.testing.assert_allclose(twin_bound(P, t)[0], rc.perception.error_bound(P.error, t, P.n), rtol=1e-6,
                                        atol=1e-7, err_msg=P.describe())
             assert P.twin.l(x) == pytest.approx(float(P.failure(jnp.asarray(x, jnp.float32))), abs=1e-5)
+    for sb in STATE_BOUNDS if seed % 2 == 0 else ():  # state-dependent bounds, in their domains and beyond
+        P = make_problem(seed, state_bound=sb)
+        rng = np.random.default_rng(seed)
+        X = rng.uniform(-4.5, 4.5, (16, P.n))
+        for t in rng.uniform(0.0, P.horizon, 3):
+            lib = np.stack([np.asarray(P.error.at(jnp.asarray(x, jnp.float32), float(t)), float) for x in X])
+            np.testing.assert_allclose(twin_bound(P, float(t), X), lib, rtol=1e-5, atol=1e-6, err_msg=P.describe())
 
 
 def test_control_set_check_catches_a_shrunk_set():
