@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._util import progress_bar
+from .._util import pad_indices, progress_bar
 from ..controllers.base import check_at_state
 from ..dynamics import admissible_bounds, check_controller_period, disturbance_count, loop_step, sample_bounds
 from ..perception import as_error
@@ -173,8 +173,14 @@ def monte_carlo(dynamics, controller, error, failure, states, horizon: float, *,
                               lambda: jax.jit(jax.vmap(lambda x0, sid, j: loop(x0, sid, j)[1:])))
 
         def signals_of(ids, js):
-            e, d = signals_run(states[np.asarray(ids)], jnp.asarray(ids + index_offset), jnp.asarray(js))
-            return np.asarray(e), (np.asarray(d) if kd else None)
+            ids, js = np.asarray(ids), np.asarray(js)
+            if not len(ids):
+                return np.zeros((0, K, n), np.float32), (np.zeros((0, K, kd), np.float32) if kd else None)
+            # padded to a power of two: a few compiled shapes for the snapshots' varying candidate counts
+            full = 1 << max(3, (len(ids) - 1).bit_length())
+            i_p, j_p = pad_indices(ids, full), pad_indices(js, full)
+            e, d = signals_run(states[i_p], jnp.asarray(i_p + index_offset), jnp.asarray(j_p))
+            return np.asarray(e)[:len(ids)], (np.asarray(d)[:len(ids)] if kd else None)
     else:
         signals_run = program("monte_carlo_signals", (dynamics,), settings, lambda: jax.jit(jax.vmap(signal)))
 
