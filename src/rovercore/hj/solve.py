@@ -298,10 +298,11 @@ class _MergedLayout:
 
     def to_grid(self, s):
         """(*lead, L) -> (*shape): the node values of a merged array."""
-        g = self.width
-        s = jnp.pad(s, [(0, 0)] * (s.ndim - 1) + [(g, g)])
-        s = s.reshape(s.shape[:-1] + (self.shape[-2], self.padded))
-        return s[..., g:g + self.shape[-1]]
+        # node (j, i) of the last two axes is entry j W + i; slices, not a padded copy, so XLA
+        # fuses this into the stage's padding
+        m, n, w = self.shape[-2], self.shape[-1], self.padded
+        rows = s[..., :(m - 1) * w].reshape(s.shape[:-1] + (m - 1, w))[..., :n]
+        return jnp.concatenate([rows, s[..., None, (m - 1) * w:(m - 1) * w + n]], axis=-2)
 
 
 _VECTOR_BYTES = 32  # the 256-bit vectors XLA's CPU backend targets (8 float32 lanes)
