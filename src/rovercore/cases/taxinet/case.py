@@ -33,15 +33,13 @@ import numpy as np
 from ... import parallel
 from ..._util import stage, write_json
 from ...closed_loop import closed_loop_hamiltonian
-from ...controllers import AnalyticController
-from ...grid import Grid
 from ...hj.solve import SolverSettings, solve_values
 from ...parallel import Unit
 from ...perception import BoxError, ErrorSamples
 from ...rollout import confirm, rollout
-from ...systems import taxiing_aircraft, taxiing_aircraft_2d
 from ...verification import from_arrays, max_safe_scale, outside_failure, to_arrays, verify
 from . import report, state
+from .model import failure_fn, problem, taxi_law, taxi_law_2d
 from .result import OUTSIDE, CoverageStudy, TaxiNetResult
 
 __all__ = ["TaxiNetConfig", "TaxiNetResult", "CoverageStudy", "run", "quick", "taxi_law", "taxi_law_2d", "problem",
@@ -56,17 +54,6 @@ DEG = math.pi / 180.0
 # loop can turn past it, and what it does there is not modelled. So every solve here
 # (verify, max_safe_scale, the design sweep's own solves) counts leaving the grid as
 # failure, verify()'s sound default (``result.OUTSIDE`` says so in the summary).
-
-
-def taxi_law(xhat, p):
-    """u = tan(clip(a p_x_hat + b theta_hat, +-phi_max)) (1/s per m/s: the heading rate over
-    the speed) for the estimate (p_x m, p_y m, theta rad); p = (a rad/m, b, phi_max rad)."""
-    return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[2], -p[2], p[2]))
-
-
-def taxi_law_2d(xhat, p):
-    """The same law on the reduced estimate (p_x m, theta rad); p = (a rad/m, b, phi_max rad)."""
-    return jnp.tan(jnp.clip(p[0] * xhat[0] + p[1] * xhat[1], -p[2], p[2]))
 
 
 @dataclass(frozen=True)
@@ -125,38 +112,6 @@ def quick(config: TaxiNetConfig) -> TaxiNetConfig:
 
 
 # ------------------------------------------------------------------ the problem
-def problem(config: TaxiNetConfig, gains=None, grid_shape=None):
-    """(dynamics, controller, grid, failure l on the grid (grid.shape, m), x0 in the grid's
-    coordinates ((p_x, theta) or (p_x, p_y, theta), m and rad)).
-
-    ``gains`` (a, b) and ``grid_shape`` (2 or 3 sizes) override the config's; ValueError for
-    another number of sizes."""
-    a, b = config.gains if gains is None else gains
-    params = jnp.asarray([a, b, config.phi_max], jnp.float32)
-    shape = tuple(config.grid if grid_shape is None else grid_shape)
-    if len(shape) == 2:
-        grid = Grid((config.lo[0], config.lo[2]), (config.hi[0], config.hi[2]), shape)
-        dyn = taxiing_aircraft_2d(config.v)
-        ctrl = AnalyticController(taxi_law_2d, monotone=True, params=params, name="tan(a px + b theta)")
-        x0 = np.array([config.x0[0], config.x0[2]])
-    elif len(shape) == 3:
-        grid = Grid(config.lo, config.hi, shape)
-        dyn = taxiing_aircraft(config.v)
-        ctrl = AnalyticController(taxi_law, monotone=True, params=params, name="tan(a px + b theta)")
-        x0 = np.asarray(config.x0, float)
-    else:
-        raise ValueError(f"grid must have 2 (p_x, theta) or 3 (p_x, p_y, theta) entries, got {shape}")
-    failure = config.half_width - np.abs(grid.axes[0]).reshape((-1,) + (1,) * (grid.ndim - 1)) \
-        * np.ones(grid.shape)
-    return dyn, ctrl, grid, failure, x0
-
-
-def failure_fn(config: TaxiNetConfig):
-    """l(x) = half_width - |p_x| (m) for one state x (n,): negative off the runway."""
-    hw = config.half_width
-    return lambda x: hw - jnp.abs(x[0])
-
-
 def error_box(config: TaxiNetConfig, ndim: int, bound=None) -> BoxError:
     """The error box of ``bound`` (e_px m, e_theta rad; default ``config.bound``) on a grid of
     ``ndim`` 2 (p_x, theta) or 3 (p_x, p_y, theta; p_y is perceived exactly)."""
@@ -207,14 +162,7 @@ def synthetic_errors(n: int = 20000, seed: int = 0) -> np.ndarray:
     """
     rng = np.random.default_rng(seed)
     cte = np.clip(rng.normal(0.0, 2.5, n), -10, 10)
-    off = np.abs(cte) >= 8.0
-    gauss = rng.standard_normal((n, 2))
-    heavy = rng.standard_t(5, (n, 2)) / math.sqrt(5.0 / 3.0)  # unit variance
-    t = np.where(off[:, None], heavy, gauss)
-    sd = np.where(off[:, None], [3.5, 9.0], [1.68, 3.16])
-    e = np.array([0.09, 1.07]) + sd * t
-    e[:, 1] *= DEG
-    return e
+    return state.errors_given_cte(rng, cte)
 
 
 def load_errors(config: TaxiNetConfig) -> tuple[ErrorSamples, str]:

@@ -12,7 +12,8 @@ sweep of the gains; with ``controller_period`` both are also verified as sampled
 A grid node stands for the states around it: wherever a solve here is given per-node error
 boxes (the budget's and the design sweep's traced solves), a node's box is the sup of the bound
 over the closed box of the grid cells touching it (x +- one spacing, cut at the grid's faces),
-the neighbourhood rule of ``bounds.state_sets``.
+the neighbourhood of ``bounds.state_sets.node_boxes``, without verify()'s rounding up to a few
+levels (so those solves are at most as conservative as verify()'s).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import functools
 import inspect
 import json
 import math
+import os
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -29,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..._util import stage
+from ...bounds import state_sets
 from ...bounds.range import corner_range
 from ...closed_loop import closed_loop_hamiltonian
 from ...grid import Grid
@@ -36,15 +39,17 @@ from ...hj.solve import SolverSettings, solve_values
 from ...perception import BoxError, ErrorSamples
 from ...state_error import RegionError
 from ...verification import outside_failure, verify
+from .model import failure_fn, problem
 
-__all__ = ["synthetic_state_errors", "load_state_errors", "calibrated_bounds", "on_grid", "node_boxes",
+__all__ = ["errors_given_cte", "synthetic_state_errors", "load_state_errors", "calibrated_bounds", "on_grid", "node_boxes",
            "value_at_x0_nodes_fn", "error_budget", "state_dependent_study", "region_payload", "from_payload"]
 
 DEG = math.pi / 180.0
 
 
-def _conditional_errors(rng, cte) -> np.ndarray:
-    """Errors (N, 2) (m, rad) at true crosstrack positions cte (N,) (m): Gaussian with mean
+def errors_given_cte(rng, cte) -> np.ndarray:
+    """SYNTHETIC errors (N, 2) (m, rad) drawn with ``rng`` at true crosstrack positions cte (N,)
+    (m), the law of ``synthetic_errors`` and ``synthetic_state_errors``: Gaussian with mean
     0.09 m / 1.07 deg and std 1.68 m / 3.16 deg where |cte| < 8 m, Student-t (5 degrees of
     freedom) with std 3.5 m / 9 deg where |cte| >= 8 m (SYNTHETIC, calibrated to the published
     TinyTaxiNet statistics of shared/data/taxinet/README.md)."""
@@ -70,7 +75,7 @@ def synthetic_state_errors(n: int = 20000, seed: int = 0, lo=(-11.0, -0.49), hi=
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     states = lo + (hi - lo) * rng.uniform(size=(n, 2))
-    return _conditional_errors(rng, states[:, 0]), states
+    return errors_given_cte(rng, states[:, 0]), states
 
 
 def load_state_errors(config) -> tuple[ErrorSamples, str]:
@@ -82,8 +87,6 @@ def load_state_errors(config) -> tuple[ErrorSamples, str]:
         to_rad = DEG if config.he_in_degrees else 1.0
         s = ErrorSamples.from_csv(config.errors_csv, [config.cte_column, config.he_column], scale=[1.0, to_rad],
                                   state_columns=list(config.state_columns), state_scale=[1.0, to_rad])
-        import os
-
         return s, f"real: {os.path.basename(config.errors_csv)} ({len(s.errors)} samples, with true states)"
     e, x = synthetic_state_errors(config.synthetic_samples, config.seed, (config.lo[0], config.lo[2]),
                                   (config.hi[0], config.hi[2]))
@@ -117,14 +120,11 @@ def on_grid(error, ndim: int):
 
 def node_boxes(error, grid: Grid) -> np.ndarray:
     """Per node the sup of a time-invariant bound over the node's neighbourhood (the closed box
-    of the cells touching it, x +- spacing, cut at the grid's faces): (*grid.shape, n)."""
-    x = grid.states(np.float64).reshape(-1, grid.ndim)
-    dx = np.asarray(grid.spacing, float)
-    lo = np.maximum(x - dx, np.asarray(grid.lo, float))
-    hi = np.minimum(x + dx, np.asarray(grid.hi, float))
+    of the cells touching it, ``bounds.state_sets.node_boxes``), not rounded to levels as the
+    control sets of verify() are: (*grid.shape, n); a BoxError's box at every node."""
     if isinstance(error, BoxError):
         return np.broadcast_to(np.asarray(error.bound, float), grid.shape + (grid.ndim,)).copy()
-    return error.sup_box(lo, hi, 0.0, 0.0).reshape(grid.shape + (grid.ndim,))
+    return np.asarray(state_sets.node_boxes(error, grid, [0.0])[0], float)
 
 
 def value_at_x0_nodes_fn(config, grid_shape=None):
@@ -135,8 +135,6 @@ def value_at_x0_nodes_fn(config, grid_shape=None):
     broadcasts per node in the corner range), so the control set is exact for the given boxes.
     Leaving the grid counts as failure, the boundary nodes marked with the same per-node control
     ranges (``outside_failure`` given them as a one-slice control set)."""
-    from .case import problem
-
     dyn, ctrl, grid, failure, x0 = problem(config, grid_shape=grid_shape)
     settings = SolverSettings.with_accuracy(config.accuracy)
     l = jnp.asarray(failure, jnp.float32)
@@ -223,8 +221,6 @@ def _has_period() -> bool:
 
 
 def _verify(config, error, controller_period=None):
-    from .case import failure_fn, problem
-
     dyn, ctrl, grid, _, x0 = problem(config)
     kwargs = {}
     if controller_period is not None:
