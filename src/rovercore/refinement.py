@@ -376,7 +376,7 @@ def _sub_grid(coarse: Grid, fine: Grid, lo_idx, hi_idx) -> tuple[Grid, list]:
     return Grid(lo, hi, shape, coarse.periodic_dims), ranges
 
 
-def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, progress):
+def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, progress, outside):
     """V at forward time t on each band box of ``fine`` (pieces) and the boxes' record."""
     T = ver.horizon
     coarse = ver.grid
@@ -397,14 +397,21 @@ def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, 
                                  f"held layers need ({2 * layer + 2}); raise band_pad or band_cells")
         states = sub.states(np.float64).reshape(-1, sub.ndim)
         held = np.zeros(sub.shape, bool)
+        # a face inside the domain is held; on the domain's own face, the rule "exit" keeps the
+        # solver's extrapolation (as the global solve does) and "failure" holds the coarse values,
+        # which carry its marked boundary nodes
+        free = [(outside == "exit" and lo_idx[i] == 0, outside == "exit" and hi_idx[i] == coarse.shape[i] - 1)
+                for i in range(sub.ndim)]
         for i in range(sub.ndim):
             if sub.is_periodic(i):
                 continue
             idx = [slice(None)] * sub.ndim
-            idx[i] = slice(0, layer)
-            held[tuple(idx)] = True
-            idx[i] = slice(sub.shape[i] - layer, sub.shape[i])
-            held[tuple(idx)] = True
+            if not free[i][0]:
+                idx[i] = slice(0, layer)
+                held[tuple(idx)] = True
+            if not free[i][1]:
+                idx[i] = slice(sub.shape[i] - layer, sub.shape[i])
+                held[tuple(idx)] = True
 
         def coarse_at(s):  # the coarse V at solver time s on the box's nodes
             vs = np.asarray(ver.value._slice(s), float)
@@ -427,8 +434,9 @@ def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, 
             prev = nxt
         check_stable(v[None], l_ref, accuracy)
         v_t = v
-        valid_lo = [sub.lo[i] if sub.is_periodic(i) else sub.axes[i][layer] for i in range(sub.ndim)]
-        valid_hi = [sub.hi[i] if sub.is_periodic(i) else sub.axes[i][-layer - 1] for i in range(sub.ndim)]
+        valid_lo = [sub.lo[i] if sub.is_periodic(i) or free[i][0] else sub.axes[i][layer] for i in range(sub.ndim)]
+        valid_hi = [sub.hi[i] if sub.is_periodic(i) or free[i][1] else sub.axes[i][-layer - 1]
+                    for i in range(sub.ndim)]
         pieces.append(_Piece(sub, v_t, (valid_lo, valid_hi)))
         record.append({"grid": sub.describe(), "nodes": sub.size, "held_nodes": int(held.sum()),
                        "intervals": len(ends) - 1, "steps": steps})
@@ -504,12 +512,17 @@ def refine(verification: Verification, factors=(1.5,), *, t: float = 0.0, band: 
                     "treatment": ("boxes of the finer grid; a layer of the upwind stencil's width along each "
                                   "bounded face held at the coarse solution's minimum over its saved times "
                                   "(boundary data below the coarse values: errs towards unsafe)")}
+    whole = bool(boxes) and len(boxes) == 1 and all(
+        boxes[0][0][i] == 0 and boxes[0][1][i] == coarse.shape[i] - 1 for i in range(coarse.ndim))
+    if whole:  # a box as large as the domain is the global solve, without the held intervals
+        band_rec["treatment"] = "the band's one box covers the whole domain: solved globally"
     bar = _util.progress_bar(len(fs), progress, "refinement grids")
     for g in grids[1:]:
         ts = time.perf_counter()
-        if band:
+        if band and not whole:
             if boxes:
-                pc, rec = _band_solve(verification, g, boxes, p, failure, cs_times, max_principle, t, progress)
+                pc, rec = _band_solve(verification, g, boxes, p, failure, cs_times, max_principle, t, progress,
+                                      outside)
             else:
                 pc, rec = (), []
             pieces.append(pc)
@@ -536,7 +549,7 @@ def refine(verification: Verification, factors=(1.5,), *, t: float = 0.0, band: 
     result = Refinement(grids=grids, factors=fs, t=t, values=vals.reshape((len(grids),) + coarse.shape),
                         margins=margins.reshape((len(grids),) + coarse.shape), classes=classes, band=band_rec,
                         falsified=fstates, falsified_classes=np.zeros(0, np.int8), convergence=conv,
-                        verifications=None if band else tuple(verifications), pieces=tuple(pieces),
+                        verifications=tuple(verifications) or None, pieces=tuple(pieces),
                         extra_margin=margin)
     fcls = result.classify(fstates) if len(fstates) else np.zeros(0, np.int8)
     desc = {"rule": ("safe: V > margin on every grid; unsafe: V <= 0 on every grid, or falsified; unresolved: the "
