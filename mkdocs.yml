@@ -72,6 +72,7 @@ nav:
       - Leaving the grid: concepts/domain.md
       - Sampled-data controllers: concepts/sampled_data.md
       - Three-valued verdicts by refinement: concepts/refinement.md
+      - State-dependent bounds: concepts/state_dependent.md
   - Guide:
       - guide/index.md
       - Your own dynamics: guide/dynamics.md
