@@ -203,3 +203,35 @@ def test_taxinet_cli_refine_counts(tmp_path):
     bad = CliRunner().invoke(app, ["taxinet", "--bounds", "2.0,0.08", "--grid", "31,31", "--no-design",
                                    "--refine", "0.5", "--out", str(tmp_path / "bad")])
     assert bad.exit_code != 0 and "ratio > 1" in bad.output
+
+
+def test_band_boxes_follow_the_components_and_wrap_periodic_axes():
+    g = rc.Grid([0.0, -np.pi], [1.0, np.pi], [21, 16], periodic_dims=1)
+    v = np.ones(g.shape)
+    v[3:5, 2:4] = -1.0  # two separate blobs: sign changes at nodes 2..5 and 14..17 of the bounded axis
+    v[15:17, 2:4] = -1.0
+    mask = R._band_mask(v, g, 1, np.zeros(g.shape))
+    assert mask[2:6, 1:5].all() and not mask[9:12].any()
+    boxes = R._band_boxes(mask, g, 1)
+    assert len(boxes) == 2
+    for lo, hi in boxes:
+        assert (lo[1], hi[1]) == (0, 15)  # the periodic axis whole
+    assert sorted(b[0][0] for b in boxes) == [0, 12] and sorted(b[1][0] for b in boxes) == [7, 19]
+    # padded until they touch: one merged box
+    assert len(R._band_boxes(mask, g, 4)) == 1
+
+
+def test_a_band_as_large_as_the_domain_is_the_global_solve(coarse, refined):
+    r = R.refine(coarse, (1.5, 2.25), band=True, band_pad=40, progress=False)
+    assert "whole domain" in r.band["treatment"]
+    assert np.array_equal(r.values, refined[False].values) and np.array_equal(r.classes, refined[False].classes)
+
+
+def test_refine_flag_factors():
+    from rovercore.cases.refinement_report import parse_factors
+
+    assert parse_factors("1.5") == (1.5, 2.25) and parse_factors("1.5,2") == (1.5, 2.0)
+    assert parse_factors(None) == () and parse_factors("") == ()
+    for bad in ("1", "2,1.5", "x"):
+        with pytest.raises(ValueError, match="--refine"):
+            parse_factors(bad)
