@@ -235,3 +235,17 @@ def test_refine_flag_factors():
     for bad in ("1", "2,1.5", "x"):
         with pytest.raises(ValueError, match="--refine"):
             parse_factors(bad)
+
+
+def test_soundness_report_counts_falsified_states_inside_safe(coarse, refined):
+    from rovercore.falsify import Falsification, soundness_report
+
+    x = np.array([[1.2], [2.8], [-0.9]])
+    f = Falsification(states=x, min_l=np.array([-0.1, -0.1, 0.2]), errors=np.empty((0,)), method="given",
+                      confirmed=np.array([True, True, False]))
+    rep = soundness_report(coarse, f, refinement=refined[False])
+    # x = 1.2 lies outside the coarse BRT beyond the margin (the coarse grid misses the well) ...
+    assert rep["falsified_outside_brt"] == 1
+    # ... and the refinement calls it unresolved, not safe
+    assert rep["falsified_in_safe"] == 0 and rep["falsified_in_unresolved"] == 1
+    assert "falsified_in_safe" not in soundness_report(coarse, f)

@@ -12,7 +12,8 @@ from .result import Falsification
 __all__ = ["soundness_report"]
 
 
-def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, margin: float | None = None) -> dict:
+def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, margin: float | None = None,
+                     refinement=None) -> dict:
     """Compare a BRT with a falsifier on the same states.
 
     ``falsified_outside_brt``: states with a confirmed witness (``Falsification.falsified``:
@@ -28,6 +29,10 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
     ``Falsification.controller_period`` other than the verification's
     ``problem["controller_period"]`` (None: the continuous loop) is a ValueError (checked
     where the verification has its live problem; a loaded one is taken as given).
+
+    ``refinement``: a ``rovercore.refine`` result of this verification: the count that must be 0
+    is then ``falsified_in_safe`` (confirmed witnesses the refinement calls safe; also
+    ``falsified_in_unresolved``), the three-valued verdict replacing the margin rule.
     """
     prob = getattr(verification, "problem", None) or {}
     if prob and prob.get("controller_period") != falsified.controller_period:
@@ -46,6 +51,11 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
     margin = np.where(np.isfinite(margin), margin, 0.0)
     fals = falsified.falsified
     in_brt = v <= 0
+    three = {}
+    if refinement is not None:
+        cls = np.asarray(refinement.classify(falsified.states))
+        three = {"falsified_in_safe": int((fals & (cls == 1)).sum()),
+                 "falsified_in_unresolved": int((fals & (cls == 0)).sum())}
     return {
         "states": int(len(v)),
         "falsified": int(fals.sum()),
@@ -61,4 +71,5 @@ def soundness_report(verification, falsified: Falsification, *, t: float = 0.0, 
         "replay_margin": float(falsified.replay_margin),
         "controller_period": falsified.controller_period,
         "method": falsified.method,
+        **three,
     }
