@@ -5,7 +5,8 @@ Two grids: 61 x 61 on the taxiing plane (cross-track error p in [-10, 10] m, hea
 Two bounds on each: a GridError on the verification grid itself (values growing with |p| or
 |y|) and a RegionError of three bins of that component. Controllers: an analytic law declared
 monotone (corners) and a table (touched cells; on the rover a smooth random table, as the
-other table benchmarks use). For each: the time of ``node_boxes`` (the neighbourhood sups),
+other table benchmarks use), each node's own box; on the plane also a small ReLU network
+(CROWN cells), whose boxes are rounded up to levels. For each: the time of ``node_boxes`` (the neighbourhood sups),
 of the whole per-node ``control_set`` (node boxes, quantisation, range_bounds per level box,
 gather), and of the global box's control set (the sup of the bound over the grid), each the
 second of two calls (the first compiles). Time-invariant bounds (one slice).
@@ -56,9 +57,9 @@ def run(name, grid, controllers, bounds):
             t_cs, cs = _timed(lambda: control_set(ctrl, err, grid, progress=False))
             box = rc.BoxError(error_sup(err, 0.0, 0.0, grid.ndim))
             t_g, _ = _timed(lambda: control_set(ctrl, box, grid, progress=False))
-            k = cs.provenance.levels["distinct_boxes"]
+            path = "own box per node" if "own box" in cs.method else cs.method.split("(")[-2].rstrip(") ")
             print(f"  {bname:11s} {cname:9s} node_boxes {t_nb:6.2f} s  per-node set {t_cs:6.2f} s "
-                  f"({k} level boxes)  global-box set {t_g:6.2f} s")
+                  f"[{path}]  global-box set {t_g:6.2f} s")
 
 
 def main(argv):
@@ -68,6 +69,9 @@ def main(argv):
     tg = rc.Grid([-14.0, -np.deg2rad(45)], [14.0, np.deg2rad(45)], [81, 81])
     S = tg.states()
     taxi["table"] = rc.TabulatedController(tg, np.clip(-0.74 * S[..., 0] - 44.2 * S[..., 1], -10, 10))
+    rng = np.random.default_rng(0)
+    taxi["mlp"] = rc.MLPController([(rng.normal(size=(16, 2)) * [0.2, 5.0], rng.normal(size=16)),
+                                    (rng.normal(size=(1, 16)), np.zeros(1))], ("relu", "identity"), 2)
     run("taxiing plane", g2, taxi, _bounds(g2, 0, [1.7, np.deg2rad(3)], [3.5, np.deg2rad(9)], [-8.0, 8.0]))
     if "--small" in argv:
         return

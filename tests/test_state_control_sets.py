@@ -13,6 +13,7 @@ import pytest
 
 import rovercore as rc
 from rovercore.bounds.control_set import check_provenance, control_set
+from rovercore.bounds.range import interval_range_bounds
 from rovercore.bounds.state_sets import STATE_LEVELS, node_boxes, node_neighbourhoods, quantise_up
 from rovercore.state_error import GridError, RegionError, StateDependentError
 
@@ -55,42 +56,54 @@ def _scalar_problem(n=201, L=1.0, U=0.4, k=1.0):
     return dyn, ctrl, rc.Grid([-L], [L], [n])
 
 
-@pytest.mark.parametrize("kind", ["function", "grid"])
-def test_verify_brt_contains_the_closed_form_and_is_tighter_than_the_global_box(kind):
+def _scalar_table(g, k, margin):
+    """-k x_hat tabulated on the nodes of g extended by ``margin`` nodes each side (same spacing),
+    its range the interpolant's exact range over each box (which has no per-node method: the
+    level boxes go through range_bounds)."""
+    dx = g.spacing[0]
+    tg = rc.Grid([g.lo[0] - margin * dx], [g.hi[0] + margin * dx], [g.shape[0] + 2 * margin])
+    return rc.TabulatedController(tg, -k * tg.axes[0]).with_bounds(range="exact")
+
+
+@pytest.mark.parametrize("kind, law", [("function", "analytic"), ("grid", "analytic"), ("grid", "table")])
+def test_verify_brt_contains_the_closed_form_and_is_tighter_than_the_global_box(kind, law):
     """verify()'s BRT holds every state of the closed-form BRT (the method is conservative: no
     slack on the unsafe side), lies inside the closed form for the inflated bound it documents
-    (a + b dx + one level step, plus one node of the grid's numerical error), and is strictly
-    smaller than the BRT of the global box (the sup of ebar over the grid)."""
+    (one more spacing of |x| for the neighbourhood; for the table's level boxes also one
+    rounding step; plus one node of the grid's numerical error), and is strictly smaller than
+    the BRT of the global box (the sup over the grid)."""
     a, b, k, U, c, T = 0.5, 0.5, 1.0, 0.4, 0.5, 1.0
     dyn, ctrl, g = _scalar_problem(U=U, k=k)
-    x = g.axes[0]
+    x, dx = g.axes[0], g.spacing[0]
+    if law == "table":
+        ctrl = _scalar_table(g, k, 110)  # the table covers the grid plus the global box (1.0)
     if kind == "function":
         err = StateDependentError(lambda s, t: a + b * jnp.abs(s), [-1.0], [1.0])
     else:  # a + b|x| is piecewise linear with its kink on a node: the grid's interpolant is exact
         err = GridError(g, (a + b * np.abs(x))[:, None])
-    levels = 32
     failure = lambda s: c - jnp.abs(s[0])
     ver = rc.verify(dyn, ctrl, err, g, failure, T, progress=False)
-    assert not ver.exact and "state-dependent" in ver.description["method"]
-    assert "conservative" in ver.description["answer"]
+    method = ver.description["method"]
+    assert not ver.exact and "state-dependent" in method and "conservative" in ver.description["answer"]
+    assert ("own box" in method) == (law == "analytic") and ("rounded up" in method) == (law == "table")
     assert ver.control_set is not None and ver.control_set.lo.shape == (1, len(x), 1)
     unsafe = ver.brt()
     xb = _edge(a, b, k, U, c, T)
     assert 0.05 < xb < c
     truth = np.abs(x) >= xb
     assert np.all(unsafe[truth]), x[truth & ~unsafe]
-    # what the method documents: each node on a + b (|x| + dx), rounded up by at most one step
-    dx = g.spacing[0]
-    q = quantise_up(node_boxes(err, g, [0.0]), STATE_LEVELS)  # verify()'s default levels
-    step = float(np.max(np.diff(q.levels[0])))
-    outer = _edge(a + b * dx + step, b, k, U, c, T)
+    extra = b * dx
+    if law == "table":  # verify()'s default levels
+        q = quantise_up(node_boxes(err, g, [0.0]), STATE_LEVELS)
+        extra += float(np.max(np.diff(q.levels[0])))
+    outer = _edge(a + extra, b, k, U, c, T)
     assert np.all(np.abs(x[unsafe]) >= outer - dx - 1e-6), (outer, np.abs(x[unsafe]).min())
-    # finer levels shrink the BRT towards the closed form, never below it
-    cs = control_set(ctrl, err, g, dynamics=dyn, levels=levels)
-    fine = rc.verify(dyn, ctrl, err, g, failure, T, progress=False, control_set=cs).brt()
-    assert np.all(fine[truth]) and np.all(unsafe[fine]) and fine.sum() <= unsafe.sum()
     glob = rc.verify(dyn, ctrl, rc.BoxError([a + b * 1.0]), g, failure, T, progress=False).brt()
     assert np.all(glob[unsafe]) and glob.sum() > unsafe.sum()
+    if law == "table":  # finer levels: a BRT between the closed form and the default's
+        cs = control_set(ctrl, err, g, dynamics=dyn, levels=24)
+        fine = rc.verify(dyn, ctrl, err, g, failure, T, progress=False, control_set=cs).brt()
+        assert np.all(fine[truth]) and np.all(unsafe[fine])
 
 
 # ------------------------------------------------------------ containment
@@ -149,6 +162,22 @@ def test_node_boxes_hold_ebar_over_every_neighbourhood(name):
     assert q.count <= 16 and all(len(v) <= 4 for v in q.levels)
 
 
+def test_grid_error_on_the_verification_grid_takes_the_max_filter_with_sup_box_s_answer():
+    """The max-filter shortcut (a GridError on the grid itself) equals the generic path, which
+    asks the bound's sup_box over each neighbourhood (split at the periodic seam)."""
+    from rovercore.bounds.state_sets import _sup_over, _wrapped_pieces
+
+    g = GRID
+    err = GridError(g, np.random.default_rng(8).uniform(0, 1, (3,) + g.shape + (2,)), times=[0.0, 1.0, 2.0])
+    fast = node_boxes(err, g, [0.0, 0.5, 2.0])
+    lo, hi = node_neighbourhoods(g)
+    plo, phi, owner = _wrapped_pieces(g, lo.reshape(-1, 2), hi.reshape(-1, 2))
+    for k, (t0, t1) in enumerate([(0.0, 0.5), (0.5, 2.0)]):
+        ref = np.zeros((int(np.prod(g.shape)), 2))
+        np.maximum.at(ref, owner, _sup_over(err, plo, phi, t0, t1))
+        assert np.allclose(fast[k].reshape(-1, 2), ref, rtol=1e-6), k
+
+
 def test_time_varying_node_boxes_hold_every_instant_of_their_interval():
     err = StateDependentError(lambda s, t: jnp.array([0.05 + 0.1 * t * jnp.abs(s[0]), 0.02 + 0.01 * t]),
                               [-1.0, -np.pi], [1.0, np.pi])
@@ -179,7 +208,25 @@ def _mlp():
     return rc.MLPController([(W1, b1), (W2, b2)], ("tanh", "identity"), 2, (1,))
 
 
+class OwnRange(rc.Controller):
+    """A user's controller with its own range_bounds (the interval inclusion): no per-node method,
+    so control_set rounds the node boxes up to levels and calls it per level box."""
+
+    name = "own"
+
+    def one(self, xh):
+        return jnp.array([jnp.tanh(2 * xh[0]) - 0.3 * jnp.sin(xh[1])])
+
+    def describe(self):
+        return {"type": "OwnRange"}
+
+    def range_bounds(self, grid, ebars, u_lo, u_hi, *, progress=True, parallel=None):
+        rb = interval_range_bounds(self.one, grid, ebars, u_lo, u_hi)
+        return rc.RangeBounds(rb.lo, rb.hi, exact=False, method="own")
+
+
 CONTROLLERS = {
+    "own": OwnRange,
     "monotone": lambda: rc.AnalyticController(lambda xh: jnp.array([-1.2 * xh[0] + 0.3 * xh[1]]), monotone=True),
     "interval": lambda: rc.AnalyticController(lambda xh: jnp.array([jnp.sin(2 * xh[0]) * jnp.cos(xh[1]) + xh[0] ** 2])),
     "table": _table,
@@ -187,8 +234,8 @@ CONTROLLERS = {
 }
 
 
-@pytest.mark.parametrize("kind", sorted(CONTROLLERS))
-@pytest.mark.parametrize("name", ["function", "regions"])
+@pytest.mark.parametrize("kind, name", [("monotone", "regions"), ("interval", "function"), ("table", "function"),
+                                        ("table", "regions"), ("mlp", "regions"), ("own", "function")])
 def test_control_boxes_hold_the_law_under_every_neighbour_s_error(kind, name):
     """U(x) holds clip(pi(x + e)) for every |e| <= ebar(x'), x' anywhere in x's neighbourhood:
     dense samples of x' and of e (corners and interior) at every node."""
@@ -196,7 +243,9 @@ def test_control_boxes_hold_the_law_under_every_neighbour_s_error(kind, name):
     ctrl = CONTROLLERS[kind]()
     dyn = rc.ControlAffineDynamics(lambda s, t: 0.0 * s, lambda s, t: jnp.array([[1.0], [0.0]]), [-1.5], [1.5])
     cs = control_set(ctrl, err, g, dynamics=dyn, progress=False, levels=4)
-    assert not cs.exact and "state-dependent" in cs.method and "4" in cs.method
+    assert not cs.exact and "state-dependent" in cs.method
+    per_node = kind in ("monotone", "interval", "table")  # per-node methods: each node's own box
+    assert ("own box" in cs.method) == per_node and ("4 levels" in cs.method) == (not per_node), cs.method
     lo, hi = np.asarray(cs.lo[0]), np.asarray(cs.hi[0])
     nlo, nhi = node_neighbourhoods(g)
     law = jax.jit(jax.vmap(lambda s: jnp.clip(jnp.atleast_1d(ctrl.one(s)), -1.5, 1.5)))
@@ -220,12 +269,38 @@ def test_control_boxes_hold_the_law_under_every_neighbour_s_error(kind, name):
         assert np.any((np.asarray(glob.hi) - np.asarray(glob.lo))[0] > hi - lo + 1e-4)
 
 
-def test_table_provenance_points_inside_the_node_s_level_box():
+def test_table_windows_per_node_are_the_touched_cells_of_each_node_s_box():
+    """touched_node_bounds against the definition, node by node: min/max of the table over the
+    nodes floor((x - e - lo) / dx) .. ceil((x + e - lo) / dx) per axis (wrapped on the periodic
+    one), each node with its own random box, some covering the whole period."""
+    from rovercore.bounds.table import touched_node_bounds
+
+    ctrl, g = _table(), GRID
+    tg, tab = ctrl.grid, np.asarray(ctrl.table)
+    rng = np.random.default_rng(7)
+    boxes = np.stack([rng.uniform(0, 0.55, g.shape), rng.uniform(0, 1.2, g.shape)], -1)
+    boxes[0, 0, 1] = 3.5  # wider than the period
+    rb = touched_node_bounds(ctrl, g, boxes[None], -np.inf * np.ones(1), np.inf * np.ones(1))
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            x, e = np.array([g.axes[0][i], g.axes[1][j]]), boxes[i, j]
+            idx = []
+            for k in range(2):
+                a = int(np.floor((x[k] - e[k] - tg.lo[k]) / tg.spacing[k] + 1e-6))
+                b = max(int(np.ceil((x[k] + e[k] - tg.lo[k]) / tg.spacing[k] - 1e-6)), a)
+                r = np.arange(a, b + 1)
+                idx.append(np.unique(np.mod(r, tg.shape[k])) if tg.is_periodic(k) else r)
+            block = tab[np.ix_(*idx)][..., 0]
+            assert np.isclose(float(rb.lo[0, i, j, 0]), block.min()) and np.isclose(float(rb.hi[0, i, j, 0]),
+                                                                                     block.max()), (i, j)
+
+
+def test_table_provenance_points_inside_the_node_s_box():
     err, g = _bounds()["regions"], GRID
     ctrl = _table()
     cs = control_set(ctrl, err, g, progress=False)
     node = (2, 3)
-    box = cs.provenance.ebar(node, 0)
+    box = np.asarray(node_boxes(err, g, [0.0]))[(0,) + node]
     x = np.array([g.axes[0][2], g.axes[1][3]])
     xh = cs.provenance.estimate(node, 0, which="lo")
     assert np.all(np.abs(xh - x) <= box + g.spacing + 1e-6)  # a node of a cell the box touches

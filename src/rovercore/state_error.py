@@ -85,6 +85,15 @@ def _checked(values, what: str) -> np.ndarray:
     return v
 
 
+def _outward32(v, direction: str) -> np.ndarray:
+    """float64 -> float32 rounded down or up, so a box cast to float32 never shrinks."""
+    v = np.asarray(v, np.float64)
+    f = v.astype(np.float32)
+    if direction == "down":
+        return np.where(f.astype(np.float64) > v, np.nextafter(f, np.float32(-np.inf)), f)
+    return np.where(f.astype(np.float64) < v, np.nextafter(f, np.float32(np.inf)), f)
+
+
 def _domain_cells(lo, hi, cells: int):
     """A regular subdivision of the box [lo, hi] (n,) into at most ``cells`` boxes: (C, n) each."""
     n = len(lo)
@@ -180,7 +189,7 @@ class StateDependentError:
         a = np.concatenate([np.maximum(lo, dlo), np.full((len(lo), 1), t0)], 1)
         b = np.concatenate([np.minimum(hi, dhi), np.full((len(lo), 1), t1)], 1)
         try:
-            elo, ehi = _enclosure(self.fn, self.n, jnp.asarray(a, jnp.float32), jnp.asarray(b, jnp.float32))
+            elo, ehi = _enclosure(self.fn, self.n, jnp.asarray(_outward32(a, "down")), jnp.asarray(_outward32(b, "up")))
         except UnsupportedPrimitive as exc:
             raise ValueError(f"the state-dependent error bound cannot be bounded over state boxes: {exc}. Write it in "
                              "JAX with primitives that have interval rules, or give it as values on a grid "
@@ -342,6 +351,12 @@ class GridError:
         k0 = max(int(np.searchsorted(ts, t0, side="right")) - 1, 0)
         k1 = min(int(np.searchsorted(ts, t1, side="left")), len(ts) - 1)
         return list(range(k0, max(k1, k0) + 1))
+
+    def node_sup(self, t0, t1) -> np.ndarray:
+        """The sup over [t0, t1] (s) of ebar at every node of the bound's grid (*grid.shape, n):
+        the max of the time slices from the one before t0 to the one after t1 (linear in t)."""
+        vals = np.asarray(self.values, float)[self._time_slices(*_times(t0, t1))]
+        return vals.max(0)
 
     def _extreme(self, lo, hi, t0, t1, kind):
         lo, hi = _boxes(lo, hi, self.n)

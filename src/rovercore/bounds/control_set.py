@@ -18,9 +18,10 @@ computed for (the error bound's boxes, the grid, the controller's fingerprint, t
 control limits); ``verify(control_set=...)`` refuses a set built for something else.
 
 A state-dependent bound ebar(x, t) (``rovercore.state_error``) gives each node its own box:
-the sup of ebar over the node's neighbourhood and the slice's interval, rounded up to a few
-levels (``bounds.state_sets``); such a set is conservative, and ``built_for`` also holds a
-digest of the node boxes, so two bounds with one global sup are told apart.
+the sup of ebar over the node's neighbourhood and the slice's interval, bounded per node by
+the controller's ``node_range_bounds`` or, without one, rounded up to a few levels
+(``bounds.state_sets``); such a set is conservative, and ``built_for`` also holds a digest of
+the node boxes, so two bounds with one global sup are told apart.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from .state_sets import (MAX_LEVEL_BOXES, NEIGHBOURHOOD, STATE_LEVELS, StateProv
 __all__ = ["ControlSet", "control_set", "box_min", "to_arrays", "from_arrays", "slice_boxes",
            "controller_fingerprint", "check_provenance", "refute_monotone", "refute_range", "check_monotone_claim",
            "check_controller", "control_limits", "pair_index", "StaleControlSet", "FORMAT", "MONOTONE_NOTE",
-           "state_node_boxes", "STATE_METHOD"]
+           "state_node_boxes", "refute_node_range", "STATE_METHOD"]
 
 # stored sets carry this marker: slice k stands for [t_k, t_{k+1}] (computed on the sup box).
 # Files without it were written under the old reading (the union of two neighbouring
@@ -304,7 +305,10 @@ def _node_sample(grid: Grid, max_nodes: int, rng):
 def _first_outside(law, states, e, lo, hi, rng, samples: int):
     """The first sample of the clamped law over the boxes states +- e (centre and ``samples``
     random points) outside [lo, hi] (N, m), as a dict, or None."""
-    offs = np.concatenate([np.zeros((1, states.shape[1])), rng.uniform(-1, 1, (samples, states.shape[1]))]) * e
+    e = np.asarray(e, float)
+    per_node = e.ndim == 2  # one box per sampled node (N, n), else one box (n,) for all
+    shape = states.shape if per_node else (states.shape[1],)
+    offs = np.concatenate([np.zeros((1,) + shape), rng.uniform(-1, 1, (samples,) + shape)]) * e
     tol = 1e-5 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
     with np.errstate(invalid="ignore"):  # infinite bounds give inf tolerances: nothing lies outside them
         for o in offs:
@@ -313,8 +317,8 @@ def _first_outside(law, states, e, lo, hi, rng, samples: int):
             bad = (u < lo - tol) | (u > hi + tol)
             if np.any(bad):
                 i, j = np.argwhere(bad)[0]
-                return {"node": states[i].tolist(), "ebar": np.asarray(e).tolist(), "sample": pts[i].tolist(),
-                        "value": float(u[i, j]), "range": [float(lo[i, j]), float(hi[i, j])], "component": int(j)}
+                return {"node": states[i].tolist(), "ebar": (e[i] if per_node else e).tolist(),
+                        "sample": pts[i].tolist(), "value": float(u[i, j]), "range": [float(lo[i, j]), float(hi[i, j])], "component": int(j)}
     return None
 
 
@@ -412,11 +416,13 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
 
     A state-dependent bound (``rovercore.state_error``) gives every node its own error box:
     the sup of ebar over the node's neighbourhood (``bounds.state_sets.NEIGHBOURHOOD``) and
-    the slice's interval (``bounds.state_sets.node_boxes``), rounded up to ``levels`` levels
-    per component (at most ``max_level_boxes`` distinct boxes: ``quantise_up``);
-    ``range_bounds`` runs once per distinct box over all nodes and each node takes its own
-    box's bounds. Such a set is labelled conservative (the neighbourhood sup and the rounding
-    up), and ``built_for`` records a digest of the node boxes (``check_provenance``).
+    the slice's interval (``bounds.state_sets.node_boxes``). A controller with a per-node
+    method (``node_range_bounds``: analytic laws, tables' touched cells) bounds each node's own
+    box; otherwise the boxes are rounded up to ``levels`` levels per component (at most
+    ``max_level_boxes`` distinct boxes: ``quantise_up``), ``range_bounds`` runs once per
+    distinct box over all nodes and each node takes its own box's bounds. Such a set is
+    labelled conservative (the neighbourhood sup, and the rounding up where it is used), and
+    ``built_for`` records a digest of the node boxes (``check_provenance``).
 
     Args:
         controller: a Controller.
@@ -450,14 +456,16 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
     u_lo, u_hi = control_limits(dynamics, m)
     state = is_state_dependent(err)
     if state:
-        quant = quantise_up(state_node_boxes(err, grid, times), levels, max_level_boxes)
+        nboxes = state_node_boxes(err, grid, times)
+        quant = quantise_up(nboxes, levels, max_level_boxes)
         ebars = quant.boxes.astype(float)
     else:
         ebars = slice_boxes(err, times, grid.ndim)
     controller, claim = check_monotone_claim(controller, grid, ebars, u_lo, u_hi, stacklevel=2)
     note = {None: "", True: f" ({MONOTONE_NOTE})", False: "; declared monotone, refuted by sampling"}[claim]
     if state:
-        return _state_control_set(controller, err, grid, times, quant, m, u_lo, u_hi, note, progress, parallel)
+        return _state_control_set(controller, err, grid, times, nboxes, quant, m, u_lo, u_hi, note, progress,
+                                  parallel)
     rb = _checked_range_bounds(controller, grid, ebars, u_lo, u_hi, m, progress, parallel)
     # exact: each box the exact range, a scalar control (the Hamiltonian's min over the box is
     # then the min over errors) and a time-invariant bound (a slice holds its interval's sup box)
@@ -473,9 +481,41 @@ STATE_METHOD = "state-dependent bound"
 """The start of what a state-dependent control set's method adds to its range method."""
 
 
-def _state_control_set(controller, err, grid: Grid, times, quant, m, u_lo, u_hi, note, progress, parallel):
-    """The per-node set of a state-dependent bound from its quantised node boxes ``quant``:
-    ``range_bounds`` per chunk of level boxes (all nodes each), gathered per node and slice."""
+def _state_control_set(controller, err, grid: Grid, times, nboxes, quant, m, u_lo, u_hi, note, progress, parallel):
+    """The per-node set of a state-dependent bound: the controller's own per-node method
+    (``node_range_bounds``) on the node boxes ``nboxes`` where it has one, else
+    ``range_bounds`` per chunk of the level boxes of ``quant`` (all nodes each), gathered per
+    node and slice."""
+    varies = len(times) > 1 and not err.time_invariant
+    where = f"; {STATE_METHOD}: each node on the sup of ebar over {NEIGHBOURHOOD}" + (
+        " and over its slice's interval [t_k, t_k+1]" if varies else "")
+    node_rb = getattr(controller, "node_range_bounds", None)
+    rb = node_rb(grid, nboxes, u_lo, u_hi, progress=progress, parallel=parallel) if callable(node_rb) else None
+    extra = {"node_boxes_digest": quant.digest, "neighbourhood": NEIGHBOURHOOD}
+    if rb is not None:
+        _check_bounds(controller, rb, (len(nboxes),) + tuple(grid.shape) + (m,), "node_range_bounds")
+        found = refute_node_range(controller, grid, nboxes, np.asarray(rb.lo), np.asarray(rb.hi), u_lo, u_hi)
+        if found is not None:
+            raise ValueError(_unsound(controller, found, "node_range_bounds"))
+        lo, hi, prov = np.asarray(rb.lo), np.asarray(rb.hi), rb.provenance
+        how = rb.method + note + where + ", each node's own box (conservative)"
+    else:
+        lo, hi, prov, how = _gathered(controller, grid, quant, m, u_lo, u_hi, progress, parallel)
+        q = quant.describe()
+        how = (how + note + where + f", rounded up to {'x'.join(map(str, q['levels_per_component']))} levels per "
+               f"component ({q['distinct_boxes']} distinct error boxes) (conservative)")
+        extra["levels"] = q["levels_per_component"]
+    if lo.shape[0] != len(times):  # one set of boxes for every slice
+        lo = np.broadcast_to(lo, (len(times),) + lo.shape[1:])
+        hi = np.broadcast_to(hi, (len(times),) + hi.shape[1:])
+    return ControlSet(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(times, jnp.float32), exact=False, method=how,
+                      provenance=prov, built_for=_built_for(err, times, slice_boxes(err, times, grid.ndim), grid,
+                                                            controller, u_lo, u_hi, {"state_dependent": extra}))
+
+
+def _gathered(controller, grid: Grid, quant, m, u_lo, u_hi, progress, parallel):
+    """(lo, hi, provenance, method): ``range_bounds`` per chunk of level boxes, each node and slice
+    taking the bounds of its own level box."""
     N = int(np.prod(grid.shape))
     index = quant.index.reshape(quant.index.shape[0], N)
     out_lo = np.empty((index.shape[0], N, m), np.float32)
@@ -490,45 +530,57 @@ def _state_control_set(controller, err, grid: Grid, times, quant, m, u_lo, u_hi,
         if rb.method not in methods:
             methods.append(rb.method)
     shape = (index.shape[0],) + tuple(grid.shape) + (m,)
-    lo, hi = out_lo.reshape(shape), out_hi.reshape(shape)
-    if lo.shape[0] != len(times):  # one set of boxes for every slice
-        lo = np.broadcast_to(lo, (len(times),) + lo.shape[1:])
-        hi = np.broadcast_to(hi, (len(times),) + hi.shape[1:])
-    q = quant.describe()
-    varies = len(times) > 1 and not err.time_invariant
-    how = (" + ".join(methods) + note + f"; {STATE_METHOD}: each node on the sup of ebar over {NEIGHBOURHOOD}"
-           + (" and over its slice's interval [t_k, t_k+1]" if varies else "")
-           + f", rounded up to {'x'.join(map(str, q['levels_per_component']))} levels per component "
-           f"({q['distinct_boxes']} distinct error boxes) (conservative)")
-    index_full = np.broadcast_to(quant.index, (len(times),) + quant.index.shape[1:])
-    prov = StateProvenance(quant.boxes, index_full, tuple(parts), q)
-    extra = {"state_dependent": {"node_boxes_digest": quant.digest, "levels": q["levels_per_component"],
-                                 "neighbourhood": NEIGHBOURHOOD}}
-    return ControlSet(jnp.asarray(lo), jnp.asarray(hi), jnp.asarray(times, jnp.float32), exact=False, method=how,
-                      provenance=prov, built_for=_built_for(err, times, slice_boxes(err, times, grid.ndim), grid,
-                                                            controller, u_lo, u_hi, extra))
+    prov = StateProvenance(quant.boxes, quant.index, tuple(parts), quant.describe())
+    return out_lo.reshape(shape), out_hi.reshape(shape), prov, " + ".join(methods)
+
+
+def _check_bounds(controller, rb, want, what: str) -> None:
+    if tuple(np.shape(rb.lo)) != want or tuple(np.shape(rb.hi)) != want:
+        raise ValueError(f"{type(controller).__name__}.{what} returned boxes of shape {np.shape(rb.lo)} and "
+                         f"{np.shape(rb.hi)}; they must be (n_boxes, *grid.shape, m) = {want}")
+    lo_np, hi_np = np.asarray(rb.lo), np.asarray(rb.hi)
+    if np.isnan(lo_np).any() or np.isnan(hi_np).any() or np.any(lo_np > hi_np):
+        raise ValueError(f"{type(controller).__name__}.{what} returned NaN bounds or lo > hi at "
+                         f"{int(np.sum(np.isnan(lo_np) | np.isnan(hi_np) | (lo_np > hi_np)))} entries; a bound must "
+                         "give lo <= hi at every node (infinite ends are allowed)")
+
+
+def _unsound(controller, found, what: str) -> str:
+    return (f"{type(controller).__name__}.{what} is unsound: at the node {found['node']} with error half-widths "
+            f"{found['ebar']} the estimate {found['sample']} gives u[{found['component']}] = {found['value']:.6g} "
+            f"outside its box {found['range']}; fix {what} (or drop it: the default is the interval inclusion of "
+            "one())")
+
+
+def refute_node_range(controller, grid: Grid, boxes, lo, hi, u_lo, u_hi, *, max_nodes: int = 2048,
+                      samples: int = 8, seed: int = 0):
+    """``refute_range`` for bounds over per-node boxes: ``boxes`` (K, *grid.shape, n), lo, hi
+    (K, *grid.shape, m). Samples at most 4 of the K slices, all nodes or ``max_nodes`` random
+    ones, each node's box centre and ``samples`` random points. None, or a dict as
+    ``refute_range``'s."""
+    rng = np.random.default_rng(seed)
+    idx, states = _node_sample(grid, max_nodes, rng)
+    law = _clamped_law(controller, u_lo, u_hi)
+    n, m = grid.ndim, np.shape(lo)[-1]
+    K = len(boxes)
+    for k in np.unique(np.linspace(0, K - 1, min(K, 4)).round().astype(int)):
+        e = np.asarray(boxes[k], float).reshape(-1, n)[idx]
+        found = _first_outside(law, states, e, np.asarray(lo[k]).reshape(-1, m)[idx],
+                               np.asarray(hi[k]).reshape(-1, m)[idx], rng, samples)
+        if found is not None:
+            return found
+    return None
 
 
 def _checked_range_bounds(controller, grid: Grid, ebars, u_lo, u_hi, m: int, progress, parallel):
     """``controller.range_bounds`` over the boxes ebars (K, n), refused when its shapes are wrong,
     it gives NaN or lo > hi, or a sample of the law leaves it (``refute_range``)."""
     rb = controller.range_bounds(grid, ebars, u_lo, u_hi, progress=progress, parallel=parallel)
-    want = (len(ebars),) + tuple(grid.shape) + (m,)
-    if tuple(np.shape(rb.lo)) != want or tuple(np.shape(rb.hi)) != want:
-        raise ValueError(f"{type(controller).__name__}.range_bounds returned boxes of shape {np.shape(rb.lo)} and "
-                         f"{np.shape(rb.hi)}; they must be (n_boxes, *grid.shape, m) = {want}")
-    lo_np, hi_np = np.asarray(rb.lo), np.asarray(rb.hi)
-    if np.isnan(lo_np).any() or np.isnan(hi_np).any() or np.any(lo_np > hi_np):
-        raise ValueError(f"{type(controller).__name__}.range_bounds returned NaN bounds or lo > hi at "
-                         f"{int(np.sum(np.isnan(lo_np) | np.isnan(hi_np) | (lo_np > hi_np)))} entries; a bound must "
-                         "give lo <= hi at every node (infinite ends are allowed)")
+    _check_bounds(controller, rb, (len(ebars),) + tuple(grid.shape) + (m,), "range_bounds")
     # a bound that a sample of the law leaves is unsound, whoever computed it: refuse it
-    found = refute_range(controller, grid, ebars, lo_np, hi_np, u_lo, u_hi)
+    found = refute_range(controller, grid, ebars, np.asarray(rb.lo), np.asarray(rb.hi), u_lo, u_hi)
     if found is not None:
-        raise ValueError(f"{type(controller).__name__}.range_bounds is unsound: at the node {found['node']} with error "
-                         f"half-widths {found['ebar']} the estimate {found['sample']} gives u[{found['component']}] = "
-                         f"{found['value']:.6g} outside its box {found['range']}; fix range_bounds (or drop it: the "
-                         "default is the interval inclusion of one())")
+        raise ValueError(_unsound(controller, found, "range_bounds"))
     return rb
 
 

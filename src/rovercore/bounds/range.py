@@ -23,7 +23,7 @@ from ..grid import Grid
 from ..interval import interval_bounds
 
 __all__ = ["RangeBounds", "corner_range", "interval_range", "corner_range_bounds", "interval_range_bounds",
-           "INTERVAL_METHOD", "CORNER_METHOD"]
+           "corner_node_bounds", "interval_node_bounds", "INTERVAL_METHOD", "CORNER_METHOD"]
 
 INTERVAL_METHOD = "interval inclusion of the law over the error box (conservative)"
 """The method label of ``interval_range_bounds``."""
@@ -111,3 +111,32 @@ def corner_range_bounds(fn: Callable, grid: Grid, ebars, u_lo, u_hi) -> RangeBou
     prov = {"corner_lo": jnp.stack([o[2] for o in outs]), "corner_hi": jnp.stack([o[3] for o in outs]),
             "ebar": jnp.asarray(ebars, jnp.float32)}
     return RangeBounds(lo, hi, exact=True, method=CORNER_METHOD, provenance=prov)
+
+
+def corner_node_bounds(fn: Callable, grid: Grid, boxes, u_lo, u_hi) -> RangeBounds:
+    """The corners of every node's own error box: ``boxes`` (n_slices, *grid.shape, n) one box
+    per node and slice. The exact range of a law monotone in each component over each node's
+    box (``exact`` True; nothing here checks the monotonicity). Provenance as
+    ``corner_range_bounds``'s, "ebar" the boxes (n_slices, *grid.shape, n)."""
+    x = grid.coordinates(jnp.float32)
+    n = grid.ndim
+    outs = [corner_range(fn, x, jnp.asarray(np.asarray(b).reshape(-1, n), jnp.float32), u_lo, u_hi) for b in boxes]
+    prov = {"corner_lo": jnp.stack([o[2] for o in outs]), "corner_hi": jnp.stack([o[3] for o in outs]),
+            "ebar": jnp.asarray(np.asarray(boxes), jnp.float32)}
+    return RangeBounds(jnp.stack([o[0] for o in outs]), jnp.stack([o[1] for o in outs]), exact=True,
+                       method=CORNER_METHOD, provenance=prov)
+
+
+def interval_node_bounds(fn: Callable, grid: Grid, boxes, u_lo, u_hi) -> RangeBounds:
+    """The interval inclusion of ``fn`` (n,) -> (m,) over every node's own error box, ``boxes``
+    (n_slices, *grid.shape, n): sound, conservative (``exact`` False), no provenance."""
+    states = jnp.asarray(grid.states(np.float32)).reshape(-1, grid.ndim)
+    g = lambda s: jnp.atleast_1d(fn(s))
+    bound = jax.jit(jax.vmap(lambda x, e: interval_bounds(g, x - e, x + e)))
+    los, his = [], []
+    for b in boxes:
+        lo, hi = bound(states, jnp.asarray(np.asarray(b).reshape(-1, grid.ndim), jnp.float32))
+        m = lo.shape[-1]
+        los.append(jnp.clip(lo, u_lo, u_hi).reshape(grid.shape + (m,)))
+        his.append(jnp.clip(hi, u_lo, u_hi).reshape(grid.shape + (m,)))
+    return RangeBounds(jnp.stack(los), jnp.stack(his), exact=False, method=INTERVAL_METHOD)

@@ -11,13 +11,21 @@ ebar over its *neighbourhood* and over the slice's time interval:
 * time: slice k < n_times - 1 covers [t_k, t_{k+1}] (the last slice repeats the last
   interval's box, as ``control_set``'s slices do); one time: that instant.
 
-``node_boxes`` computes these boxes with the bound's own sound ``sup_box``. Calling a
-controller's ``range_bounds`` once per node would be one pass per node; instead
-``quantise_up`` rounds every node's box UP, component by component, to one of a few levels
-(evenly spaced between the smallest and the largest node box of that component), so the nodes
-share a few distinct level boxes: ``range_bounds`` runs once per distinct box over all nodes
-and each node takes the result of its own box (``gather``). Rounding up keeps it sound (a
-larger box holds a larger range); the price is at most one level step per component.
+``node_boxes`` computes these boxes with the bound's own sound ``sup_box`` (a GridError on the
+verification grid itself by a max filter over each node's 3^n block, the same numbers).
+
+Two ways to bound the controller over them (``control_set`` picks):
+
+* a controller with a per-node method (``Controller.node_range_bounds``: the analytic laws'
+  corners or interval inclusion, a table's touched cells by range min/max queries) takes
+  each node's own box, in one pass;
+* otherwise (networks, a table's exact range, a user's own ``range_bounds``) ``quantise_up``
+  rounds every node's box UP, component by component, to one of a few levels (evenly spaced
+  between the smallest and the largest node box of that component), so the nodes share a few
+  distinct level boxes: ``range_bounds`` runs once per distinct box over all nodes and each
+  node takes the result of its own box (``gather``). Rounding up keeps it sound (a larger box
+  holds a larger range); the price is at most one level step per component. Each level box is
+  evaluated at every node, so a table's margin must hold the largest box everywhere.
 """
 
 from __future__ import annotations
@@ -25,9 +33,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 import jax
 import numpy as np
+from scipy import ndimage
 
 from .._util import digest
 from ..grid import Grid
+from ..state_error import GridError
 
 __all__ = ["node_neighbourhoods", "node_boxes", "quantise_up", "QuantisedBoxes", "StateProvenance",
            "box_chunks", "gather", "NEIGHBOURHOOD", "STATE_LEVELS", "MAX_LEVEL_BOXES"]
@@ -153,9 +163,17 @@ def node_boxes(error, grid: Grid, times) -> np.ndarray:
     else:
         intervals = list(zip(times[:-1].tolist(), times[1:].tolist()))
     out = np.empty((len(intervals), N, n), np.float32)
+    # a GridError on the verification grid itself: the sup over a node's neighbourhood is the
+    # max over its 3^n block of nodes (multilinear between nodes), a separable max filter
+    # (edge nodes repeated on bounded axes, wrapped on periodic ones): what sup_box gives, faster
+    same_grid = isinstance(error, GridError) and error.grid == grid
     for k, (t0, t1) in enumerate(intervals):
-        sup = np.zeros((N, n))
-        np.maximum.at(sup, owner, _sup_over(error, lo, hi, t0, t1))
+        if same_grid:
+            modes = ["wrap" if grid.is_periodic(i) else "nearest" for i in range(n)] + ["nearest"]
+            sup = ndimage.maximum_filter(error.node_sup(t0, t1), size=(3,) * n + (1,), mode=modes).reshape(N, n)
+        else:
+            sup = np.zeros((N, n))
+            np.maximum.at(sup, owner, _sup_over(error, lo, hi, t0, t1))
         out[k] = _up32(sup)
     out = out.reshape((len(intervals),) + tuple(grid.shape) + (n,))
     if len(intervals) == 1:

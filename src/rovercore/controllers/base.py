@@ -30,7 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import checkify
 
-from ..bounds.range import RangeBounds, corner_range_bounds, interval_range_bounds
+from ..bounds.range import (RangeBounds, corner_node_bounds, corner_range_bounds, interval_node_bounds,
+                            interval_range_bounds)
 from ..grid import Grid
 
 __all__ = ["Controller", "check_control_count", "check_at_state"]
@@ -139,6 +140,30 @@ class Controller(abc.ABC):
         if self.monotone:
             return corner_range_bounds(self.one, grid, ebars, u_lo, u_hi)
         return interval_range_bounds(self.one, grid, ebars, u_lo, u_hi)
+
+    def node_range_bounds(self, grid: Grid, boxes, u_lo, u_hi, *, progress: bool = True,
+                          parallel: dict | None = None) -> RangeBounds | None:
+        """Sound bounds of clip(pi(x + e), u_lo, u_hi) over |e| <= each node's own box, or None.
+
+        Args:
+            grid: the state grid.
+            boxes: (n_slices, *grid.shape, n) one error box per node and slice (state units),
+                e.g. a state-dependent bound's node boxes (``bounds.state_sets.node_boxes``).
+            u_lo, u_hi, progress, parallel: as for ``range_bounds``.
+
+        Returns:
+            RangeBounds (n_slices, *grid.shape, m), or None where the controller has no
+            per-node method: ``control_set`` then rounds the boxes up to a few levels and calls
+            ``range_bounds`` once per level box. Default: where ``range_bounds`` is this class's
+            own, the corners of each node's box (declared monotone) or the interval inclusion
+            of ``one`` over it; None where a subclass overrides ``range_bounds`` (its method is
+            then used on the level boxes).
+        """
+        if type(self).range_bounds is not Controller.range_bounds:
+            return None
+        if self.monotone:
+            return corner_node_bounds(self.one, grid, boxes, u_lo, u_hi)
+        return interval_node_bounds(self.one, grid, boxes, u_lo, u_hi)
 
     def without_monotone(self) -> "Controller":
         """This controller with ``monotone`` False (used where sampling refutes the claim).

@@ -144,6 +144,15 @@ class TabulatedController(Controller):
             return table_bounds.exact_range_bounds(self, grid, ebars, u_lo, u_hi, progress)
         return table_bounds.touched_range_bounds(self, grid, ebars, u_lo, u_hi)
 
+    def node_range_bounds(self, grid: Grid, boxes, u_lo, u_hi, *, progress: bool = True,
+                          parallel: dict | None = None) -> RangeBounds | None:
+        """With ``bounds.range == "touched"``: the touched cells of every node's own box, boxes
+        (n_slices, *grid.shape, n) (``bounds.table.touched_node_bounds``: range min/max
+        queries); None with "exact" (the level boxes then go through ``range_bounds``)."""
+        if self.bounds.range != "touched":
+            return None
+        return table_bounds.touched_node_bounds(self, grid, boxes, u_lo, u_hi)
+
     def worst_error_program(self, ebar_max, u_lo, u_hi):
         """The exact minimiser of c . clip(pi(x + e)) over the box's candidates
         (``bounds.table.box_argmin``, boxes up to ebar_max (n,)): (x, eb, c) -> e."""
