@@ -37,10 +37,21 @@ ARITHMETIC = {"add", "sub", "mul", "div", "max", "min", "neg", "abs", "sign", "i
 COMPARE = {"lt", "le", "gt", "ge", "eq", "ne", "and", "or", "not"}
 
 
-def best_of(fn, repeats: int) -> float:
-    """Fastest wall seconds of ``repeats`` calls (after one warm-up call)."""
+CLOCK = {"wall": time.perf_counter, "cpu": time.process_time}
+
+
+def best_of(fn, repeats: int) -> dict:
+    """Fastest wall seconds and fastest CPU seconds (this process, all its threads) of
+    ``repeats`` calls after one warm-up call. On a shared host the CPU seconds are the
+    steadier measure of the work: time-slicing stretches the wall clock, not them."""
     jax.block_until_ready(fn())
-    return min(timed(fn)[1] for _ in range(repeats))
+    best = {k: float("inf") for k in CLOCK}
+    for _ in range(repeats):
+        start = {k: c() for k, c in CLOCK.items()}
+        jax.block_until_ready(fn())
+        for k, c in CLOCK.items():
+            best[k] = min(best[k], c() - start[k])
+    return best
 
 
 # ----------------------------------------------------------------------------- peaks
@@ -49,7 +60,8 @@ def peaks(repeats: int) -> dict:
     out = {}
     a = jnp.asarray(np.random.default_rng(0).standard_normal((1024, 1024)), jnp.float32)
     mm = jax.jit(lambda a: a @ a)
-    out["matmul_gflops"] = 2 * 1024 ** 3 / best_of(lambda: mm(a), repeats) / 1e9
+    per = lambda work, t: {k: work / v / 1e9 for k, v in t.items()}  # noqa: E731  (giga-units per second)
+    out["matmul_gflops"] = per(2 * 1024 ** 3, best_of(lambda: mm(a), repeats))
 
     x = jnp.linspace(0.1, 0.9, 1 << 16, dtype=jnp.float32)  # 256 kB: resident in L2
 
@@ -64,20 +76,20 @@ def peaks(repeats: int) -> dict:
         return sum(acc)
 
     f = jax.jit(fma_chains)
-    out["elementwise_gflops"] = 512 * x.size / best_of(lambda: f(x), repeats * 5) / 1e9
+    out["elementwise_gflops"] = per(512 * x.size, best_of(lambda: f(x), repeats * 5))
 
     def divisions(x):
         # 16 independent divisions (and 31 additions) per element
         return sum(1.0 / (x + float(k)) for k in range(1, 17))
 
     f = jax.jit(divisions)
-    out["division_gdivs"] = 16 * x.size / best_of(lambda: f(x), repeats * 5) / 1e9
+    out["division_gdivs"] = per(16 * x.size, best_of(lambda: f(x), repeats * 5))
 
     triad = jax.jit(lambda a, b: a + 1.5 * b)
     for name, size in (("dram", 1 << 24), ("cache", 1 << 18)):  # 64 MB and 1 MB arrays
         u = jnp.ones(size, jnp.float32)
         w = jnp.full(size, 2.0, jnp.float32)
-        out[f"triad_{name}_gbs"] = 12 * size / best_of(lambda: triad(u, w), repeats * (1 if name == "dram" else 5)) / 1e9
+        out[f"triad_{name}_gbs"] = per(12 * size, best_of(lambda: triad(u, w), repeats * (1 if name == "dram" else 5)))
     return out
 
 
@@ -149,11 +161,13 @@ def steady(n: int, horizon: float, repeats: int) -> dict:
         for layout in ("auto", "grid"):
             run, *_ = taxi_rovercore(n, SolverSettings.with_accuracy("very_high", layout=layout))
             steps = int(run()[2])
-            out[f"rovercore_{layout}_ns"] = 1e9 * best_of(run, repeats) / (3 * steps * n ** 3)
+            t = best_of(run, repeats)
+            out[f"rovercore_{layout}_ns"] = {k: 1e9 * v / (3 * steps * n ** 3) for k, v in t.items()}
             out["steps"] = steps
         hj_run = taxi_hj(n)
-        # hj_reachability takes the same CFL steps on this problem (checked by the BRT benchmark)
-        out["hj_reachability_ns"] = 1e9 * best_of(hj_run, repeats) / (3 * out["steps"] * n ** 3)
+        # per rovercore's step count: hj_reachability's own count is not exposed (its CFL rule is the same)
+        t = best_of(hj_run, repeats)
+        out["hj_reachability_ns"] = {k: 1e9 * v / (3 * out["steps"] * n ** 3) for k, v in t.items()}
     finally:
         runs.TAXI_T = saved
     return out
@@ -168,35 +182,40 @@ def main():
     sizes, args = grid_sizes(__doc__, extra)
     print(f"commit {commit()}, {load()}")
     pk = peaks(args.repeats)
-    print("peaks: matmul {matmul_gflops:.1f} GFLOP/s, vectorised elementwise FMA {elementwise_gflops:.1f} GFLOP/s, "
-          "divisions {division_gdivs:.2f} G/s, triad {triad_dram_gbs:.1f} GB/s (64 MB), "
-          "{triad_cache_gbs:.1f} GB/s (1 MB)".format(**pk))
+    for clock in CLOCK:
+        print(f"peaks ({clock} clock): matmul {pk['matmul_gflops'][clock]:.1f} GFLOP/s, vectorised elementwise "
+              f"FMA {pk['elementwise_gflops'][clock]:.1f} GFLOP/s, divisions {pk['division_gdivs'][clock]:.2f} G/s, "
+              f"triad {pk['triad_dram_gbs'][clock]:.1f} GB/s (64 MB), {pk['triad_cache_gbs'][clock]:.1f} GB/s (1 MB)")
     report = {"commit": commit(), "load_start": load(), "peaks": pk, "grids": []}
     for n in sizes:
         row = {"n": n, "auto": counts(n, "auto"), "grid": counts(n, "grid"), **steady(n, args.horizon, args.repeats)}
         c = row["auto"]
-        t = row["rovercore_auto_ns"]
         flops, divs, by = c["xla_flops_per_node"], c["scheme_divisions_per_node"], c["xla_bytes_per_node"]
-        bounds = {"matmul": flops / pk["matmul_gflops"], "elementwise": flops / pk["elementwise_gflops"],
-                  "divisions": divs / pk["division_gdivs"], "dram": by / pk["triad_dram_gbs"],
-                  "cache": by / pk["triad_cache_gbs"]}  # ns per node and stage
-        row["bounds_ns"] = bounds
-        row["target_8x_ns"] = row["hj_reachability_ns"] / 8
         row["load_end"] = load()
-        report["grids"].append(row)
         print(f"\n{n}^3 ({row['steps']} RK3 steps over {args.horizon} s; {row['load_end']}), layout {c['layout']}:")
         print(f"  per node and stage: {c['scheme_ops_per_node']:.0f} operations in the scheme "
               f"({c['scheme_divisions_per_node']:.0f} divisions, {c['scheme_compares_per_node']:.0f} compares); "
               f"XLA: {flops:.0f} flops, {by:.0f} bytes accessed (grid layout: {row['grid']['xla_flops_per_node']:.0f} "
               f"flops, {row['grid']['xla_bytes_per_node']:.0f} bytes)")
-        print(f"  achieved: {t:.2f} ns per node and stage = {flops / t:.1f} GFLOP/s, {by / t:.1f} GB/s "
-              f"(grid layout {row['rovercore_grid_ns']:.2f} ns; hj_reachability {row['hj_reachability_ns']:.2f} ns, "
-              f"{row['hj_reachability_ns'] / t:.2f}x)")
-        print("  lower bounds (ns per node and stage): " + ", ".join(f"{k} {v:.2f}" for k, v in bounds.items()))
-        tight = max(bounds["elementwise"], bounds["divisions"], bounds["dram"])
-        print(f"  gap: achieved / matmul bound {t / bounds['matmul']:.1f}x, / tightest elementwise bound "
-              f"{t / tight:.1f}x; 8x hj_reachability needs {row['target_8x_ns']:.2f} ns "
-              f"({t / row['target_8x_ns']:.2f}x faster than now)")
+        row["bounds_ns"], row["target_8x_ns"] = {}, {}
+        for clock in CLOCK:
+            t = row["rovercore_auto_ns"][clock]
+            bounds = {"matmul": flops / pk["matmul_gflops"][clock],
+                      "elementwise": flops / pk["elementwise_gflops"][clock],
+                      "divisions": divs / pk["division_gdivs"][clock],
+                      "cache": by / pk["triad_cache_gbs"][clock], "dram": by / pk["triad_dram_gbs"][clock]}
+            row["bounds_ns"][clock] = bounds  # ns per node and stage
+            hj = row["hj_reachability_ns"][clock]
+            row["target_8x_ns"][clock] = hj / 8
+            compute = max(bounds["elementwise"], bounds["divisions"])
+            print(f"  {clock} clock: achieved {t:.2f} ns per node and stage = {flops / t:.1f} GFLOP/s, "
+                  f"{by / t:.1f} GB/s (grid layout {row['rovercore_grid_ns'][clock]:.2f} ns; hj_reachability "
+                  f"{hj:.2f} ns: {hj / t:.2f}x)")
+            print("    lower bounds (ns per node and stage): " + ", ".join(f"{k} {v:.2f}" for k, v in bounds.items()))
+            print(f"    gap: achieved / compute bound (elementwise FMA, divisions) {t / compute:.1f}x, / matmul "
+                  f"bound {t / bounds['matmul']:.1f}x, / cache-bandwidth bound {t / bounds['cache']:.1f}x; "
+                  f"8x hj_reachability needs {hj / 8:.2f} ns ({8 * t / hj:.2f}x faster than now)")
+        report["grids"].append(row)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(report, fh, indent=2)
