@@ -291,11 +291,9 @@ def _problem(ver: Verification, failure):
     outside = desc.get("outside", {}).get("rule", "failure")
     max_principle = scheme.get("max_principle", "off") != "off"
     cs_times = None if ver.control_set is None else np.asarray(ver.control_set.times, float)
-    return p, failure, outside, max_principle, cs_times
-
-
-def _coarse_slices(ver: Verification) -> np.ndarray:
-    return np.asarray(ver.value.values, float)
+    # the coarse answer's method on every grid: a control set where it had one, else verify's choice
+    method = "auto" if ver.control_set is None else "control_set"
+    return p, failure, outside, max_principle, cs_times, method
 
 
 # ------------------------------------------------------------------ the band
@@ -376,14 +374,12 @@ def _sub_grid(coarse: Grid, fine: Grid, lo_idx, hi_idx) -> tuple[Grid, list]:
     return Grid(lo, hi, shape, coarse.periodic_dims), ranges
 
 
-def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, progress, outside):
+def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, progress, outside, method):
     """V at forward time t on each band box of ``fine`` (pieces) and the boxes' record."""
     T = ver.horizon
     coarse = ver.grid
     # chunk ends: the coarse solution's saved solver times (0 down to -T) down to the verdict's time
-    s_saved = np.asarray(ver.value.times, float)
-    order = np.argsort(-s_saved)
-    s_saved, slices = s_saved[order], _coarse_slices(ver)[order]
+    s_saved = np.sort(np.asarray(ver.value.times, float))[::-1]
     s_end = t - T
     ends = np.unique(np.concatenate([s_saved[s_saved > s_end], [s_end]]))[::-1]
     accuracy = p["accuracy"]
@@ -417,7 +413,7 @@ def _band_solve(ver, fine: Grid, boxes, p, failure, cs_times, max_principle, t, 
             vs = np.asarray(ver.value._slice(s), float)
             return np.asarray(coarse.interpolate(vs, states, out_of_bounds="nan"), float).reshape(sub.shape)
 
-        ham, _, _, _ = _hamiltonian(p["dynamics"], p["controller"], p["error"], sub, T, cs_times, "auto")
+        ham, _, _, _ = _hamiltonian(p["dynamics"], p["controller"], p["error"], sub, T, cs_times, method)
         v = failure_on_grid(failure, sub)
         l_ref = v  # the stability check's range: l and the held values
         steps = 0
@@ -478,7 +474,7 @@ def refine(verification: Verification, factors=(1.5,), *, t: float = 0.0, band: 
         Refinement.
     """
     t0 = time.perf_counter()
-    p, failure, outside, max_principle, cs_times = _problem(verification, failure)
+    p, failure, outside, max_principle, cs_times, method = _problem(verification, failure)
     T = verification.horizon
     t = float(t)
     if not (0.0 <= t <= T):
@@ -522,7 +518,7 @@ def refine(verification: Verification, factors=(1.5,), *, t: float = 0.0, band: 
         if band and not whole:
             if boxes:
                 pc, rec = _band_solve(verification, g, boxes, p, failure, cs_times, max_principle, t, progress,
-                                      outside)
+                                      outside, method)
             else:
                 pc, rec = (), []
             pieces.append(pc)
@@ -530,7 +526,7 @@ def refine(verification: Verification, factors=(1.5,), *, t: float = 0.0, band: 
         else:
             period = {} if p.get("controller_period") is None else {"controller_period": p["controller_period"]}
             fine = verify(p["dynamics"], p["controller"], p["error"], g, failure, T, times=[t],
-                          accuracy=p["accuracy"], control_set_times=cs_times, saved_slices=2,
+                          accuracy=p["accuracy"], method=method, control_set_times=cs_times, saved_slices=2,
                           max_principle=max_principle, outside=outside, progress=progress, **period)
             verifications.append(fine)
             pieces.append((_Piece(g, np.asarray(fine.value._slice(t - T), float)),))

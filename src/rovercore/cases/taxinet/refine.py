@@ -50,12 +50,13 @@ class RefinedTaxiNet:
             name = f"coverage {label}" if label != "bound" else "given bound"
             out.extend(lines(name, rec))
             out.append(f"  x0: {rec['x0_class']} (V(x0) = {rec['x0_values'][0]:+.4f} on the study's grid)")
-        if self.refinement.get("largest_safe_coverage") is not None or self.refinement["runs"]:
-            out.append(f"largest listed coverage with x0 safe by refinement: {self.refinement['largest_safe_coverage']}")
+        if any(label != "bound" for label in self.refinement["runs"]):
+            best = self.refinement["largest_safe_coverage"]
+            out.append(f"largest listed coverage with x0 safe by refinement: {best}")
         return out
 
 
-def _with_problem(config: TaxiNetConfig, label, bound, ver):
+def _with_problem(config: TaxiNetConfig, bound, ver):
     """The verification with its problem record (a sweep's units send back arrays only)."""
     if ver.problem:
         return ver
@@ -72,7 +73,7 @@ def refine_study(study: TaxiNetResult, factors, band: bool = False, out: str | N
     labels = list(study.verifications)
     runs, refinements = {}, {}
     for label, bound in zip(labels, study.bounds):
-        ver = _with_problem(config, label, bound, study.verifications[label])
+        ver = _with_problem(config, bound, study.verifications[label])
         r = refine(ver, factors, band=band, progress=config.progress)
         refinements[label] = r
         cls = int(r.classify(x0[None])[0])
