@@ -106,6 +106,23 @@ def test_verify_brt_contains_the_closed_form_and_is_tighter_than_the_global_box(
         assert np.all(fine[truth]) and np.all(unsafe[fine])
 
 
+def test_max_safe_scale_of_a_state_dependent_bound_against_the_closed_form():
+    """The largest scale s of ebar = s (a + b|x|) with x0 safe: the closed form's s* solves
+    x_B(s a, s b) = x0. The answer is conservative (at most s*, up to the bisection's tolerance)
+    and no smaller than the s that puts the documented inflated bound's edge (one more
+    spacing of |x|, one more node of numerical error) on x0."""
+    from scipy.optimize import brentq
+
+    a, b, k, U, c, T, x0 = 0.5, 0.5, 1.0, 0.4, 0.5, 1.0, 0.3
+    dyn, ctrl, g = _scalar_problem(U=U, k=k)
+    dx = g.spacing[0]
+    err = StateDependentError(lambda s, t: a + b * jnp.abs(s), [-1.0], [1.0])
+    res = rc.max_safe_scale(dyn, ctrl, err, g, lambda s: c - jnp.abs(s[0]), T, [x0], tol=1e-3)
+    s_true = brentq(lambda s: _edge(s * a, s * b, k, U, c, T) - x0, 0.7, 1.5)
+    s_low = brentq(lambda s: _edge(s * (a + b * dx), s * b, k, U, c, T) - (x0 + dx), 0.7, 1.5)
+    assert s_low - 2e-3 <= res["scale"] <= s_true + 2e-3, (s_low, res, s_true)
+
+
 # ------------------------------------------------------------ containment
 GRID = rc.Grid([-1.0, -np.pi], [1.0, np.pi], [9, 10], periodic_dims=1)
 
