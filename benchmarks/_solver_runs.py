@@ -71,25 +71,28 @@ def commit() -> str:
 
 
 # ----------------------------------------------------------------------------- problems
-def taxi_rovercore(n: int, settings=None):
-    """rovercore's taxiing BRT on n^3: (solve() -> (values, V(x0), steps), ham, grid, l)."""
+def taxi_rovercore(n: int, settings=None, horizon=None):
+    """rovercore's taxiing BRT on n^3 over ``horizon`` s (default 20): (solve() -> (values, V(x0), steps),
+    ham, grid, l)."""
+    T = TAXI_T if horizon is None else horizon
     from rovercore.cases import taxinet
     from rovercore.closed_loop import closed_loop_hamiltonian
     from rovercore.hj import solve
 
     cfg = taxinet.TaxiNetConfig(grid=(n, n, n), bound=TAXI_EBAR, gains=TAXI_GAINS, progress=False)
     dyn, ctrl, grid, failure, x0 = taxinet.problem(cfg)
-    ham = closed_loop_hamiltonian(dyn, TAXI_T, controller=ctrl, error=taxinet.error_box(cfg, 3), n=3)
+    ham = closed_loop_hamiltonian(dyn, T, controller=ctrl, error=taxinet.error_box(cfg, 3), n=3)
 
     def run():
-        vf = solve(ham, grid, failure, [0.0, -TAXI_T], accuracy="very_high", settings=settings, progress=False)
+        vf = solve(ham, grid, failure, [0.0, -T], accuracy="very_high", settings=settings, progress=False)
         return vf.values[-1], vf.at(x0), vf.metadata["steps"]
 
     return run, ham, grid, failure
 
 
-def taxi_hj(n: int):
-    """hj_reachability's taxiing BRT on n^3: solve() -> (values, V(x0))."""
+def taxi_hj(n: int, horizon=None):
+    """hj_reachability's taxiing BRT on n^3 over ``horizon`` s (default 20): solve() -> (values, V(x0))."""
+    T = TAXI_T if horizon is None else horizon
     import hj_reachability as hj  # deferred: hj_reachability is an optional dependency (the oracle)
 
     a, b = TAXI_GAINS
@@ -133,14 +136,16 @@ def taxi_hj(n: int):
     dyn = TaxiClosedLoop()
 
     def run():
-        v = hj.step(settings, dyn, grid, 0.0, l, -TAXI_T, progress_bar=False)
+        v = hj.step(settings, dyn, grid, 0.0, l, -T, progress_bar=False)
         return v, grid.interpolate(v, jnp.asarray(TAXI_X0))
 
     return run
 
 
-def air3d_rovercore(shape, settings=None):
-    """rovercore's Air3D BRT (horizon 2.8 s) on ``shape``: solve() -> (values, V(x0), steps)."""
+def air3d_rovercore(shape, settings=None, horizon=None):
+    """rovercore's Air3D BRT on ``shape`` over ``horizon`` s (default 2.8): (solve() -> (values, V(x0),
+    steps), ham, grid, l)."""
+    T = AIR3D_T if horizon is None else horizon
     import rovercore as rc
 
     dyn = rc.ControlAffineDynamics(
@@ -153,14 +158,15 @@ def air3d_rovercore(shape, settings=None):
     ham = dyn.hamiltonian(3)
 
     def run():
-        vf = rc.solve(ham, g, l, [0.0, -AIR3D_T], accuracy="very_high", settings=settings, progress=False)
+        vf = rc.solve(ham, g, l, [0.0, -T], accuracy="very_high", settings=settings, progress=False)
         return vf.values[-1], vf.at(AIR3D_X0), vf.metadata["steps"]
 
     return run, ham, g, l
 
 
-def air3d_hj(shape):
-    """hj_reachability's Air3D BRT on ``shape``: solve() -> (values, V(x0))."""
+def air3d_hj(shape, horizon=None):
+    """hj_reachability's Air3D BRT on ``shape`` over ``horizon`` s (default 2.8): solve() -> (values, V(x0))."""
+    T = AIR3D_T if horizon is None else horizon
     import hj_reachability as hj
 
     class Air3d(hj.ControlAndDisturbanceAffineDynamics):
@@ -184,7 +190,7 @@ def air3d_hj(shape):
     dyn = Air3d()
 
     def run():
-        v = hj.step(ss, dyn, grid, 0.0, v0, -AIR3D_T, progress_bar=False)
+        v = hj.step(ss, dyn, grid, 0.0, v0, -T, progress_bar=False)
         return v, grid.interpolate(v, jnp.asarray(AIR3D_X0))
 
     return run

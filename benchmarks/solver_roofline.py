@@ -152,24 +152,17 @@ def counts(n: int, layout: str) -> dict:
 
 def steady(n: int, horizon: float, repeats: int) -> dict:
     """ns per node and stage of rovercore (both layouts) and hj_reachability, same run."""
-    import _solver_runs as runs
-
-    saved = runs.TAXI_T
-    runs.TAXI_T = horizon
-    try:
-        out = {}
-        for layout in ("auto", "grid"):
-            run, *_ = taxi_rovercore(n, SolverSettings.with_accuracy("very_high", layout=layout))
-            steps = int(run()[2])
-            t = best_of(run, repeats)
-            out[f"rovercore_{layout}_ns"] = {k: 1e9 * v / (3 * steps * n ** 3) for k, v in t.items()}
-            out["steps"] = steps
-        hj_run = taxi_hj(n)
-        # per rovercore's step count: hj_reachability's own count is not exposed (its CFL rule is the same)
-        t = best_of(hj_run, repeats)
-        out["hj_reachability_ns"] = {k: 1e9 * v / (3 * out["steps"] * n ** 3) for k, v in t.items()}
-    finally:
-        runs.TAXI_T = saved
+    out = {}
+    for layout in ("auto", "grid"):
+        run, *_ = taxi_rovercore(n, SolverSettings.with_accuracy("very_high", layout=layout), horizon=horizon)
+        steps = int(run()[2])
+        t = best_of(run, repeats)
+        out[f"rovercore_{layout}_ns"] = {k: 1e9 * v / (3 * steps * n ** 3) for k, v in t.items()}
+        out["steps"] = steps
+    hj_run = taxi_hj(n, horizon=horizon)
+    # per rovercore's step count: hj_reachability's own count is not exposed (its CFL rule is the same)
+    t = best_of(hj_run, repeats)
+    out["hj_reachability_ns"] = {k: 1e9 * v / (3 * out["steps"] * n ** 3) for k, v in t.items()}
     return out
 
 

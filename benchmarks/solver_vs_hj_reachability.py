@@ -13,6 +13,7 @@ solver's fastest steady call. The host's load average is printed with every case
     python benchmarks/solver_vs_hj_reachability.py --n 61
     python benchmarks/solver_vs_hj_reachability.py --n 76 --n 101
     python benchmarks/solver_vs_hj_reachability.py --n 76 --case air3d --shape 76 60 75
+    python benchmarks/solver_vs_hj_reachability.py --n 101 --horizon-fraction 0.25   # a quarter of each horizon
 """
 
 from __future__ import annotations
@@ -20,7 +21,8 @@ from __future__ import annotations
 import resource
 
 import numpy as np
-from _solver_runs import air3d_hj, air3d_rovercore, commit, grid_sizes, load, taxi_hj, taxi_rovercore, timed
+from _solver_runs import (AIR3D_T, TAXI_T, air3d_hj, air3d_rovercore, commit, grid_sizes, load, taxi_hj,
+                          taxi_rovercore, timed)
 
 CASES = {"taxi": (taxi_rovercore, taxi_hj), "air3d": (air3d_rovercore, air3d_hj)}
 
@@ -30,11 +32,12 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def compare(case: str, shape, repeats: int) -> dict:
+def compare(case: str, shape, repeats: int, fraction: float = 1.0) -> dict:
     """One case on one grid: first-call and best steady seconds of both solvers, V(x0), masks."""
     ours, theirs = CASES[case]
     size = tuple(shape) if case == "air3d" else shape[0]  # the taxiing case runs on n^3 grids
-    run_rc, run_hj = ours(size)[0], theirs(size)
+    horizon = fraction * (TAXI_T if case == "taxi" else AIR3D_T)
+    run_rc, run_hj = ours(size, horizon=horizon)[0], theirs(size, horizon=horizon)
     before = load()
     (v_rc, x0_rc, steps), first_rc = timed(run_rc)
     (v_hj, x0_hj), first_hj = timed(run_hj)
@@ -43,7 +46,7 @@ def compare(case: str, shape, repeats: int) -> dict:
         steady_rc.append(timed(run_rc)[1])
         steady_hj.append(timed(run_hj)[1])
     v_rc, v_hj = np.asarray(v_rc), np.asarray(v_hj)
-    return {"case": case, "shape": list(shape), "steps": int(steps), "load_before": before, "load_after": load(),
+    return {"case": case, "shape": list(shape), "horizon_s": horizon, "steps": int(steps), "load_before": before, "load_after": load(),
             "first_call_s": {"rovercore": first_rc, "hj_reachability": first_hj},
             "steady_s": {"rovercore": min(steady_rc), "hj_reachability": min(steady_hj)},
             "steady_all_s": {"rovercore": steady_rc, "hj_reachability": steady_hj},
@@ -59,15 +62,18 @@ def main():
         ap.add_argument("--case", choices=sorted(CASES), action="append", help="repeatable; default both")
         ap.add_argument("--shape", type=int, nargs=3, help="air3d grid (overrides --n for it)")
         ap.add_argument("--repeats", type=int, default=2, help="steady calls per solver (default 2)")
+        ap.add_argument("--horizon-fraction", type=float, default=1.0,
+                        help="solve this fraction of each horizon (same steps per second; default 1)")
 
     sizes, args = grid_sizes(__doc__, extra)
     print(f"commit {commit()}")
     for n in sizes:
         for case in args.case or ["taxi", "air3d"]:
             shape = tuple(args.shape) if case == "air3d" and args.shape else (n, n, n)
-            r = compare(case, shape, args.repeats)
+            r = compare(case, shape, args.repeats, args.horizon_fraction)
             node = np.prod(shape)
-            print(f"\n{case} {'x'.join(map(str, shape))} grid, {r['steps']} RK3 steps ({r['load_before']})")
+            print(f"\n{case} {'x'.join(map(str, shape))} grid, horizon {r['horizon_s']:.2f} s, {r['steps']} RK3 steps "
+                  f"({r['load_before']})")
             for who in ("rovercore", "hj_reachability"):
                 st = r["steady_s"][who]
                 print(f"  {who:15s}: first call {r['first_call_s'][who]:7.2f} s, steady {st:7.2f} s "
