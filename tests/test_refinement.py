@@ -200,6 +200,7 @@ def test_taxinet_cli_refine_counts(tmp_path):
     for f in ("refinement.png", "refinement.html", "refinement_bound.json", "summary.json"):
         assert (out / f).is_file(), f
     assert json.loads((out / "summary.json").read_text())["refinement"]["runs"]["bound"]["counts"] == run["counts"]
+    assert "Three-valued verdicts by refinement" in (out / "report.html").read_text()
     bad = CliRunner().invoke(app, ["taxinet", "--bounds", "2.0,0.08", "--grid", "31,31", "--no-design",
                                    "--refine", "0.5", "--out", str(tmp_path / "bad")])
     assert bad.exit_code != 0 and "ratio > 1" in bad.output

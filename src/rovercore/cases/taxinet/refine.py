@@ -109,13 +109,21 @@ def _write(out: str, result: RefinedTaxiNet) -> None:
                                "three-valued verdict by refinement", extra=extra)
     rows = {(f"coverage {k}" if k != "bound" else "given bound") + f" (x0: {v['x0_class']})": v
             for k, v in result.refinement["runs"].items()}
-    doc = ("<!doctype html><html><head><meta charset='utf-8'><title>rovercore taxinet: refinement</title></head><body>"
-           "<h1>Three-valued verdicts by refinement</h1>"
-           f"<p>Grids refined by {result.refinement['factors']} ({'band' if result.refinement['band'] else 'global'}); "
-           f"largest listed coverage with x0 safe by refinement: {result.refinement['largest_safe_coverage']}.</p>"
-           + classes_table(rows, "m rad") + f"<p><img src='{os.path.basename(fig)}' style='max-width:100%'></p>"
-           "</body></html>")
-    write_text(os.path.join(out, "refinement.html"), doc)
+    section = ("<h2>Three-valued verdicts by refinement</h2>"
+               f"<p>Grids refined by {result.refinement['factors']} "
+               f"({'band' if result.refinement['band'] else 'global'}); largest listed coverage with x0 safe by "
+               f"refinement: {result.refinement['largest_safe_coverage']}.</p>"
+               + classes_table(rows, "m rad") + f"<p><img src='{os.path.basename(fig)}' style='max-width:100%'></p>")
+    write_text(os.path.join(out, "refinement.html"),
+               "<!doctype html><html><head><meta charset='utf-8'><title>rovercore taxinet: refinement</title>"
+               f"</head><body>{section}</body></html>")
+    # the study's report gets the same section (written by case.run before this stage)
+    report = os.path.join(out, "report.html")
+    if os.path.isfile(report):
+        with open(report) as fh:
+            text = fh.read()
+        if "</body>" in text:
+            write_text(report, text.replace("</body>", section + "</body>", 1))
     result.refinement["saved"] = {**saved, "figure": os.path.basename(fig), "report": "refinement.html"}
     path = os.path.join(out, "summary.json")
     summary = {}
