@@ -159,9 +159,10 @@ def _tv_scalar():
     return dyn, grid, base, f, ebar
 
 
-def _simulate(f, ebar, dyn, grid, d, horizon, rng, runs=12, sub=24):
+def _simulate(f, ebar, dyn, grid, d, horizon, rng, runs=12, sub=24, law=None):
     """Held-control runs in float64 (RK4 substeps): (instants (R,), states (R, n), effective errors
-    (R, n)) at every substep while the run is in the grid's box (periodic axes unwrapped)."""
+    (R, n)) at every substep while the run is in the grid's box (periodic axes unwrapped). The held
+    control: clip(law(x(t_k) + e_k)) with ``law``, else random in the limits (half at a corner)."""
     n = grid.ndim
     lo, hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
     per = np.array([grid.is_periodic(i) for i in range(n)])
@@ -175,7 +176,12 @@ def _simulate(f, ebar, dyn, grid, d, horizon, rng, runs=12, sub=24):
         while alive and t < horizon - 1e-12:
             tk, xk = t, x.copy()
             ek = ebar(xk, tk) * rng.choice([-1.0, 1.0], n)
-            uk = rng.uniform(u_lo, u_hi) if rng.random() < 0.5 else np.where(rng.random(len(u_lo)) < 0.5, u_lo, u_hi)
+            if law is not None:
+                uk = np.clip(law(xk + ek), u_lo, u_hi)
+            elif rng.random() < 0.5:
+                uk = rng.uniform(u_lo, u_hi)
+            else:
+                uk = np.where(rng.random(len(u_lo)) < 0.5, u_lo, u_hi)
             h = min(d, horizon - t) / sub
             for _ in range(sub):
                 dd = rng.uniform(np.asarray(dyn.d_lo, float), np.asarray(dyn.d_hi, float)) if has_d else None
@@ -195,12 +201,21 @@ def _simulate(f, ebar, dyn, grid, d, horizon, rng, runs=12, sub=24):
     return np.array(ts), np.array(xs), np.array(effs)
 
 
-@pytest.mark.parametrize("which", ["pendulum", "tv_scalar"])
+# the laws of the runs where the bound knows the controller: the held controls lie in its range
+LAWS = {"pendulum_law": (lambda xh: jnp.stack([-1.2 * jnp.sin(xh[0]) - 0.8 * xh[1]]),
+                         lambda xh: np.array([-1.2 * np.sin(xh[0]) - 0.8 * xh[1]])),
+        "tv_scalar_law": (lambda xh: -0.6 * xh, lambda xh: -0.6 * np.asarray(xh))}
+
+
+@pytest.mark.parametrize("which", ["pendulum", "tv_scalar", "pendulum_law", "tv_scalar_law"])
 def test_effective_error_bound_holds_on_simulated_sampled_runs(which):
-    dyn, grid, base, f, ebar = _pendulum() if which == "pendulum" else _tv_scalar()
+    dyn, grid, base, f, ebar = _pendulum() if which.startswith("pendulum") else _tv_scalar()
     d, horizon = 0.1, 1.0
-    err = SampledDataError(base, dyn, d, grid, horizon)
-    ts, xs, effs = _simulate(f, ebar, dyn, grid, d, horizon, np.random.default_rng(3))
+    law = LAWS.get(which)
+    ctrl = None if law is None else rc.AnalyticController(law[0], name=which)
+    err = SampledDataError(base, dyn, d, grid, horizon, controller=ctrl)
+    ts, xs, effs = _simulate(f, ebar, dyn, grid, d, horizon, np.random.default_rng(3),
+                             law=None if law is None else law[1])
     assert len(ts) > 500
     wrapped = np.asarray(grid.wrap(xs), float)
     if err.time_invariant:
@@ -217,6 +232,11 @@ def test_effective_error_bound_holds_on_simulated_sampled_runs(which):
         base_only = max(base_only, float(np.max(np.abs(effs[idx]) - b)))
     assert worst <= 1e-6, f"{which}: an effective error exceeds the bound by {worst:.3g}"
     assert base_only > 0.01, "negative control: the drift over a hold must exceed the base bound alone"
+    if ctrl is not None:  # the law's range is tighter than the limits, and still holds the runs
+        loose = SampledDataError(base, dyn, d, grid, horizon)
+        pts = wrapped[:256]
+        assert np.all(err.sup_box(pts, pts, 0.0, horizon) <= loose.sup_box(pts, pts, 0.0, horizon) + 1e-9)
+        assert np.any(err.sup_box(pts, pts, 0.0, horizon) < loose.sup_box(pts, pts, 0.0, horizon) - 1e-3)
     # the pointwise value, the global box and the inf are consistent with the sups
     pts = wrapped[:64]
     at = np.stack([np.asarray(err.at(jnp.asarray(x, jnp.float32), 0.5), float) for x in pts])

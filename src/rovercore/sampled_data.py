@@ -107,6 +107,17 @@ def _speed_enclosure(dyn: ControlAffineDynamics, n: int, a, b):
     return jnp.maximum(jnp.abs(lo), jnp.abs(hi))
 
 
+def _clipped_law(controller, u_lo, u_hi):
+    return lambda xh: jnp.clip(jnp.atleast_1d(jnp.asarray(controller.one(xh), jnp.float32)), u_lo, u_hi)
+
+
+@jax.jit
+def _control_enclosure(controller, u_lo, u_hi, a, b):
+    """(lo, hi) (B, m): interval inclusion of clip(pi(x_hat)) over the estimate boxes [a, b] (B, n)."""
+    g = _clipped_law(controller, u_lo, u_hi)
+    return jax.vmap(lambda l, h: interval_bounds(g, l, h))(a, b)
+
+
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class SampledDataError:
@@ -123,8 +134,13 @@ class SampledDataError:
        its box, s in [t_a, t1]: the states one hold visits are within period F_g of x(t);
     2. F2 = the same sup over B +- period F1 (the path stayed where |f| <= F1, so it moved
        at most period F1); F2 <= F1;
-    3. ebar_eff <= scale * sup of ``base`` over (B +- period F2) cut to the grid's box
-       (where the samples x(t_k) lie) and [t_a, t1], plus period F2.
+    3. with ``controller``: the held control u_k = clip(pi(x(t_k) + e_k)) lies in the interval
+       inclusion U of clip(pi) over the estimates a sample can give (x(t_k) within
+       period F2 of B in the grid's box, e_k within scale * base there), cut to the
+       control limits; F3 = the sup of |f| over (B +- period F2) with u in U (<= F2);
+       without a controller F3 = F2 (u in the control limits);
+    4. ebar_eff <= scale * sup of ``base`` over (B +- period F3) cut to the grid's box
+       (where the samples x(t_k) lie) and [t_a, t1], plus period F3.
 
     All sups are interval inclusions (``rovercore.interval``) or the base's own sound sups.
     F_g = sup |f| over G+ x [0, T] x controls x disturbances (the max over a subdivision of
@@ -140,10 +156,14 @@ class SampledDataError:
         grid: the verification grid (its box is where the answer speaks of states).
         horizon: T (s); forward times are in [0, T].
         scale: multiplies the base bound (the drift term is the dynamics', it does not scale).
+        controller: optional, the law pi (a ``Controller``: its ``one`` written in JAX with
+            interval rules); the held controls are then bounded by its range (step 3), else
+            by the control limits. A law with no interval inclusion falls back to the limits.
 
     ``at(x, t)`` (JAX) is scale * base(x, t) plus period times the exact max of |f(x, u, d, t)|
-    over the control and disturbance boxes at x itself: a value <= ``sup_box`` over any box
-    holding x (0 outside the grid's box), for consumers that need a pointwise value. The
+    over the control box (with a controller: u = clip(pi(x))) and the disturbance box at x
+    itself: a value <= ``sup_box`` over any box holding x (0 outside the grid's box), for
+    consumers that need a pointwise value. The
     sampled loop itself is simulated with ``base`` and the zero-order hold (the falsifiers'
     ``controller_period``), not with this bound.
     """
@@ -154,15 +174,17 @@ class SampledDataError:
     grid: Grid = field(metadata=dict(static=True))
     horizon: float = field(metadata=dict(static=True))
     scale: Any = 1.0
+    controller: Any = None
     f_global: tuple = field(default=(), metadata=dict(static=True))
     table: tuple = field(default=(), metadata=dict(static=True))
     time_invariant: bool = field(default=True, metadata=dict(static=True))
     state_dependent: bool = field(default=True, metadata=dict(static=True))
 
-    def __init__(self, base, dynamics, period, grid: Grid, horizon, scale=1.0, f_global=(), table=(),
-                 time_invariant: bool | None = None, state_dependent: bool = True):
+    def __init__(self, base, dynamics, period, grid: Grid, horizon, scale=1.0, controller=None, f_global=(),
+                 table=(), time_invariant: bool | None = None, state_dependent: bool = True):
         object.__setattr__(self, "state_dependent", True)
         object.__setattr__(self, "scale", scale)
+        object.__setattr__(self, "controller", controller)
         if f_global:  # rebuilt from its leaves (inside compiled code): everything was checked and computed
             for k, v in (("base", base), ("dynamics", dynamics), ("period", period), ("grid", grid),
                          ("horizon", horizon), ("f_global", f_global), ("table", table),
@@ -178,6 +200,8 @@ class SampledDataError:
         T = float(horizon)
         if not np.isfinite(T) or T <= 0:
             raise ValueError(f"SampledDataError: the horizon must be a positive, finite time in s, got {horizon}")
+        if controller is not None and not callable(getattr(controller, "one", None)):
+            raise TypeError(f"SampledDataError: controller must be a Controller (with one(x_hat)), got {type(controller)}")
         if isinstance(base, SampledDataError):
             raise ValueError("SampledDataError: the base bound is already a sampled-data bound; give the perception "
                              "error bound itself")
@@ -252,18 +276,57 @@ class SampledDataError:
         return a, b, np.any(a > b, axis=1)
 
     # ------------------------------------------------------------------ the two parts
-    def _speed(self, lo, hi, t0, t1) -> np.ndarray:
+    def _speed(self, lo, hi, t0, t1, u_lo=None, u_hi=None) -> np.ndarray:
         """A sound sup of |f| (B, n) over the state boxes [lo, hi] (B, n), forward times
-        [t0, t1], the control limits and the disturbance box."""
-        dyn, n = self.dynamics, self.n
+        [t0, t1], the controls [u_lo, u_hi] (B, m) (default: the control limits) and the
+        disturbance box."""
+        dyn = self.dynamics
         B = len(lo)
-        u_lo, u_hi = np.asarray(dyn.u_lo, float), np.asarray(dyn.u_hi, float)
+        m = int(np.asarray(dyn.u_lo).shape[0])
+        u_lo = np.broadcast_to(np.asarray(dyn.u_lo, float) if u_lo is None else u_lo, (B, m))
+        u_hi = np.broadcast_to(np.asarray(dyn.u_hi, float) if u_hi is None else u_hi, (B, m))
+        a = [lo, np.full((B, 1), t0), u_lo]
+        b = [hi, np.full((B, 1), t1), u_hi]
         if dyn.Gd is not None:
-            u_lo = np.concatenate([u_lo, np.asarray(dyn.d_lo, float)])
-            u_hi = np.concatenate([u_hi, np.asarray(dyn.d_hi, float)])
-        a = np.concatenate([lo, np.full((B, 1), t0), np.broadcast_to(u_lo, (B, len(u_lo)))], 1)
-        b = np.concatenate([hi, np.full((B, 1), t1), np.broadcast_to(u_hi, (B, len(u_hi)))], 1)
-        return self._speed_boxes(a, b)
+            k = int(np.asarray(dyn.d_lo).shape[0])
+            a.append(np.broadcast_to(np.asarray(dyn.d_lo, float), (B, k)))
+            b.append(np.broadcast_to(np.asarray(dyn.d_hi, float), (B, k)))
+        return self._speed_boxes(np.concatenate(a, 1), np.concatenate(b, 1))
+
+    def _control_range(self, lo, hi):
+        """(lo, hi) (B, m): the held controls for estimates in the boxes [lo, hi] (B, n): the
+        interval inclusion of clip(pi) cut to the control limits; the limits where the law
+        has no interval inclusion (``controls_note`` says which)."""
+        dyn = self.dynamics
+        u_lo, u_hi = np.asarray(dyn.u_lo, float), np.asarray(dyn.u_hi, float)
+        B = len(lo)
+        if self.controller is None:
+            return np.broadcast_to(u_lo, (B, len(u_lo))), np.broadcast_to(u_hi, (B, len(u_hi)))
+        size = min(_CHUNK, 1 << int(np.ceil(np.log2(max(B, 1)))))
+        out_lo, out_hi = np.empty((B, len(u_lo))), np.empty((B, len(u_hi)))
+        ulj, uhj = jnp.asarray(u_lo, jnp.float32), jnp.asarray(u_hi, jnp.float32)
+        for s in range(0, B, size):
+            aa, bb = lo[s:s + size], hi[s:s + size]
+            k = len(aa)
+            if k < size:
+                aa = np.concatenate([aa, np.repeat(aa[-1:], size - k, 0)])
+                bb = np.concatenate([bb, np.repeat(bb[-1:], size - k, 0)])
+            a32, b32 = jnp.asarray(_down32(aa)), jnp.asarray(_up32(bb))
+            try:
+                try:
+                    clo, chi = _control_enclosure(self.controller, ulj, uhj, a32, b32)
+                except TypeError:  # a law that is no JAX pytree: the same inclusion, not compiled
+                    g = _clipped_law(self.controller, ulj, uhj)
+                    clo, chi = jax.vmap(lambda l, h: interval_bounds(g, l, h))(a32, b32)
+            except UnsupportedPrimitive:
+                return np.broadcast_to(u_lo, (B, len(u_lo))), np.broadcast_to(u_hi, (B, len(u_hi)))
+            out_lo[s:s + k] = np.asarray(clo, float)[:k]
+            out_hi[s:s + k] = np.asarray(chi, float)[:k]
+        # NaN or unbounded ends (a law unbounded over a box) leave the limits; the clip bounds them anyway
+        out_lo = np.where(np.isfinite(out_lo), np.maximum(out_lo, u_lo), u_lo)
+        out_hi = np.where(np.isfinite(out_hi), np.minimum(out_hi, u_hi), u_hi)
+        bad = out_lo > out_hi  # outward rounding cannot cross; a crossing would mean a wrong enclosure
+        return np.where(bad, u_lo, out_lo), np.where(bad, u_hi, out_hi)
 
     def _speed_tv(self, clo, chi) -> np.ndarray:
         """The max over cells (C, n + 1) of (state, time) of the speed bound (n,)."""
@@ -328,8 +391,9 @@ class SampledDataError:
                              f"built for), got [{t0}, {t1}]")
         return lo, hi, max(t0, 0.0), min(t1, T)
 
-    def _parts(self, lo, hi, t0, t1):
-        """(base part (unscaled), drift part), each (B, n), over the boxes and [t0, t1]."""
+    def _parts(self, lo, hi, t0, t1, law: bool = True):
+        """(base part (unscaled), drift part), each (B, n), over the boxes and [t0, t1]; ``law``
+        False: the held controls in the control limits (a drift that holds at every scale)."""
         d = self.period
         ta = max(0.0, t0 - d)
         plus = self._plus_box()
@@ -343,9 +407,17 @@ class SampledDataError:
         a1, b1, _ = self._grow(B0, B1, d * Fg, plus)
         F1 = np.minimum(Fg, self._speed(a1, b1, ta, t1))
         a2, b2, _ = self._grow(B0, B1, d * F1, plus)
-        F2 = np.minimum(F1, self._speed(a2, b2, ta, t1))
-        # the samples x(t_k): within period F2 of x(t), and in the grid's box
-        return self._base_sup(B0 - d * F2, B1 + d * F2, ta, t1), d * F2
+        F = np.minimum(F1, self._speed(a2, b2, ta, t1))
+        if self.controller is not None and law:
+            # the held control: the law's range over the estimates of the samples within period F of x(t)
+            s = float(np.asarray(self.scale))
+            eb = s * self._base_sup(B0 - d * F, B1 + d * F, ta, t1)
+            xs_lo, xs_hi, _ = self._grow(B0, B1, d * F, self.domain)
+            ulo, uhi = self._control_range(xs_lo - eb, xs_hi + eb)
+            a3, b3, _ = self._grow(B0, B1, d * F, plus)
+            F = np.minimum(F, self._speed(a3, b3, ta, t1, ulo, uhi))
+        # the samples x(t_k): within period F of x(t), and in the grid's box
+        return self._base_sup(B0 - d * F, B1 + d * F, ta, t1), d * F
 
     # ------------------------------------------------------------------ the protocol
     def sup_box(self, lo, hi, t0, t1) -> np.ndarray:
@@ -375,7 +447,8 @@ class SampledDataError:
 
     def at(self, x, t):
         """scale * base(x, t) + period * max over u, d of |f(x, u, d, t)| (n,) at one state x
-        (n,), forward time t (s); 0 outside the grid's box (JAX, traceable)."""
+        (n,), forward time t (s), u in the control limits (with a controller: u = clip(pi(x)),
+        the error-free sample's control); 0 outside the grid's box (JAX, traceable)."""
         x = jnp.asarray(x)
         dyn = self.dynamics
         args = dyn._args()
@@ -389,6 +462,8 @@ class SampledDataError:
         f0 = jnp.asarray(dyn.f0(x, t, *args), x.dtype)
         G = jnp.asarray(dyn.G(x, t, *args), x.dtype)
         u_lo, u_hi = jnp.asarray(dyn.u_lo, x.dtype), jnp.asarray(dyn.u_hi, x.dtype)
+        if self.controller is not None:  # the control of the error-free sample at x: in every box's range
+            u_lo = u_hi = jnp.clip(jnp.atleast_1d(jnp.asarray(self.controller.one(x), x.dtype)), u_lo, u_hi)
         top = f0 + jnp.sum(jnp.maximum(G * u_lo, G * u_hi), axis=1)
         bot = f0 + jnp.sum(jnp.minimum(G * u_lo, G * u_hi), axis=1)
         if dyn.Gd is not None:
@@ -407,7 +482,7 @@ class SampledDataError:
         clo, chi = _cells(*self.domain, _TABLE_CELLS)
         bases, drifts = [], []
         for t0, t1 in zip(edges[:-1], edges[1:]):
-            b, dr = self._parts(clo, chi, float(t0), float(t1))
+            b, dr = self._parts(clo, chi, float(t0), float(t1), law=False)  # read at any (traced) scale
             bases.append(tuple(map(float, b.max(0))))
             drifts.append(tuple(map(float, dr.max(0))))
         return tuple(map(float, edges)), tuple(bases), tuple(drifts)
@@ -439,7 +514,7 @@ class SampledDataError:
     def scaled(self, s) -> "SampledDataError":
         """The base bound scaled by s (the drift term is the dynamics', it does not scale)."""
         return SampledDataError(self.base, self.dynamics, self.period, self.grid, self.horizon, self.scale * s,
-                                self.f_global, self.table, self.time_invariant)
+                                self.controller, self.f_global, self.table, self.time_invariant)
 
     def describe(self) -> dict:
         """The model, the period, the base bound and the global speed bound, as JSON."""
@@ -449,7 +524,9 @@ class SampledDataError:
                 "base": describe_error(self.base),
                 "scale": "traced" if isinstance(sc, jax.core.Tracer) else float(np.asarray(sc)),
                 "speed_bound_global": Fg.tolist(), "drift_global": (self.period * Fg).tolist(),
-                "controls": "the control limits [u_lo, u_hi] (every held control lies in them)",
+                "controls": ("the control limits [u_lo, u_hi] (every held control lies in them)" if self.controller is None
+                             else "the interval inclusion of clip(pi) over the estimates a sample can give, within "
+                                  "the control limits"),
                 "rule": ("|e_k + x(t_k) - x(t)| <= sup of the base over the states within period * F of x(t) (in the "
                          "grid's box) and [t - period, t], plus period * F, F a sound sup of |f| over the states one "
                          "hold visits (the grid's box plus one spacing), the control limits and the disturbance box "

@@ -405,7 +405,7 @@ def verify(dynamics, controller, error, grid: Grid, failure, horizon, *, times=N
     fwd = _forward_times(times, T)
     base_error = error
     if controller_period is not None:  # the sampled loop is the continuous one under the inflated error
-        error = sampled_data.SampledDataError(error, dynamics, controller_period, grid, T)
+        error = sampled_data.SampledDataError(error, dynamics, controller_period, grid, T, controller=controller)
     error_bound(error, 0.0, grid.ndim)  # validates shape, finiteness, sign
     error_bound(error, T, grid.ndim)
     l = failure_on_grid(failure, grid)

@@ -46,10 +46,10 @@ def contract_pieces(horizon: float, dt: float) -> int:
 
 # ------------------------------------------------------------------------- (a) control sets
 def _drift_at(problem: Problem, X, t) -> np.ndarray:
-    """max of |f(x, u, d, t)| over the corners of the control and disturbance boxes, per state
-    X (N, n) -> (N, n): a lower bound of the drift term of the sampled-data bound at x."""
+    """max of |f(x, u, d, t)| over the corners of the disturbance box with u = clip(pi(x)) (the
+    control of the error-free sample at x, which every bound on the held controls holds), per
+    state X (N, n) -> (N, n): a lower bound of the drift term of the sampled-data bound at x."""
     u_lo, u_hi = problem.u_lo, problem.u_hi
-    us = np.array(np.meshgrid(*[[a, b] for a, b in zip(u_lo, u_hi)], indexing="ij")).reshape(len(u_lo), -1).T
     if problem.dynamics.Gd is not None:
         dl, dh = np.asarray(problem.dynamics.d_lo, float), np.asarray(problem.dynamics.d_hi, float)
         ds = np.array(np.meshgrid(*[[a, b] for a, b in zip(dl, dh)], indexing="ij")).reshape(len(dl), -1).T
@@ -57,9 +57,9 @@ def _drift_at(problem: Problem, X, t) -> np.ndarray:
         ds = [None]
     out = np.zeros(np.shape(X))
     for i, x in enumerate(np.asarray(X, float)):
-        for u in us:
-            for d in ds:
-                out[i] = np.maximum(out[i], np.abs(problem.twin.f(x, t, u, d)))
+        u = np.clip(problem.twin.pi(x), u_lo, u_hi)
+        for d in ds:
+            out[i] = np.maximum(out[i], np.abs(problem.twin.f(x, t, u, d)))
     return out
 
 
