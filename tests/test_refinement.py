@@ -142,7 +142,8 @@ def test_saved_atomically_and_json(coarse, tmp_path, refined):
     rec = json.loads((tmp_path / "refinement.json").read_text())
     assert rec["counts"] == r.counts() and rec["band"]["boxes"]
     assert not list(tmp_path.glob("*.tmp-*"))
-    assert any("safe" in line for line in r.describe())
+    assert any("safe" in line for line in r.report_lines())
+    assert r.describe()["counts"] == r.counts() and r.describe()["band"]
 
 
 def test_refined_grid_divides_the_spacing():

@@ -242,7 +242,7 @@ def test_small_run_end_to_end(tmp_path, capfd):
     check_refinement(s, result, run_dir)
     # what the CLI prints
     lines = result.report_lines()
-    refined = result.refinement.refinement.describe()
+    refined = result.refinement.refinement.report_lines()
     assert lines[-2 - len(refined):-2] == refined
     lines = lines[:-2 - len(refined)] + lines[-2:]
     assert len(lines) == 2 + 3 + 1 + 3

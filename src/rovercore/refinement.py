@@ -174,12 +174,12 @@ class Refinement:
     grids: tuple
     factors: tuple
     t: float
-    values: np.ndarray
-    margins: np.ndarray
-    classes: np.ndarray
+    values: np.ndarray = field(repr=False)
+    margins: np.ndarray = field(repr=False)
+    classes: np.ndarray = field(repr=False)
     band: dict | None
-    falsified: np.ndarray
-    falsified_classes: np.ndarray
+    falsified: np.ndarray = field(repr=False)
+    falsified_classes: np.ndarray = field(repr=False)
     convergence: dict
     description: dict = field(default_factory=dict)
     verifications: tuple | None = field(default=None, repr=False, compare=False)
@@ -241,7 +241,12 @@ class Refinement:
                 "band": self.band, "soundness": self.soundness(), "margin": self.extra_margin,
                 "description": self.description}
 
-    def describe(self) -> list[str]:
+    def describe(self) -> dict:
+        """A short JSON account: grids, counts, volumes, the order and the soundness counts."""
+        return {"grids": [list(g.shape) for g in self.grids], "band": self.band is not None, "counts": self.counts(),
+                "volumes": self.volumes(), "order": self.convergence.get("order"), "soundness": self.soundness()}
+
+    def report_lines(self) -> list[str]:
         """Report lines: the classes' volumes and node counts, the order, the soundness count."""
         n, vol = self.counts(), self.volumes()
         shapes = " -> ".join("x".join(map(str, g.shape)) for g in self.grids)

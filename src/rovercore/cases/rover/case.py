@@ -130,7 +130,7 @@ class RoverResult:
         lines.append(f"NN validation MSE {s['nn_mse']:.4f}; under perfect estimation {nom['reached_goal']}/6 reach "
                      f"the goal, {nom['collisions']}/6 collide; cache {s['cache']}")
         if self.refinement is not None:
-            lines.extend(self.refinement.refinement.describe())
+            lines.extend(self.refinement.refinement.report_lines())
         lines.append("timings: " + ", ".join(f"{k} {v:.1f} s" for k, v in s["timings"].items()))
         if self.run_dir is not None:
             lines.append(f"results: {self.run_dir}/report.html, {self.run_dir}/summary.json and the PNG figures "
