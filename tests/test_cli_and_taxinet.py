@@ -307,3 +307,5 @@ def test_state_dependent_bad_options_are_clear_errors(shared_dir):
                             "error", "--grid", "21,21", "--coverages", "0.9", "--no-design", "--scheduler",
                             "inprocess", "--alpha", "0.1", "--delta", "none"])
     assert r.exit_code == 2 and "has 0 samples" in r.output
+    r = runner.invoke(app, ["taxinet", "--state-dependent", "--bounds", "1.0,0.05", "--no-design"])
+    assert r.exit_code == 2 and "cannot be combined with --bounds" in r.output

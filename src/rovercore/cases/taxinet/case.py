@@ -255,7 +255,9 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
     timings = {}
     t_all = time.perf_counter()
     _, _, grid, _, x0 = problem(config)
-    samples, coverage, scale = None, None, None
+    samples, coverage, scale, sd_bounds = None, None, None, None
+    if config.state_dependent and config.bound is not None:
+        raise ValueError("--state-dependent calibrates a bound from errors: it cannot be combined with --bounds")
     if config.bound is not None:
         ver, value, scale = verify_given_bound(config, timings)
         verifications = {"bound": ver}
@@ -263,6 +265,8 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
     else:
         with stage(timings, "coverages"):
             samples, source = load_errors(config)
+            # calibrated before the sweeps: too few samples or a bad partition fails at once
+            sd_bounds = state.calibrated_bounds(config, samples) if config.state_dependent else None
             coverages, bounds, verifications, units = coverage_sweep(config, samples, out)
             values = [float(verifications[c].at(x0)) for c in coverages]
         with stage(timings, "max_safe_coverage"):
@@ -274,9 +278,6 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
     exact, answer = _answer(verifications)
     sd, sd_verifications = None, {}
     if config.state_dependent:
-        if samples is None:
-            raise ValueError("--state-dependent calibrates a bound from errors: it cannot be combined with --bounds")
-
         def sd_design(payload):
             sup = np.asarray(payload["boxes"], float).reshape(-1, 2).max(0)
             d = design_sweep(config, sup, out, region=payload)
@@ -285,7 +286,8 @@ def run(config: TaxiNetConfig = TaxiNetConfig(), out: str | None = None) -> Taxi
             return d
 
         sd, sd_verifications = state.state_dependent_study(config, samples, source, out, timings,
-                                                           design_fn=sd_design if config.design else None)
+                                                           design_fn=sd_design if config.design else None,
+                                                           bounds=sd_bounds)
     design, trajectories = None, None
     if config.design:
         design_bound = (samples.bound(config.design_coverage) if samples is not None else np.asarray(config.bound))

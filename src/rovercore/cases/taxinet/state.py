@@ -244,14 +244,15 @@ def _safe_set(ver, x0) -> dict:
 
 
 def state_dependent_study(config, samples: ErrorSamples, source: str, run_dir: str | None, timings: dict,
-                          design_fn=None):
+                          design_fn=None, bounds=None):
     """Calibrate, verify, budget, design (and sample) under the per-region bound and the global
     box at the same guarantee. Returns (summary dict, label -> Verification for the figures).
 
     ``design_fn(bound_payload) -> design dict`` runs the design sweep at one bound (the case's
-    parallel units); None skips it."""
+    parallel units); None skips it. ``bounds``: ``calibrated_bounds(config, samples)`` when
+    already computed (else computed here)."""
     with stage(timings, "sd_calibration"):
-        region, glob = calibrated_bounds(config, samples)
+        region, glob = calibrated_bounds(config, samples) if bounds is None else bounds
     bounds = {"global": glob, "state-dependent": region}
     out = {"error_source": source, "alpha": config.calibration_alpha, "delta": config.calibration_delta,
            "fallback": config.fallback, "partition": {"component": "p_x", "edges_m": list(config.region_edges)},
