@@ -309,3 +309,37 @@ def test_state_dependent_bad_options_are_clear_errors(shared_dir):
     assert r.exit_code == 2 and "has 0 samples" in r.output
     r = runner.invoke(app, ["taxinet", "--state-dependent", "--bounds", "1.0,0.05", "--no-design"])
     assert r.exit_code == 2 and "cannot be combined with --bounds" in r.output
+
+
+def test_synthetic_state_errors_follow_the_readme_numbers():
+    from rovercore.cases.taxinet import state
+
+    e, x = state.synthetic_state_errors(40000, 1)
+    assert x.shape == e.shape == (40000, 2)
+    assert np.all((x >= [-11.0, -0.49]) & (x <= [11.0, 0.49]))
+    centre, off = np.abs(x[:, 0]) < 8.0, np.abs(x[:, 0]) >= 8.0
+    # std about 1.7 m / 3 deg near the centre line, about 3.5 m / 9 deg at |cte| >= 8 m
+    np.testing.assert_allclose(e[centre].std(0), [1.68, np.deg2rad(3.16)], rtol=0.03)
+    np.testing.assert_allclose(e[off].std(0), [3.5, np.deg2rad(9.0)], rtol=0.08)
+    # the error does not depend on the heading: the same spread for theta < 0 and theta > 0
+    neg, pos = centre & (x[:, 1] < 0), centre & (x[:, 1] > 0)
+    np.testing.assert_allclose(e[neg].std(0), e[pos].std(0), rtol=0.05)
+    s, label = taxinet.load_errors(taxinet.TaxiNetConfig(state_dependent=True, synthetic_samples=1000))
+    assert "SYNTHETIC state-dependent" in label and s.states.shape == (1000, 2)
+
+
+def test_region_bound_on_the_3d_grid_leaves_p_y_exact():
+    from rovercore.cases.taxinet import state
+    import rovercore as rc
+
+    reg = rc.RegionError((0,), [(-8.0, 8.0)], [[7.0, 0.3], [3.0, 0.1], [6.0, 0.2]], guarantee='{"a": 1}')
+    reg3 = state.on_grid(reg, 3)
+    assert reg3.components == (0,) and reg3.guarantee == reg.guarantee
+    np.testing.assert_allclose(np.asarray(reg3.at(np.array([9.0, 120.0, 0.1]), 0.0)), [6.0, 0.0, 0.2])
+    grid = rc.Grid((-11.0, 100.0, -0.49), (11.0, 250.0, 0.49), (23, 5, 9))
+    nb = state.node_boxes(reg3, grid)
+    assert nb.shape == (23, 5, 9, 3) and np.all(nb[:, :, :, 1] == 0.0)
+    # one spacing (1 m) either side, closed: the neighbourhoods of the nodes at p_x = -7 and 7
+    # reach the edges -8 and 8 and take the outer regions' boxes
+    px = grid.axes[0]
+    np.testing.assert_allclose(nb[:, 0, 0, 0], np.where(px <= -7.0, 7.0, np.where(px >= 7.0, 6.0, 3.0)))
