@@ -261,7 +261,7 @@ def test_control_boxes_hold_the_law_under_every_neighbour_s_error(kind, name):
     dyn = rc.ControlAffineDynamics(lambda s, t: 0.0 * s, lambda s, t: jnp.array([[1.0], [0.0]]), [-1.5], [1.5])
     cs = control_set(ctrl, err, g, dynamics=dyn, progress=False, levels=4)
     assert not cs.exact and "state-dependent" in cs.method
-    per_node = kind in ("monotone", "interval", "table")  # per-node methods: each node's own box
+    per_node = kind != "own"  # per-node methods: each node's own box
     assert ("own box" in cs.method) == per_node and ("4 levels" in cs.method) == (not per_node), cs.method
     lo, hi = np.asarray(cs.lo[0]), np.asarray(cs.hi[0])
     nlo, nhi = node_neighbourhoods(g)
@@ -310,6 +310,24 @@ def test_table_windows_per_node_are_the_touched_cells_of_each_node_s_box():
             block = tab[np.ix_(*idx)][..., 0]
             assert np.isclose(float(rb.lo[0, i, j, 0]), block.min()) and np.isclose(float(rb.hi[0, i, j, 0]),
                                                                                      block.max()), (i, j)
+
+
+@pytest.mark.parametrize("ebar", [[0.3, 0.4], [0.2, 0.0]])
+def test_network_cells_per_node_match_the_common_windows_on_one_box(ebar):
+    """With one box at every node the per-node windows of the cell bounds are the touched cells
+    of that box: inside the common-length windows of nn_control_slices (which pad to the
+    longest), equal where those do not pad; a zero component uses the nodes as cells."""
+    from rovercore.bounds.nn_control_set import network_node_bounds, nn_control_slices
+
+    ctrl, g = _mlp(), GRID
+    e = np.asarray(ebar, float)
+    boxes = np.broadcast_to(e, (1,) + g.shape + (2,))
+    inf = np.inf * np.ones(1)
+    rb = network_node_bounds(ctrl, g, boxes, -inf, inf)
+    lo, hi, _ = nn_control_slices(ctrl, g, e[None], -inf, inf)
+    assert np.all(np.asarray(rb.lo) >= np.asarray(lo) - 1e-6) and np.all(np.asarray(rb.hi) <= np.asarray(hi) + 1e-6)
+    inner = slice(2, -2)
+    assert np.allclose(np.asarray(rb.lo)[:, inner], np.asarray(lo)[:, inner], atol=1e-6)
 
 
 def test_table_provenance_points_inside_the_node_s_box():

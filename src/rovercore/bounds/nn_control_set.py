@@ -21,9 +21,10 @@ from .. import parallel
 from ..grid import Grid
 from . import lirpa, nn
 from .range import RangeBounds
-from .window import windowed_bounds
+from .window import variable_window_extremes, windowed_bounds
 
-__all__ = ["nn_control_slices", "cell_axis", "box_control_slices", "network_range_bounds", "METHODS", "ENGINES"]
+__all__ = ["nn_control_slices", "cell_axis", "box_control_slices", "network_range_bounds", "network_node_bounds",
+           "METHODS", "ENGINES"]
 
 METHODS = ("cells", "box", "cells+box")
 """How a network's control set is bounded (``network_range_bounds``'s ``method``)."""
@@ -245,3 +246,79 @@ def network_range_bounds(ctrl, grid: Grid, ebars: np.ndarray, u_lo, u_hi, method
         lo, hi = box_control_slices(ctrl, grid, ebars, u_lo, u_hi, bound, progress, parallel_options)
         stats, how = {}, f"one {bound.upper()} call per node on the whole error box"
     return RangeBounds(lo, hi, exact=False, method=how + " (conservative)", provenance={"stats": stats})
+
+
+def _node_cell_windows(x, c0, width, n_cells, e, periodic, axis):
+    """Per node, the first and last cell (N,) its own box [x - e, x + e] touches on one axis
+    (``_cell_windows`` per node); zero width (the axis has no error): the node itself."""
+    if width == 0.0:
+        raise AssertionError("handled by the caller")
+    j_lo = np.floor((x - e - c0) / width + 1e-6).astype(np.int64)
+    j_hi = np.maximum(np.ceil((x + e - c0) / width - 1e-6).astype(np.int64) - 1, j_lo)
+    if periodic:
+        whole = j_hi - j_lo + 1 >= n_cells
+        return np.where(whole, 0, j_lo), np.where(whole, n_cells - 1, j_hi)
+    if j_lo.min() < 0 or j_hi.max() > n_cells - 1:
+        raise ValueError(f"axis {axis}: an error box leaves the bounded cells (internal margin error)")
+    return j_lo, j_hi
+
+
+def network_node_bounds(ctrl, grid: Grid, boxes, u_lo, u_hi, bound: str = "crown", subdivision=1,
+                        progress: bool = True, parallel_options: dict | None = None) -> RangeBounds:
+    """The "cells" method with every node's own box: ``boxes`` (n_slices, *grid.shape, n).
+
+    Every grid cell (plus a margin of the largest box) is bounded once by the engine, as
+    ``nn_control_slices`` does; each node then takes the min/max over the cells its own box
+    touches (variable windows: ``window.variable_window_extremes``). An axis with no error
+    anywhere has the nodes as its cells; a node with no error on an axis that has some
+    elsewhere takes the one cell above it (sound: it holds the node). ``subdivision`` "auto"
+    is chosen for the largest box. RangeBounds (``exact`` False; provenance {"stats": ...})."""
+    _engine(bound)
+    boxes = np.asarray(boxes, float)
+    n = grid.ndim
+    N = int(np.prod(grid.shape))
+    emax = boxes.reshape(-1, n).max(0)
+    if isinstance(subdivision, str):
+        if subdivision != "auto":
+            raise ValueError(f"cell_subdivision must be an int, one int per axis or 'auto', got {subdivision!r}")
+        subdivision = auto_subdivision(grid, emax[None])
+    sub = tuple(int(v) for v in np.broadcast_to(np.asarray(subdivision), (n,)))
+    if any(v < 1 for v in sub) or not np.allclose(np.broadcast_to(np.asarray(subdivision), (n,)), sub):
+        raise ValueError(f"cell_subdivision must be positive integers, got {subdivision!r}")
+    wrap = tuple(grid.is_periodic(k) and k in tuple(getattr(ctrl, "periodic_inputs", ())) for k in range(n))
+    axes = [cell_axis(grid, k, float(emax[k]), sub[k], wrap[k]) for k in range(n)]
+    lo_edges = [c0 + w * np.arange(nc) if w > 0 else grid.axes[k] for k, (c0, w, nc) in enumerate(axes)]
+    clo = np.stack(np.meshgrid(*lo_edges, indexing="ij"), -1).astype(np.float32)
+    chi = clo + np.array([w for _, w, _ in axes], np.float32)
+    cshape = clo.shape[:-1]
+    if not np.any(emax > 0):  # no error anywhere: the network at the nodes, exactly
+        bl = bh = jnp.asarray(ctrl(jnp.asarray(clo.reshape(-1, n))))
+    else:
+        bl, bh = _bound_in_chunks(bound, ctrl, clo.reshape(-1, n), chi.reshape(-1, n), progress,
+                                  parallel_options=parallel_options)
+    bl, bh = bl.reshape(cshape + (ctrl.m,)), bh.reshape(cshape + (ctrl.m,))
+    states = grid.states(np.float64).reshape(-1, n)
+    node_idx = np.unravel_index(np.arange(N), grid.shape)
+    periodic = tuple(wrap[k] and axes[k][1] > 0 for k in range(n))
+    los, his = [], []
+    for b in boxes:
+        e = b.reshape(N, n)
+        firsts, lasts = [], []
+        for k, (c0, w, nc) in enumerate(axes):
+            if w == 0.0:
+                firsts.append(node_idx[k])
+                lasts.append(node_idx[k])
+            else:
+                f, l1 = _node_cell_windows(states[:, k], c0, w, nc, e[:, k], periodic[k], k)
+                firsts.append(f)
+                lasts.append(l1)
+        lo, hi = variable_window_extremes(bl, bh, firsts, lasts, periodic)
+        los.append(np.clip(lo, np.asarray(u_lo), np.asarray(u_hi)).reshape(grid.shape + (ctrl.m,)))
+        his.append(np.clip(hi, np.asarray(u_lo), np.asarray(u_hi)).reshape(grid.shape + (ctrl.m,)))
+    split = "x".join(map(str, sub))
+    how = (f"{bound.upper()} bound of every grid cell" + (f" (split {split})" if any(v > 1 for v in sub) else "")
+           + ", then min/max over the cells each node's own box touches (conservative)")
+    stats = {"cells_bounded": int(np.prod(cshape)) if np.any(emax > 0) else 0, "cell_subdivision": list(sub),
+             "wrapped_axes": [k for k in range(n) if wrap[k]]}
+    return RangeBounds(jnp.asarray(np.stack(los)), jnp.asarray(np.stack(his)), exact=False, method=how,
+                       provenance={"stats": stats})

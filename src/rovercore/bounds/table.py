@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from ..grid import Grid
 from .range import RangeBounds
-from .window import axis_windows, window_extreme_1d, windowed_bounds
+from .window import axis_windows, variable_window_extremes, windowed_bounds
 
 __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "residue_classes", "interpolant_extreme_estimate",
            "interpolant_extreme_error", "plan_widths", "box_widths", "padded_table", "box_argmin",
@@ -421,8 +421,8 @@ def touched_range_bounds(controller, grid: Grid, ebars, u_lo, u_hi) -> RangeBoun
 
 def _node_windows(table_grid: Grid, grid: Grid, boxes):
     """Per axis, the first and last table node (N,) of the cells each node's own box touches
-    (``boxes`` (N, n)); on a periodic axis shifted by one period (indices into three copies of
-    the table) and the whole period where the box covers it. Raises where a box leaves a
+    (``boxes`` (N, n)); on a periodic axis unwrapped (``variable_window_extremes`` wraps them)
+    and the whole period where the box covers it. Raises where a box leaves a
     non-periodic table axis (the message of ``axis_windows``)."""
     _check_axes(table_grid, grid)
     states = grid.states(np.float64).reshape(-1, grid.ndim)
@@ -435,7 +435,7 @@ def _node_windows(table_grid: Grid, grid: Grid, boxes):
         j_hi = np.maximum(np.ceil((x + e - lo0) / dx - 1e-6).astype(np.int64), j_lo)
         if table_grid.is_periodic(k):
             whole = j_hi - j_lo + 1 >= N
-            j_lo, j_hi = np.where(whole, 0, j_lo) + N, np.where(whole, N - 1, j_hi) + N
+            j_lo, j_hi = np.where(whole, 0, j_lo), np.where(whole, N - 1, j_hi)
         elif j_lo.min() < 0 or j_hi.max() > N - 1:
             bad = (j_lo < 0) | (j_hi > N - 1)
             i = int(np.flatnonzero(bad)[0])
@@ -448,58 +448,21 @@ def _node_windows(table_grid: Grid, grid: Grid, boxes):
     return firsts, lasts
 
 
-@functools.partial(jax.jit, static_argnames=("blocks",))
-def _block_extremes(table, blocks):
-    """min and max of ``table`` (*T, m) over the blocks [j, j + blocks[k]) on every axis k: arrays
-    (T_k - blocks[k] + 1, ..., m) (separable windowed extremes, ``window_extreme_1d``)."""
-    lo, hi = table, table
-    for k, b in enumerate(blocks):
-        lo = window_extreme_1d(lo, b, k, "min")
-        hi = window_extreme_1d(hi, b, k, "max")
-    return lo, hi
-
-
 def touched_node_bounds(controller, grid: Grid, boxes, u_lo, u_hi) -> RangeBounds:
     """``touched_range_bounds`` with every node's own box: ``boxes`` (n_slices, *grid.shape, n).
 
-    Range min/max queries: a window of L nodes on an axis is the union of two blocks of
-    2^floor(log2 L) nodes (one from each end), so the min over a node's window is the min over
-    the 2^n corner blocks of one table of block minima per combination of block sizes (few:
-    the sizes are powers of two), gathered per node. The same bounds as the touched windows of
-    each node's box, without a pass per box; provenance a ``TableProvenance`` of the boxes."""
+    The touched cells' nodes of each node's box (``_node_windows``), by range min/max queries
+    (``window.variable_window_extremes``): the same bounds as the touched windows of each
+    node's box, without a pass per box; provenance a ``TableProvenance`` of the boxes."""
     table_grid = controller.grid
     n = grid.ndim
-    table = controller.table
-    for k in table_grid.periodic_dims:  # three periods: the shifted windows stay inside
-        table = jnp.concatenate([table, table, table], axis=k)
-    m = table.shape[-1]
     N = int(np.prod(grid.shape))
-    corners = np.array(list(itertools.product((0, 1), repeat=n)), bool)
+    periodic = tuple(table_grid.is_periodic(k) for k in range(n))
     los, his = [], []
     for b in np.asarray(boxes, float):
         firsts, lasts = _node_windows(table_grid, grid, b.reshape(N, n))
-        lengths = [l1 - f + 1 for f, l1 in zip(firsts, lasts)]
-        powers = np.stack([np.floor(np.log2(L)).astype(np.int64) for L in lengths], -1)  # (N, n)
-        code = np.zeros(N, np.int64)  # the block sizes' combination as one integer (radix 64)
-        for k in range(n):
-            code = code * 64 + powers[:, k]
-        order = np.argsort(code, kind="stable")
-        bounds = np.flatnonzero(np.diff(code[order])) + 1
-        lo = np.empty((N, m), np.float32)
-        hi = np.empty((N, m), np.float32)
-        for nodes in np.split(order, bounds):
-            blocks = tuple(int(2 ** v) for v in powers[nodes[0]])
-            blo, bhi = (np.asarray(a) for a in _block_extremes(table, blocks))
-            ends = [(firsts[k][nodes], lasts[k][nodes] - blocks[k] + 1) for k in range(n)]
-            vlo = np.full((len(nodes), m), np.inf, np.float32)
-            vhi = np.full((len(nodes), m), -np.inf, np.float32)
-            flo, fhi = blo.reshape(-1, m), bhi.reshape(-1, m)
-            for pick in corners:
-                idx = np.ravel_multi_index(tuple(ends[k][1] if pick[k] else ends[k][0] for k in range(n)),
-                                           blo.shape[:-1])
-                vlo = np.minimum(vlo, flo[idx])
-                vhi = np.maximum(vhi, fhi[idx])
-            lo[nodes], hi[nodes] = vlo, vhi
+        lo, hi = variable_window_extremes(controller.table, controller.table, firsts, lasts, periodic)
+        m = lo.shape[-1]
         los.append(np.clip(lo, np.asarray(u_lo), np.asarray(u_hi)).reshape(grid.shape + (m,)))
         his.append(np.clip(hi, np.asarray(u_lo), np.asarray(u_hi)).reshape(grid.shape + (m,)))
     return RangeBounds(jnp.asarray(np.stack(los)), jnp.asarray(np.stack(his)), exact=False, method=TOUCHED_METHOD,

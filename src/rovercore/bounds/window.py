@@ -12,12 +12,13 @@ periodic wrap; scipy.ndimage.minimum_filter is NumPy-only and has no argmin.
 from __future__ import annotations
 
 import functools
+import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows", "windowed_bounds"]
+__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows", "windowed_bounds", "variable_window_extremes"]
 
 
 def _cum(x, axis, reverse, op):
@@ -148,3 +149,67 @@ def _extremes(lo_table, hi_table, starts, first, lengths, spans, periodic):
             v = jnp.take(v, starts[axis] - first[axis], axis=axis)
         out.append(v)
     return out[0], out[1]
+
+
+@functools.partial(jax.jit, static_argnames=("blocks",))
+def _block_extremes(lo_table, hi_table, blocks):
+    """min of ``lo_table`` and max of ``hi_table`` (*T, m) over the blocks [j, j + blocks[k]) on
+    every axis k: arrays (T_k - blocks[k] + 1, ..., m)."""
+    lo, hi = lo_table, hi_table
+    for k, b in enumerate(blocks):
+        lo = window_extreme_1d(lo, b, k, "min")
+        hi = window_extreme_1d(hi, b, k, "max")
+    return lo, hi
+
+
+def variable_window_extremes(lo_table, hi_table, firsts, lasts, periodic):
+    """Per query, min of ``lo_table`` and max of ``hi_table`` (*T, m) over its own window: the
+    table indices firsts[k][q] .. lasts[k][q] on every axis k (numpy ints (Q,) each).
+
+    Range min/max queries: a window of L >= 1 entries is the union of two blocks of
+    2^floor(log2 L) entries, one from each end, so a query's extreme is the extreme over the
+    2^n corner blocks of one table of block extremes per combination of block sizes (few, and
+    powers of two: the compiled programs are shared), gathered per query. No loop over queries.
+    On a periodic axis (``periodic[k]``) windows may start outside [0, T_k) and wrap (length
+    at most T_k); elsewhere they must lie inside the table. Returns numpy (Q, m) each.
+    """
+    lo_table, hi_table = jnp.asarray(lo_table), jnp.asarray(hi_table)
+    shape = lo_table.shape[:-1]
+    n, m = len(shape), lo_table.shape[-1]
+    firsts = [np.asarray(f, np.int64) for f in firsts]
+    lasts = [np.asarray(l1, np.int64) for l1 in lasts]
+    for k in range(n):
+        if np.any(lasts[k] < firsts[k]):
+            raise ValueError(f"axis {k}: a window ends before it starts")
+        if periodic[k]:
+            if np.any(lasts[k] - firsts[k] + 1 > shape[k]):
+                raise ValueError(f"axis {k}: a periodic window is longer than the period")
+            shift = np.floor_divide(firsts[k], shape[k]) * shape[k]  # start in [0, T_k): two periods hold it
+            firsts[k], lasts[k] = firsts[k] - shift, lasts[k] - shift
+            lo_table = jnp.concatenate([lo_table, lo_table], axis=k)
+            hi_table = jnp.concatenate([hi_table, hi_table], axis=k)
+        elif firsts[k].min() < 0 or lasts[k].max() > shape[k] - 1:
+            raise ValueError(f"axis {k}: a window leaves the table [0, {shape[k] - 1}]")
+    Q = len(firsts[0])
+    powers = np.stack([np.floor(np.log2(l1 - f + 1)).astype(np.int64) for f, l1 in zip(firsts, lasts)], -1)
+    code = np.zeros(Q, np.int64)  # the block sizes' combination as one integer (radix 64)
+    for k in range(n):
+        code = code * 64 + powers[:, k]
+    order = np.argsort(code, kind="stable")
+    groups = np.split(order, np.flatnonzero(np.diff(code[order])) + 1)
+    corners = list(itertools.product((0, 1), repeat=n))
+    lo = np.empty((Q, m), np.float32)
+    hi = np.empty((Q, m), np.float32)
+    for q in groups:
+        blocks = tuple(int(2 ** v) for v in powers[q[0]])
+        blo, bhi = (np.asarray(a) for a in _block_extremes(lo_table, hi_table, blocks))
+        flo, fhi = blo.reshape(-1, m), bhi.reshape(-1, m)
+        ends = [(firsts[k][q], lasts[k][q] - blocks[k] + 1) for k in range(n)]
+        vlo = np.full((len(q), m), np.inf, np.float32)
+        vhi = np.full((len(q), m), -np.inf, np.float32)
+        for pick in corners:
+            idx = np.ravel_multi_index(tuple(ends[k][p] for k, p in enumerate(pick)), blo.shape[:-1])
+            vlo = np.minimum(vlo, flo[idx])
+            vhi = np.maximum(vhi, fhi[idx])
+        lo[q], hi[q] = vlo, vhi
+    return lo, hi

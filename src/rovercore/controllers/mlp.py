@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._util import digest
-from ..bounds.nn_control_set import ENGINES, METHODS, network_range_bounds
+from ..bounds.nn_control_set import ENGINES, METHODS, network_node_bounds, network_range_bounds
 from ..bounds.range import RangeBounds
 from ..grid import Grid
 from .base import Controller, check_control_count
@@ -262,6 +262,17 @@ class MLPController(Controller):
                                     b.cell_subdivision, progress, parallel)
 
     # --------------------------------------------------------------- our format
+    def node_range_bounds(self, grid: Grid, boxes, u_lo, u_hi, *, progress: bool = True,
+                          parallel: dict | None = None) -> RangeBounds | None:
+        """With ``bounds.method == "cells"``: every grid cell bounded once, then the cells each
+        node's own box touches (``bounds.nn_control_set.network_node_bounds``; boxes
+        (n_slices, *grid.shape, n)); None with "box" or "cells+box" (the level boxes then go
+        through ``range_bounds``)."""
+        b = self.bounds
+        if b.method != "cells":
+            return None
+        return network_node_bounds(self, grid, boxes, u_lo, u_hi, b.bound, b.cell_subdivision, progress, parallel)
+
     def save(self, path) -> str:
         """Weights to .npz (numbers only) plus a JSON header in the same archive."""
         path = os.fspath(path)
