@@ -417,10 +417,10 @@ def control_set(controller, error, grid: Grid, times=None, *, dynamics=None, pro
     A state-dependent bound (``rovercore.state_error``) gives every node its own error box:
     the sup of ebar over the node's neighbourhood (``bounds.state_sets.NEIGHBOURHOOD``) and
     the slice's interval (``bounds.state_sets.node_boxes``). A controller with a per-node
-    method (``node_range_bounds``: analytic laws, tables' touched cells) bounds each node's own
-    box; otherwise the boxes are rounded up to ``levels`` levels per component (at most
-    ``max_level_boxes`` distinct boxes: ``quantise_up``), ``range_bounds`` runs once per
-    distinct box over all nodes and each node takes its own box's bounds. Such a set is
+    method (``node_range_bounds``: analytic laws, tables' touched cells, networks' cells)
+    bounds each node's own box; otherwise the boxes are rounded up to ``levels`` levels per
+    component (at most ``max_level_boxes`` distinct boxes: ``quantise_up``), ``range_bounds``
+    runs once per distinct box over all nodes and each node takes its own box's bounds. Such a set is
     labelled conservative (the neighbourhood sup, and the rounding up where it is used), and
     ``built_for`` records a digest of the node boxes (``check_provenance``).
 

@@ -17,9 +17,10 @@ verification grid itself by a max filter over each node's 3^n block, the same nu
 Two ways to bound the controller over them (``control_set`` picks):
 
 * a controller with a per-node method (``Controller.node_range_bounds``: the analytic laws'
-  corners or interval inclusion, a table's touched cells by range min/max queries) takes
-  each node's own box, in one pass;
-* otherwise (networks, a table's exact range, a user's own ``range_bounds``) ``quantise_up``
+  corners or interval inclusion, a table's touched cells and a network's cell bounds by range
+  min/max queries over variable windows) takes each node's own box, in one pass;
+* otherwise (a table's exact range, a network's "box" methods, a user's own
+  ``range_bounds``) ``quantise_up``
   rounds every node's box UP, component by component, to one of a few levels (evenly spaced
   between the smallest and the largest node box of that component), so the nodes share a few
   distinct level boxes: ``range_bounds`` runs once per distinct box over all nodes and each
