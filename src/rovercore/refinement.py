@@ -584,6 +584,8 @@ def _convergence(grids, vals, v_c, coarse: Grid, band_cells: int) -> dict:
     if len(grids) < 3:
         return {"order": None, "note": "needs three grids (two refinement factors)"}
     near = _band_mask(v_c, coarse, max(band_cells, 1), np.zeros(coarse.shape)).reshape(-1)
+    if not near.any():
+        return {"order": None, "note": "the coarse V has no zero level set on the grid (no sign change)"}
     ok = near & np.all(np.isfinite(vals[:3]), axis=0)
     if not ok.any():
         return {"order": None, "note": "no node near the zero level set answered on all three grids"}
