@@ -151,7 +151,7 @@ class SampledDataError:
         base: the perception error bound the controller's samples satisfy: a box
             (``BoxError``, ``GrowingBoxError``, a callable bound(t)) or a state-dependent
             bound (``rovercore.state_error``) whose domain covers the grid's box.
-        dynamics: the ControlAffineDynamics (its control limits are the controls held).
+        dynamics: the ControlAffineDynamics (its control limits bound every held control).
         period: Delta, the longest time between two samples (s), 0 < Delta <= horizon.
         grid: the verification grid (its box is where the answer speaks of states).
         horizon: T (s); forward times are in [0, T].
@@ -163,9 +163,8 @@ class SampledDataError:
     ``at(x, t)`` (JAX) is scale * base(x, t) plus period times the exact max of |f(x, u, d, t)|
     over the control box (with a controller: u = clip(pi(x))) and the disturbance box at x
     itself: a value <= ``sup_box`` over any box holding x (0 outside the grid's box), for
-    consumers that need a pointwise value. The
-    sampled loop itself is simulated with ``base`` and the zero-order hold (the falsifiers'
-    ``controller_period``), not with this bound.
+    consumers that need a pointwise value. The sampled loop itself is simulated with ``base``
+    and the zero-order hold (the falsifiers' ``controller_period``), not with this bound.
     """
 
     base: Any
