@@ -46,7 +46,8 @@ def compare(case: str, shape, repeats: int, fraction: float = 1.0) -> dict:
         steady_rc.append(timed(run_rc)[1])
         steady_hj.append(timed(run_hj)[1])
     v_rc, v_hj = np.asarray(v_rc), np.asarray(v_hj)
-    return {"case": case, "shape": list(shape), "horizon_s": horizon, "steps": int(steps), "load_before": before, "load_after": load(),
+    return {"case": case, "shape": list(shape), "horizon_s": horizon, "steps": int(steps), "load_before": before,
+            "load_after": load(),
             "first_call_s": {"rovercore": first_rc, "hj_reachability": first_hj},
             "steady_s": {"rovercore": min(steady_rc), "hj_reachability": min(steady_hj)},
             "steady_all_s": {"rovercore": steady_rc, "hj_reachability": steady_hj},

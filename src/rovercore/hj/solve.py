@@ -191,7 +191,7 @@ class FixedTerms:
     pre: Any = None
     time_invariant: bool = False
     merged: Any = None
-    """(coeffs, alpha) in the solve's ``MergedLayout``, when it uses one (else None)."""
+    """(coeffs, alpha) in the solve's merged layout (module docstring), when it uses one (else None)."""
 
     @classmethod
     def every_term(cls, coeffs, alpha, max_step) -> "FixedTerms":
@@ -313,10 +313,10 @@ def _merged_layout(settings: SolverSettings, grid: Grid, ham: Hamiltonian, fixed
 
     Only for time-invariant terms (they are converted once) on 3 or more axes without the
     limiter, where the last axis's remainder costs more than the widening (not when its
-    length is a multiple of 8, say), and only where every coefficient is a node array (trailing shape the grid's,
-    not also readable as (*grid, k) on a cubic grid) or a single number, and the
-    Hamiltonian returns H at every node of the merged arrays: anything else keeps the
-    grid's layout, which is always right.
+    length is a multiple of 8, say), and only where every coefficient is a node array
+    (trailing shape the grid's, not also readable as (*grid, k) on a cubic grid) or a single
+    number, and the Hamiltonian returns H at every node of the merged arrays: anything else
+    keeps the grid's layout, which is always right.
     """
     if settings.layout != "auto" or grid.ndim < 3 or settings.max_principle or fixed is None \
             or not fixed.time_invariant:
