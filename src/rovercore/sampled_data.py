@@ -33,6 +33,7 @@ from .dynamics import ControlAffineDynamics
 from .grid import Grid
 from .interval import UnsupportedPrimitive, interval_bounds
 from .perception import as_error, describe_error, error_bound, error_inf, error_sup
+from .state_error import uncovered_axis
 
 __all__ = ["SampledDataError", "check_period", "label", "MODEL"]
 
@@ -209,14 +210,11 @@ class SampledDataError:
         if getattr(base, "state_dependent", False):
             if base.n != n:
                 raise ValueError(f"SampledDataError: the base bound has {base.n} state components, the grid {n}")
-            dlo, dhi = (np.asarray(v, float) for v in base.domain)
-            glo, ghi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
-            tol = 1e-6 * (1.0 + np.maximum(np.abs(glo), np.abs(ghi)))
-            bad = np.flatnonzero((dlo > glo + tol) | (dhi < ghi - tol))
-            if bad.size:
-                i = int(bad[0])
-                raise ValueError(f"SampledDataError: the base bound's domain [{dlo[i]:.6g}, {dhi[i]:.6g}] on axis {i} "
-                                 f"does not cover the grid's [{glo[i]:.6g}, {ghi[i]:.6g}], where the samples lie; "
+            bad = uncovered_axis(base, grid)
+            if bad is not None:
+                i, a, b, g0, g1 = bad
+                raise ValueError(f"SampledDataError: the base bound's domain [{a:.6g}, {b:.6g}] on axis {i} "
+                                 f"does not cover the grid's [{g0:.6g}, {g1:.6g}], where the samples lie; "
                                  "give the bound on a domain that covers the grid")
         else:
             error_bound(base, 0.0, n)  # validates shape, finiteness and sign

@@ -47,11 +47,24 @@ import numpy as np
 from .grid import Grid
 from .interval import UnsupportedPrimitive, depends_on_time, interval_bounds
 
-__all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent"]
+__all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent", "uncovered_axis"]
 
 # the global sup / inf of a function bound subdivide its domain into at most this many boxes
 # (the enclosure of a small box is tighter: the dependency problem shrinks with the width)
 _GLOBAL_CELLS = 4096
+
+
+def uncovered_axis(error, grid: Grid):
+    """The first axis on which the bound's domain does not cover the grid's box (up to float
+    round-off), as (axis, domain lo, domain hi, grid lo, grid hi), or None when it covers it."""
+    dlo, dhi = (np.asarray(v, float) for v in error.domain)
+    glo, ghi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
+    tol = 1e-6 * (1.0 + np.maximum(np.abs(glo), np.abs(ghi)))
+    bad = np.flatnonzero((dlo > glo + tol) | (dhi < ghi - tol))
+    if not bad.size:
+        return None
+    i = int(bad[0])
+    return i, dlo[i], dhi[i], glo[i], ghi[i]
 
 
 def is_state_dependent(error) -> bool:

@@ -38,7 +38,7 @@ from scipy import ndimage
 
 from .._util import digest
 from ..grid import Grid
-from ..state_error import GridError
+from ..state_error import GridError, uncovered_axis
 
 __all__ = ["node_neighbourhoods", "node_boxes", "quantise_up", "QuantisedBoxes", "StateProvenance",
            "box_chunks", "gather", "NEIGHBOURHOOD", "STATE_LEVELS", "MAX_LEVEL_BOXES"]
@@ -95,17 +95,15 @@ def _wrapped_pieces(grid: Grid, lo, hi):
 
 
 def _check_domain(error, grid: Grid) -> None:
-    dlo, dhi = (np.asarray(v, float) for v in error.domain)
+    dlo = np.asarray(error.domain[0], float)
     if dlo.shape != (grid.ndim,):
         raise ValueError(f"the state-dependent error bound has {dlo.shape[0]} state components, the grid "
                          f"{grid.ndim} axes: give one half-width per state component")
-    glo, ghi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
-    tol = 1e-6 * (1.0 + np.maximum(np.abs(glo), np.abs(ghi)))
-    bad = np.flatnonzero((dlo > glo + tol) | (dhi < ghi - tol))
-    if bad.size:
-        i = int(bad[0])
-        raise ValueError(f"the state-dependent error bound's domain [{dlo[i]:.6g}, {dhi[i]:.6g}] on axis {i} does not "
-                         f"cover the verification grid's [{glo[i]:.6g}, {ghi[i]:.6g}]: every node's neighbourhood "
+    bad = uncovered_axis(error, grid)
+    if bad is not None:
+        i, a, b, g0, g1 = bad
+        raise ValueError(f"the state-dependent error bound's domain [{a:.6g}, {b:.6g}] on axis {i} does not "
+                         f"cover the verification grid's [{g0:.6g}, {g1:.6g}]: every node's neighbourhood "
                          f"({NEIGHBOURHOOD}) must lie in it; give the bound on a domain that covers the grid")
 
 
