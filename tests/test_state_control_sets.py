@@ -385,3 +385,67 @@ def test_public_names():
     assert rc.StateDependentError is StateDependentError and rc.GridError is GridError
     assert rc.RegionError is RegionError
     assert {"StateDependentError", "GridError", "RegionError"} <= set(rc.__all__)
+
+
+# ------------------------------------------------------------ periodic axes
+def test_bounds_whose_at_disagrees_with_the_wrapping_are_refused_on_a_periodic_axis():
+    """The control sets wrap neighbourhoods into the period; falsifiers call at() unwrapped.
+    A RegionError splitting the periodic component, a domain wider than the period and a
+    GridError periodic with another period are refused (naming the fix); the bounds whose
+    at() agrees (exactly the period, a GridError on the same period) pass."""
+    g = GRID  # periodic on axis 1, [-pi, pi]
+    bad = {
+        "partitions state component 1": RegionError([1], [[0.0]], [[0.1, 0.0], [0.1, 2.0]]),
+        "reaches beyond the verification grid's period": StateDependentError(
+            lambda s, t: jnp.array([0.05, 0.02 + 0.01 * s[1] ** 2]), [-1.0, -4.0], [1.0, 4.0]),
+        "same lo and hi": GridError(rc.Grid([-1.0, -4.0], [1.0, 4.0], [9, 10], periodic_dims=1),
+                                    np.full((9, 10, 2), 0.1)),
+        "partitions state component 1 ": RegionError([0, 1], [[0.0], [1.0]], np.full((2, 2, 2), 0.1)),
+    }
+    for msg, err in bad.items():
+        with pytest.raises(ValueError, match=msg.strip()):
+            node_boxes(err, g, [0.0])
+        with pytest.raises(ValueError, match=msg.strip()):
+            control_set(rc.AnalyticController(lambda xh: xh[:1]), err, g, progress=False)
+    for err in _bounds().values():  # exactly the period, the same periodic grid, a non-periodic split
+        assert np.all(np.isfinite(node_boxes(err, g, [0.0])))
+    # a non-periodic grid with the same boxes takes every one of them (nothing wraps there)
+    flat = rc.Grid([-1.0, -4.0], [1.0, 4.0], [9, 10])
+    for err in list(bad.values())[:2]:
+        assert np.all(np.isfinite(node_boxes(err, flat, [0.0])))
+
+
+def test_accepted_bounds_read_at_an_unwrapped_state_no_more_than_at_the_wrapped_one():
+    """What makes the accepted bounds sound for a falsifier integrating unwrapped angles: at()
+    beyond the period is either the wrapped state's value (a GridError on the same periodic
+    grid, a RegionError not splitting the angle) or 0 (a function bound on exactly the period),
+    never more; checked at random states 1 to 3 periods away."""
+    g, rng = GRID, np.random.default_rng(11)
+    xs = np.stack([rng.uniform(-1, 1, 400), rng.uniform(-np.pi, np.pi, 400)], 1)
+    shift = np.zeros_like(xs)
+    shift[:, 1] = 2 * np.pi * rng.choice([-3, -2, -1, 1, 2, 3], 400)
+    for name, err in _bounds().items():
+        f = jax.jit(jax.vmap(lambda s: err.at(s, 0.0)))
+        here = np.asarray(f(jnp.asarray(xs, jnp.float32)))
+        away = np.asarray(f(jnp.asarray(xs + shift, jnp.float32)))
+        assert np.all(away <= here + 1e-5), name
+        if name != "function":
+            np.testing.assert_allclose(away, here, rtol=1e-4, atol=1e-5, err_msg=name)
+
+
+def test_exact_table_range_names_the_rounded_up_level_box_and_the_fixes():
+    """range='exact' bounds each level box at every node: a table whose margin holds each
+    node's own box but not the largest level box is refused, saying so, and range='touched'
+    (each node's own box) passes."""
+    g = rc.Grid([-1.0], [1.0], [41])
+    x = g.axes[0]
+    err = GridError(g, (0.01 + 0.5 * np.exp(-(x / 0.2) ** 2))[:, None])  # 0.51 at the centre, 0.01 at the edges
+    tg = rc.Grid([-1.2], [1.2], [49])
+    dyn = rc.ControlAffineDynamics(lambda s, t: 0.0 * s, lambda s, t: jnp.eye(1), [-1.0], [1.0])
+    with pytest.raises(ValueError, match="rounded-up level boxes") as info:
+        control_set(rc.TabulatedController(tg, -tg.axes[0]).with_bounds(range="exact"), err, g, dynamics=dyn,
+                    progress=False)
+    assert "range='touched'" in str(info.value) and "not the node's own error box" in str(info.value)
+    cs = control_set(rc.TabulatedController(tg, -tg.axes[0]).with_bounds(range="touched"), err, g, dynamics=dyn,
+                     progress=False)
+    assert np.all(np.isfinite(np.asarray(cs.lo)))

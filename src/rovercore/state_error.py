@@ -47,7 +47,8 @@ import numpy as np
 from .grid import Grid
 from .interval import UnsupportedPrimitive, depends_on_time, interval_bounds
 
-__all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent", "uncovered_axis"]
+__all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent", "uncovered_axis",
+           "periodic_conflict"]
 
 # the global sup / inf of a function bound subdivide its domain into at most this many boxes
 # (the enclosure of a small box is tighter: the dependency problem shrinks with the width)
@@ -65,6 +66,49 @@ def uncovered_axis(error, grid: Grid):
         return None
     i = int(bad[0])
     return i, dlo[i], dhi[i], glo[i], ghi[i]
+
+
+def periodic_conflict(error, grid: Grid):
+    """Why ``at`` of a state-dependent bound disagrees with the grid's wrapping, or None.
+
+    The control sets wrap every node neighbourhood into the grid's period on a periodic axis
+    before bounding ebar; the falsifiers and the replay call ``at`` at unwrapped states (an
+    angle past the seam). The two agree only if ebar beyond the period is what the wrapped
+    state reads, or is 0 (admissible everywhere, so a falsifier using it stays sound):
+
+    * a ``RegionError`` must not partition a periodic component (``at`` reads the bins of the
+      unwrapped value);
+    * a ``GridError`` whose own grid is periodic on the axis must have the same lo and hi
+      there (its ``at`` wraps into its own period); otherwise, like any other bound, its
+      domain must not reach beyond the grid's period on that axis (``at`` is 0 outside it).
+
+    Returns a message naming the axis and the fix, or None when they agree.
+    """
+    for i in grid.periodic_dims:
+        g0, g1 = float(grid.lo[i]), float(grid.hi[i])
+        tol = 1e-6 * (1.0 + max(abs(g0), abs(g1)))
+        if isinstance(error, RegionError):
+            if i in error.components:
+                return (f"the RegionError partitions state component {i}, which is periodic on the verification "
+                        f"grid ([{g0:.6g}, {g1:.6g}]): its at() reads the bin of the unwrapped value (an angle "
+                        "past the seam) while the control sets wrap it, so falsifiers and the replay would use "
+                        "another region's box; partition only non-periodic components, or give the bound as a "
+                        "GridError on a grid periodic on that axis with the same lo and hi")
+            continue
+        if isinstance(error, GridError) and error.grid.is_periodic(i):
+            a0, a1 = float(error.grid.lo[i]), float(error.grid.hi[i])
+            if abs(a0 - g0) > tol or abs(a1 - g1) > tol:
+                return (f"the GridError's grid is periodic on axis {i} with period [{a0:.6g}, {a1:.6g}], the "
+                        f"verification grid's is [{g0:.6g}, {g1:.6g}]: they wrap states differently; give the "
+                        "GridError on a grid with the same lo and hi on that axis")
+            continue
+        dlo, dhi = (np.asarray(v, float) for v in error.domain)
+        if dlo[i] < g0 - tol or dhi[i] > g1 + tol:
+            return (f"the state-dependent error bound's domain [{dlo[i]:.6g}, {dhi[i]:.6g}] on axis {i} reaches "
+                    f"beyond the verification grid's period [{g0:.6g}, {g1:.6g}] (a periodic axis): its at() "
+                    "at an unwrapped state there need not equal its value at the wrapped state the control sets "
+                    "use; give the bound on exactly the period on that axis (at() is then 0 beyond it)")
+    return None
 
 
 def is_state_dependent(error) -> bool:
@@ -128,6 +172,10 @@ class StateDependentError:
     are its interval inclusion over the box and the time interval, sound but not tight.
     ``scale`` is traced (sweeps do not recompile). Checked at construction: the right shape,
     finite and >= 0 at the domain's centre and corners and 256 random states.
+
+    On a periodic axis of a verification grid the domain must be exactly the grid's period
+    there (``at`` is 0 beyond it; a wider domain is refused by ``periodic_conflict``: ``at``
+    at an unwrapped angle need not equal the wrapped state's value the control sets use).
     """
 
     fn: Callable = field(metadata=dict(static=True))
@@ -267,7 +315,9 @@ class GridError:
     the forward times ``times`` (s, increasing). Between nodes: multilinear in x (so the sup
     and inf over a box are the max and min over the nodes of the cells it touches, exactly),
     linear in t between times, held before the first and after the last. A periodic axis of
-    the grid wraps."""
+    the grid wraps (``at`` too). On a periodic axis of a verification grid the bound's grid
+    must be periodic with the same lo and hi there, or, non-periodic, not reach beyond the
+    period (``periodic_conflict``)."""
 
     grid: Grid = field(metadata=dict(static=True))
     values: Any
@@ -446,7 +496,9 @@ class RegionError:
     arrays of interior edges (the first and last bins are unbounded); ``boxes`` of shape
     (len(edges[0]) + 1, ..., len(edges[k-1]) + 1, n): the half-widths in each region.
     ``guarantees`` optional JSON text per region (from ``ErrorSamples.calibrated``).
-    Time-invariant.
+    Time-invariant. ``at`` does not wrap angles, so the partition must not split a component
+    that is periodic on the verification grid (refused by ``periodic_conflict``; use a
+    ``GridError`` on a grid periodic on that axis instead).
     """
 
     components: tuple = field(metadata=dict(static=True))

@@ -522,8 +522,21 @@ def _gathered(controller, grid: Grid, quant, m, u_lo, u_hi, progress, parallel):
     out_hi = np.empty((index.shape[0], N, m), np.float32)
     parts, methods = [], []
     for k0, k1 in box_chunks(quant.count, N, m):
-        rb = _checked_range_bounds(controller, grid, quant.boxes[k0:k1].astype(float), u_lo, u_hi, m, progress,
-                                   parallel)
+        try:
+            rb = _checked_range_bounds(controller, grid, quant.boxes[k0:k1].astype(float), u_lo, u_hi, m, progress,
+                                       parallel)
+        except ValueError as exc:
+            if "leaves the table" not in str(exc):
+                raise
+            # the half-width a table names is a shared level box, not the node's own: say so
+            top = ", ".join(f"{v:.6g}" for v in np.asarray(quant.boxes, float).max(0))
+            raise ValueError(
+                f"{exc}. That half-width is not the node's own error box but one of the {quant.count} rounded-up "
+                "level boxes the state-dependent bound's node boxes share (bounds.state_sets.quantise_up): "
+                "range_bounds evaluates every level box at every node, so the table must hold the largest level "
+                f"box (half-widths {top}) around every node of the verification grid. Tabulate the controller "
+                "with that margin, or bound it with range='touched' (controller.with_bounds(range='touched')), "
+                "which takes each node's own box") from exc
         gather(index, k0, np.asarray(rb.lo, np.float32).reshape(k1 - k0, N, m),
                np.asarray(rb.hi, np.float32).reshape(k1 - k0, N, m), out_lo, out_hi)
         parts.append((k0, rb.provenance))

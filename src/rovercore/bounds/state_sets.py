@@ -38,7 +38,7 @@ from scipy import ndimage
 
 from .._util import digest
 from ..grid import Grid
-from ..state_error import GridError, uncovered_axis
+from ..state_error import GridError, periodic_conflict, uncovered_axis
 
 __all__ = ["node_neighbourhoods", "node_boxes", "quantise_up", "QuantisedBoxes", "StateProvenance",
            "box_chunks", "gather", "NEIGHBOURHOOD", "STATE_LEVELS", "MAX_LEVEL_BOXES"]
@@ -105,6 +105,9 @@ def _check_domain(error, grid: Grid) -> None:
         raise ValueError(f"the state-dependent error bound's domain [{a:.6g}, {b:.6g}] on axis {i} does not "
                          f"cover the verification grid's [{g0:.6g}, {g1:.6g}]: every node's neighbourhood "
                          f"({NEIGHBOURHOOD}) must lie in it; give the bound on a domain that covers the grid")
+    why = periodic_conflict(error, grid)
+    if why is not None:
+        raise ValueError(why)
 
 
 def _up32(v) -> np.ndarray:
@@ -149,7 +152,8 @@ def node_boxes(error, grid: Grid, times) -> np.ndarray:
         slice (a read-only view).
 
     The neighbourhood is ``NEIGHBOURHOOD``. ValueError when the bound's domain does not cover
-    the grid or its component count differs from the grid's.
+    the grid, its component count differs from the grid's, or its ``at`` disagrees with the
+    wrapping on a periodic axis (``state_error.periodic_conflict``).
     """
     times = np.atleast_1d(np.asarray(times, float))
     _check_domain(error, grid)
