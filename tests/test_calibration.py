@@ -186,6 +186,16 @@ def test_regions_with_too_few_samples_fall_back_or_refuse():
     assert g["regions"][0]["state_bounds"] == {"p": ["-inf", -6.0]}
     assert "not conditional on this region" in g["regions"][0]["statement"]
     assert "distribution the samples came from" in g["statement"]
+    # PAC: the union bound counts only the regions with their own box (the fallback one carries
+    # the global box's event, counted once)
+    delta = 0.05
+    gp = json.loads(s.calibrated(0.1, delta, regions=((0,), [EDGES])).guarantee)
+    own = sum(r["source"] == "region" for r in gp["regions"])
+    assert 0 < own < len(gp["regions"])
+    assert f"all {own} regions calibrated on their own samples at once with probability >= {1 - own * delta:g}" \
+        in gp["statement"]
+    assert f"fallback region(s) as well, >= {1 - (own + 1) * delta:g}" in gp["statement"]
+    assert f"all {len(gp['regions'])} regions" not in gp["statement"]
     # every region's own box is its rank's sample per component (componentwise box), rounded
     # up to float32: at least rank k of the region's n samples inside
     idx = _region_of(x[:, 0])

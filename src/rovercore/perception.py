@@ -476,7 +476,8 @@ class ErrorSamples:
             "partition": {"components": list(comps), "edges": [list(e) for e in edges], "state_names": list(names),
                           "rule": "a state on an edge belongs to the bin above it; the outer bins are unbounded"},
             "fallback": fallback, "regions": listing, "global": global_g,
-            "statement": _region_statement(a, delta, int(np.prod(shape))),
+            "statement": _region_statement(a, delta, sum(e["source"] == "region" for e in listing),
+                                           sum(e["source"] != "region" for e in listing)),
         }
         return RegionError(comps, edges, boxes, guarantee=json.dumps(guarantee, sort_keys=True))
 
@@ -576,7 +577,10 @@ def _statement(alpha: float, delta, joint: bool, n: int, region: bool = False) -
             "nothing about conditions the data did not cover.")
 
 
-def _region_statement(alpha: float, delta, n_regions: int) -> str:
+def _region_statement(alpha: float, delta, n_own: int, n_fallback: int = 0) -> str:
+    """The guarantee of a per-region calibration: ``n_own`` regions calibrated on their own
+    samples, ``n_fallback`` carrying the global box (the union bound counts only the former,
+    plus the global box's one event when any region falls back)."""
     if delta is None:
         per = (f"in each region calibrated on its own samples, a new error at a true state in that region lies in the "
                f"region's box with probability >= {1 - alpha:g} (split conformal per region, marginally over the "
@@ -584,7 +588,11 @@ def _region_statement(alpha: float, delta, n_regions: int) -> str:
     else:
         per = (f"in each region calibrated on its own samples, with probability >= {1 - delta:g} over the calibration "
                f"set the region's box covers at least {1 - alpha:g} of the errors at true states in that region; "
-               f"all {n_regions} regions at once with probability >= {max(0.0, 1 - n_regions * delta):g} (union bound)")
+               + (f"all {n_own} regions calibrated on their own samples at once with probability >= "
+                  f"{max(0.0, 1 - n_own * delta):g} (union bound over those {n_own})" if n_own else
+                  "no region has enough samples for its own box")
+               + (f"; with the global box of the {n_fallback} fallback region(s) as well, >= "
+                  f"{max(0.0, 1 - (n_own + 1) * delta):g}" if n_fallback else ""))
     return ("Per region of the true state: " + per + ". A region marked 'global fallback' carries the global box and "
             "its marginal guarantee instead. This is a statement about errors drawn exchangeably from the "
             "distribution the samples came from, with the true state distributed as in the data; it says nothing "
