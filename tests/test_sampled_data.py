@@ -112,7 +112,7 @@ def test_label_and_problem(scalar):
     assert cont.problem["controller_period"] is None
 
 
-@pytest.mark.parametrize("bad", [0.0, -0.1, float("nan"), float("inf"), 0.6, True, "fast"])
+@pytest.mark.parametrize("bad", [0.0, -0.1, float("nan"), float("inf"), 0.6, True, "fast", "0.05", [0.05]])
 def test_bad_period(bad):
     dyn, ctrl, fail = _loop()
     with pytest.raises(ValueError, match="controller_period"):

@@ -191,7 +191,7 @@ def test_value_guided_reads_the_period_from_the_verification():
     assert rc.rollout.confirm(r, dyn, ctrl, err, fail, dt=0.01).confirmed is not None
 
 
-@pytest.mark.parametrize("bad", [0.0, -0.1, float("nan"), float("inf"), "fast"])
+@pytest.mark.parametrize("bad", [0.0, -0.1, float("nan"), float("inf"), "fast", "0.05", True, [0.05]])
 def test_bad_controller_periods_are_refused(bad):
     dyn, ctrl, fail = sampled_scalar()
     err = rc.BoxError([E_S])
@@ -209,3 +209,7 @@ def test_bad_controller_periods_are_refused(bad):
         with pytest.raises(ValueError, match="controller_period"):
             call()
     assert check_controller_period(None) is None and check_controller_period(0.05) == 0.05
+    # numbers of any real type are periods; the sampled-data bound takes the same check
+    assert check_controller_period(np.float32(0.25)) == 0.25 and check_controller_period(np.asarray(1)) == 1.0
+    from rovercore.sampled_data import check_period
+    assert check_period(np.float64(0.05), T_S) == 0.05

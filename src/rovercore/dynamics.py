@@ -121,14 +121,19 @@ def admissible_bounds(error, schedule: PieceSchedule, n: int) -> np.ndarray:
 
 def check_controller_period(controller_period) -> float | None:
     """``controller_period`` (s) as a float, None for the continuous loop; a ValueError
-    unless it is None or finite and > 0."""
+    unless it is None or a real number (a Python or NumPy scalar, or a 0-d array; not a bool
+    or a string), finite and > 0."""
     if controller_period is None:
         return None
-    try:
-        p = float(controller_period)
-    except (TypeError, ValueError):
-        raise ValueError(f"controller_period must be None (the continuous loop) or a period in s, got "
-                         f"{controller_period!r}") from None
+    p = controller_period
+    dt = getattr(p, "dtype", None)
+    number = (isinstance(p, (int, float, np.integer, np.floating)) if dt is None else
+              (np.ndim(p) == 0 and (np.issubdtype(dt, np.integer) or np.issubdtype(dt, np.floating))))
+    if isinstance(p, (bool, np.bool_)) or not number:
+        raise ValueError(f"controller_period must be None (the continuous loop) or a period in s as a number "
+                         f"(e.g. 0.05 for a 20 Hz camera), got {controller_period!r} of type "
+                         f"{type(controller_period).__name__}")
+    p = float(p)
     if not np.isfinite(p) or p <= 0:
         raise ValueError(f"controller_period must be finite and > 0 s (the controller's sampling period), got "
                          f"{controller_period!r}; pass None for the continuous loop")

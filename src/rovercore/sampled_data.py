@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .dynamics import ControlAffineDynamics
+from .dynamics import ControlAffineDynamics, check_controller_period
 from .grid import Grid
 from .interval import UnsupportedPrimitive, interval_bounds
 from .perception import as_error, describe_error, error_bound, error_inf, error_sup
@@ -52,15 +52,10 @@ _TABLE_CELLS = 1024
 
 def check_period(period, horizon) -> float:
     """The controller period Delta (s) as a float: finite, > 0 and at most the horizon T (s)."""
-    if isinstance(period, bool):
-        raise ValueError(f"controller_period must be a time in s (e.g. 0.05 for a 20 Hz camera), got {period!r}")
-    try:
-        d = float(period)
-    except (TypeError, ValueError):
-        raise ValueError(f"controller_period must be a time in s (e.g. 0.05 for a 20 Hz camera), got {period!r}")
-    if not np.isfinite(d) or d <= 0:
-        raise ValueError(f"controller_period must be a positive, finite time in s (the sampling period of the "
-                         f"controller's estimate, e.g. 0.05 for 20 Hz), got {period}; give None for a continuous loop")
+    if period is None:
+        raise ValueError("controller_period must be a time in s (e.g. 0.05 for a 20 Hz camera), got None; a "
+                         "sampled-data bound needs the controller's sampling period")
+    d = check_controller_period(period)  # a real number, finite and > 0 (the one check the falsifiers use)
     if d > float(horizon) * (1.0 + 1e-9):
         raise ValueError(f"controller_period {d} s is longer than the horizon {horizon} s: the controller would "
                          "sample once and hold that control for the whole run; give a period <= the horizon (or a "
