@@ -245,25 +245,59 @@ def _air3d_like(params=None):
         disturbance="min")
 
 
+@pytest.mark.parametrize("upwind, shape, periodic", [
+    (u, sh, per) for u in ("first_order", "eno2", "weno3", "weno5") for sh, per in (((13, 11, 13), (2,)),
+                                                                                 ((11, 13, 13), (0, 1)))]
+    + [("weno5", (7, 6, 5, 13), (3,))])
+def test_merged_stage_is_the_grid_stage(upwind, shape, periodic):
+    """One stage's dV/dt in the merged layout against the per-axis layout, for every scheme,
+    periodic axes anywhere, 3 and 4 axes, failure ghosts on faces of every kind of axis, and
+    rough data (so that every stencil branch and weight matters)."""
+    from rovercore.hj.solve import (FailureBoundary, FixedTerms, _alpha, _dvdt, _dvdt_merged, _held_faces,
+                                    _max_step, _merge_terms, _merged_layout)
+
+    nd = len(shape)
+    g = rc.Grid([-4.0, -3.0, -np.pi, -2.0][:nd], [4.0, 3.0, np.pi, 2.0][:nd], shape, periodic_dims=periodic)
+    dyn = _air3d_like() if nd == 3 else _four_axes()
+    ham = dyn.hamiltonian(nd)
+    s = rc.SolverSettings(upwind=upwind)
+    x = g.coordinates()
+    c = ham.coefficients(jnp.float32(0), x, ham.params, None if ham.precompute is None else
+                         ham.precompute(x, ham.params))
+    a = _alpha(s, ham, c)
+    lay = _merged_layout(s, g, ham, FixedTerms.every_term(c, a, _max_step(g, a, s.cfl)))
+    assert lay is not None  # the test exercises the merged path
+    rng = np.random.default_rng(len(shape) + len(periodic))
+    v = jnp.asarray(np.hypot(x[0], x[1]) - 1.5 + 0.3 * rng.standard_normal(shape), jnp.float32)
+    mask = np.zeros(shape, bool)
+    mask[0], mask[:, -1], mask[..., 0] = True, True, True
+    faces = _held_faces(g, FailureBoundary(jnp.asarray(mask), jnp.float32(-1.0)))
+    for restrict in (False, True):
+        ours = lay.to_grid(_dvdt_merged(s, g, lay, ham, *_merge_terms(lay, g, c, a), lay.to_state(v), -1.0, restrict,
+                                        faces))
+        ref = _dvdt(s, g, ham, c, a, v, -1.0, restrict, faces)
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(ref), rtol=1e-5, atol=1e-5 * float(jnp.abs(ref).max()))
+    assert np.allclose(np.asarray(lay.to_grid(lay.to_state(v))), np.asarray(v), rtol=0, atol=0)
+
+
+def _four_axes():
+    base = _air3d_like()
+    return rc.ControlAffineDynamics(
+        lambda x, t: jnp.concatenate([base.f0(x[:3], t), jnp.array([jnp.sin(x[3]) + 0.3 * x[0]])]),
+        lambda x, t: jnp.concatenate([base.G(x[:3], t), jnp.zeros((1, 1))]), [-1.0], [1.0])
+
+
 @pytest.mark.parametrize("accuracy, shape, periodic, mode", [
-    ("low", (13, 11, 13), (2,), "brt"), ("medium", (13, 11, 13), (2,), "brt"), ("high", (13, 11, 13), (2,), "brt"),
-    ("very_high", (13, 11, 13), (2,), "brt"), ("very_high", (11, 13, 13), (0, 1), "brs"),
-    ("very_high", (7, 6, 5, 13), (3,), "brt")])
+    ("very_high", (13, 11, 13), (2,), "brt"), ("medium", (11, 13, 13), (0, 1), "brs")])
 def test_merged_layout_gives_the_grid_layouts_answer(accuracy, shape, periodic, mode):
-    """Every scheme, periodic axes anywhere, BRS/BRT, 3 and 4 axes, obstacle and failure
-    ghosts: the merged layout (chosen automatically) reproduces the per-axis layout."""
+    """Whole solves (the loop, saved slices, obstacle, failure ghosts, BRT and BRS): the merged
+    layout (chosen automatically) reproduces the per-axis layout."""
     from rovercore.hj.solve import FailureBoundary, FixedTerms, _alpha, _max_step, _merged_layout
 
     nd = len(shape)
     lo = [-4.0, -3.0, -np.pi, -2.0][:nd]
     hi = [4.0, 3.0, np.pi, 2.0][:nd]
-    if nd == 4:  # a fourth, uncoupled axis with its own drift
-        base = _air3d_like()
-        dyn = rc.ControlAffineDynamics(
-            lambda x, t: jnp.concatenate([base.f0(x[:3], t), jnp.array([jnp.sin(x[3]) + 0.3 * x[0]])]),
-            lambda x, t: jnp.concatenate([base.G(x[:3], t), jnp.zeros((1, 1))]), [-1.0], [1.0])
-    else:
-        dyn = _air3d_like()
+    dyn = _air3d_like() if nd == 3 else _four_axes()
     g = rc.Grid(lo, hi, shape, periodic_dims=periodic)
     xs = g.states()
     l = np.hypot(xs[..., 0], xs[..., 1]) - 1.5
