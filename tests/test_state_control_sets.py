@@ -15,6 +15,7 @@ import rovercore as rc
 from rovercore.bounds.control_set import check_provenance, control_set
 from rovercore.bounds.range import interval_range_bounds
 from rovercore.bounds.state_sets import STATE_LEVELS, node_boxes, node_neighbourhoods, quantise_up
+from rovercore.sampled_data import SampledDataError
 from rovercore.state_error import GridError, RegionError, StateDependentError
 
 
@@ -407,6 +408,11 @@ def test_bounds_whose_at_disagrees_with_the_wrapping_are_refused_on_a_periodic_a
             node_boxes(err, g, [0.0])
         with pytest.raises(ValueError, match=msg.strip()):
             control_set(rc.AnalyticController(lambda xh: xh[:1]), err, g, progress=False)
+    # a sampled-data bound takes the wrapping of its base: the base is checked too
+    dyn = rc.ControlAffineDynamics(lambda s, t: jnp.stack([s[1], 0.0 * s[0]]), lambda s, t: jnp.array([[0.0], [1.0]]),
+                                   [-1.0], [1.0])
+    with pytest.raises(ValueError, match="partitions state component 1"):
+        node_boxes(SampledDataError(list(bad.values())[0], dyn, 0.05, g, 1.0), g, [0.0])
     for err in _bounds().values():  # exactly the period, the same periodic grid, a non-periodic split
         assert np.all(np.isfinite(node_boxes(err, g, [0.0])))
     # a non-periodic grid with the same boxes takes every one of them (nothing wraps there)

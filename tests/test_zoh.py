@@ -13,6 +13,7 @@ import rovercore as rc
 from rovercore import falsify
 from rovercore.dynamics import check_controller_period, loop_pieces
 from rovercore.replay import replay
+from rovercore.sampled_data import check_period
 from rovercore.state_error import StateDependentError
 
 # a pendulum-like loop outside the case studies: x1' = x2, x2' = u - 0.8 sin(x1) + 0.3 cos(t) (a time-varying drift),
@@ -211,5 +212,4 @@ def test_bad_controller_periods_are_refused(bad):
     assert check_controller_period(None) is None and check_controller_period(0.05) == 0.05
     # numbers of any real type are periods; the sampled-data bound takes the same check
     assert check_controller_period(np.float32(0.25)) == 0.25 and check_controller_period(np.asarray(1)) == 1.0
-    from rovercore.sampled_data import check_period
     assert check_period(np.float64(0.05), T_S) == 0.05

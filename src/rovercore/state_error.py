@@ -82,8 +82,15 @@ def periodic_conflict(error, grid: Grid):
       there (its ``at`` wraps into its own period); otherwise, like any other bound, its
       domain must not reach beyond the grid's period on that axis (``at`` is 0 outside it).
 
+    A bound built on another (a sampled-data bound's ``base``) is checked on that one too.
+
     Returns a message naming the axis and the fix, or None when they agree.
     """
+    base = getattr(error, "base", None)
+    if is_state_dependent(base):
+        why = periodic_conflict(base, grid)
+        if why is not None:
+            return why
     for i in grid.periodic_dims:
         g0, g1 = float(grid.lo[i]), float(grid.hi[i])
         tol = 1e-6 * (1.0 + max(abs(g0), abs(g1)))
