@@ -123,3 +123,17 @@ def test_box_consumers_get_the_global_box():
 def test_bad_bounds_are_refused(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_grid_error_counts_the_sliver_a_snapped_edge_may_enter():
+    """A box edge 5e-7 of a cell before a node is snapped onto it; the value there (steep data:
+    1e6 at the node before) is 0.5 under the rule, and the sup must not miss it (nor the inf
+    the dip of the mirrored data)."""
+    g = Grid([0.0], [4.0], [5])
+    lo, hi = np.array([[1.0 - 5e-7]]), np.array([[2.0]])
+    up = GridError(g, np.array([[1e6], [0.0], [0.0], [0.0], [0.0]]))
+    assert up.sup_box(lo, hi, 0, 0)[0, 0] >= 0.5
+    down = GridError(g, np.array([[0.0], [1e6], [1e6], [1e6], [1e6]]))
+    assert down.inf_box(lo, hi, 0, 0)[0, 0] <= 1e6 - 0.5
+    # boxes whose edges lie on nodes exactly keep the exact extremes of their cells up to n 1e-6
+    assert up.sup_box(np.array([[2.0]]), np.array([[3.0]]), 0, 0)[0, 0] <= 1e6 * 1e-6 * (1 + 1e-9)

@@ -50,6 +50,10 @@ from .interval import UnsupportedPrimitive, depends_on_time, interval_bounds
 __all__ = ["StateDependentError", "GridError", "RegionError", "is_state_dependent", "uncovered_axis",
            "periodic_conflict"]
 
+# box edges within this fraction of a cell of a grid node are read as lying on it (float32 bounds
+# carry that much round-off); what a true sliver beyond adds is accounted for in GridError._extreme
+_SNAP = 1e-6
+
 # the global sup / inf of a function bound subdivide its domain into at most this many boxes
 # (the enclosure of a small box is tighter: the dependency problem shrinks with the width)
 _GLOBAL_CELLS = 4096
@@ -397,15 +401,25 @@ class GridError:
         v = jnp.nan_to_num(jnp.stack(out).astype(x.dtype), nan=0.0)  # NaN only outside, masked below
         return jnp.where(inside, jnp.maximum(v, 0.0), 0.0)
 
-    def _node_ranges(self, lo, hi):
-        """Per axis, the first and last node index (B,) of the cells the boxes touch."""
+    def _node_ranges(self, lo, hi, outward: bool = False):
+        """Per axis, the first and last node index (B,) of the cells the boxes touch: box edges
+        within ``_SNAP`` of a cell of a node taken to lie on it, or (``outward``) every node
+        such an edge could reach, cut to the grid."""
         g = self.grid
         firsts, lasts = [], []
         for i, (a0, dx, N) in enumerate(zip(g.lo, g.spacing, g.shape)):
             r_lo = (lo[:, i] - a0) / dx
             r_hi = (hi[:, i] - a0) / dx
-            j0 = np.floor(r_lo + 1e-6).astype(np.int64)
-            j1 = np.maximum(np.ceil(r_hi - 1e-6).astype(np.int64), j0)
+            if outward:
+                j0 = np.floor(r_lo - _SNAP).astype(np.int64)
+                j1 = np.ceil(r_hi + _SNAP).astype(np.int64)
+                if not g.is_periodic(i):
+                    j0, j1 = np.clip(j0, 0, N - 1), np.clip(j1, 0, N - 1)
+                firsts.append(j0)
+                lasts.append(np.maximum(j1, j0))
+                continue
+            j0 = np.floor(r_lo + _SNAP).astype(np.int64)
+            j1 = np.maximum(np.ceil(r_hi - _SNAP).astype(np.int64), j0)
             if not g.is_periodic(i) and (j0.min() < 0 or j1.max() > N - 1):
                 raise ValueError(f"a state box leaves the GridError's grid on axis {i} ([{a0:.6g}, "
                                  f"{a0 + (N - 1) * dx:.6g}]): give the bound on a grid that covers the verification "
@@ -431,7 +445,15 @@ class GridError:
     def _extreme(self, lo, hi, t0, t1, kind):
         lo, hi = _boxes(lo, hi, self.n)
         t0, t1 = _times(t0, t1)
-        firsts, lasts = self._node_ranges(lo, hi)
+        snapped = self._window_extreme(lo, hi, t0, t1, kind, self._node_ranges(lo, hi))
+        # an edge snapped onto a node may in truth enter the next cell by up to _SNAP of it; there
+        # the multilinear weights of the nodes beyond sum to at most n _SNAP, so the value moves
+        # from the snapped window's extreme towards the wider window's by at most that fraction
+        wider = self._window_extreme(lo, hi, t0, t1, kind, self._node_ranges(lo, hi, outward=True))
+        return snapped + self.n * _SNAP * (wider - snapped)
+
+    def _window_extreme(self, lo, hi, t0, t1, kind, ranges):
+        firsts, lasts = ranges
         # linear in t: the extremes over [t0, t1] are at the time nodes inside it or at its ends,
         # which lie between two neighbouring slices; taking every slice from the one before t0 to
         # the one after t1 covers them (max/min of convex combinations)
@@ -456,11 +478,13 @@ class GridError:
         return out
 
     def sup_box(self, lo, hi, t0, t1) -> np.ndarray:
-        """max of ebar over the boxes [lo, hi] (B, n) and [t0, t1] (s): exact under the rule."""
+        """max of ebar over the boxes [lo, hi] (B, n) and [t0, t1] (s): exact under the rule (up to
+        n 1e-6 of the value's change into a cell an edge enters by a 1e-6 sliver, added outward)."""
         return self._extreme(lo, hi, t0, t1, "sup")
 
     def inf_box(self, lo, hi, t0, t1) -> np.ndarray:
-        """min of ebar over the boxes [lo, hi] (B, n) and [t0, t1] (s): exact under the rule."""
+        """min of ebar over the boxes [lo, hi] (B, n) and [t0, t1] (s): exact under the rule (up to
+        the same sliver as ``sup_box``, taken outward)."""
         return self._extreme(lo, hi, t0, t1, "inf")
 
     def __call__(self, t):
