@@ -10,8 +10,14 @@ and every e_k admissible on a dense sampling of its piece. A witness is confirme
 the replay's min l + (the two resolutions' difference) <= -margin.
 
 With a state-dependent bound ebar(x, t) (``rovercore.state_error``) the admissibility of
-e_k is checked on the replay's own float64 trajectory: |e_k| <= ebar(x(s), s) at the piece's
-start and at every substep end. In the sampled-data loop (``controller_period`` Δ s) the
+e_k is checked along the whole path, not at instants: for every substep [s, s + hs] from the
+replay's float64 state y, an a-priori box (Picard: y +- r with hs * (a sound sup of |f| over
+the box and [s, s + hs], f the closed-loop right-hand side by interval inclusion) <= r) holds
+the exact path, which then lies in y + [0, hs] * (f's range over that box); e_k is admissible
+iff |e_k| <= a sound inf of ebar over that box and the piece's time interval (``inf_box``;
+for a ``GridError`` also its exact inf at the box's lattice points), and a substep with no
+such box (law and dynamics with no interval rule, or an infinite control box) is not. In
+the sampled-data loop (``controller_period`` Δ s) the
 replay integrates the same zero-order hold: u = clip(pi(x(t_k) + e_k)) sampled at
 t_k = k Δ and held over the piece (substeps of the held u); the error belongs to the sample,
 |e_k| <= ebar(x(t_k), t_k) (ebar(t_k) for a bound of t only).
@@ -50,7 +56,8 @@ class Replay:
     ``min_l`` (B,): min of l over t_0 and every substep end of the fine replay (float64);
     ``error_estimate`` (B,): |difference| of the two resolutions' minima at their common
     instants; ``admissible`` (B,): every piece's error lies in ebar(t) at every sampled
-    instant of the piece and every d_k in its box; ``confirmed`` (B,) = admissible and
+    instant of the piece (a state-dependent bound: over an enclosure of every substep's
+    path, ``replay``) and every d_k in its box; ``confirmed`` (B,) = admissible and
     min_l + error_estimate <= -margin; ``margin`` (l's units) and ``substeps`` (per piece).
     """
 
@@ -129,12 +136,64 @@ def _replay_program(dynamics, controller, failure, T, dt, substeps):
     return program("replay", (dynamics, controller, failure), (float(T), float(dt), int(substeps)), build)
 
 
-def _replay_program_general(dynamics, controller, failure, error, sched: PieceSchedule, substeps: int, zoh: bool):
+_PICARD_TRIES = 6  # a-priori enclosures tried per substep: r grows to 2 hs F between tries
+
+
+def _closed_loop_sup(dynamics, controller, kd):
+    """sup_abs(lo, hi, s0, s1, e, d) -> (n,): a sound sup of |dynamics(z, clip(pi(z + e)), s, d)|
+    over the box z in [lo, hi] (n,) and s in [s0, s1], e (n,) and d (k,) held (float64, JAX,
+    traceable). The closed-loop right-hand side by interval inclusion
+    (``rovercore.interval``); where the law has no interval rule, u ranges over the control
+    box [u_lo, u_hi] (an infinite box gives an infinite sup: no enclosure). Built at trace time."""
+    from .interval import UnsupportedPrimitive, interval_bounds
+    u_lo = np.asarray(dynamics.u_lo, np.float64).reshape(-1)
+    u_hi = np.asarray(dynamics.u_hi, np.float64).reshape(-1)
+    m = len(u_lo)
+
+    def sup_abs(lo, hi, s0, s1, e, d):
+        nx = lo.shape[0]
+
+        def closed(w):
+            z, s, ee, dd = w[:nx], w[nx], w[nx + 1:2 * nx + 1], w[2 * nx + 1:]
+            u = jnp.clip(controller.one(z + ee), jnp.asarray(u_lo), jnp.asarray(u_hi))
+            return dynamics(z, u, s, dd if kd else None)
+
+        def opened(w):
+            z, s, u, dd = w[:nx], w[nx], w[nx + 1:nx + 1 + m], w[nx + 1 + m:]
+            return dynamics(z, u, s, dd if kd else None)
+
+        s0, s1 = jnp.reshape(s0, (1,)), jnp.reshape(s1, (1,))
+        try:
+            a = jnp.concatenate([lo, s0, e, d])
+            b = jnp.concatenate([hi, s1, e, d])
+            flo, fhi = interval_bounds(closed, a, b)
+        except UnsupportedPrimitive:
+            if not (np.all(np.isfinite(u_lo)) and np.all(np.isfinite(u_hi))):
+                return jnp.full(lo.shape, -jnp.inf, lo.dtype), jnp.full(lo.shape, jnp.inf, lo.dtype)
+            a = jnp.concatenate([lo, s0, jnp.asarray(u_lo, lo.dtype), d])
+            b = jnp.concatenate([hi, s1, jnp.asarray(u_hi, lo.dtype), d])
+            try:
+                flo, fhi = interval_bounds(opened, a, b)
+            except UnsupportedPrimitive:
+                return jnp.full(lo.shape, -jnp.inf, lo.dtype), jnp.full(lo.shape, jnp.inf, lo.dtype)
+        flo = jnp.where(jnp.isnan(flo), -jnp.inf, flo).astype(lo.dtype)
+        fhi = jnp.where(jnp.isnan(fhi), jnp.inf, fhi).astype(lo.dtype)
+        return flo, fhi
+
+    return sup_abs
+
+
+def _replay_program_general(dynamics, controller, failure, error, sched: PieceSchedule, substeps: int, zoh: bool,
+                            enclose: bool = False):
     """The replay of ``_replay_program`` for a state-dependent bound ``error`` (or None: a
     bound of t only, checked outside) and/or the zero-order hold (``zoh``: u sampled at the
     piece start and held), ``substeps`` per piece: (min l, min l over every second substep
-    end, admissible (bool): |e_k| <= error.at(y, s) at the piece starts and, continuous, at
-    every substep end). Float64, written apart from the falsifiers' loop."""
+    end, admissible (bool): |e_k| <= error.at(y, s) at the piece starts). ``enclose`` (the
+    continuous loop under a state-dependent bound) adds, per substep [s, s + hs] from y,
+    the a-priori enclosure of the exact path: (y (K * substeps, n), r (K * substeps, n),
+    found (K * substeps,) bool) with the path in the box y +- r all through the substep
+    where found (Picard: hs * sup |f| over the box and [s, s + hs] <= r). Float64, written
+    apart from the falsifiers' loop."""
     starts, lengths = sched.starts, sched.lengths
     kd = disturbance_count(dynamics)
     sd = error is not None
@@ -143,9 +202,28 @@ def _replay_program_general(dynamics, controller, failure, error, sched: PieceSc
         u_lo = lambda: jnp.asarray(dynamics.u_lo, jnp.float64)
         u_hi = lambda: jnp.asarray(dynamics.u_hi, jnp.float64)
         ctrl = lambda xh: jnp.clip(controller.one(xh), u_lo(), u_hi())
+        sup_abs = _closed_loop_sup(dynamics, controller, kd) if enclose else None
 
         def within(e, y, s):
             return jnp.all(jnp.abs(e) <= error.at(y, s)) if sd else jnp.asarray(True)
+
+        def picard(y, f, s, hs, e, d):
+            # r >= hs * sup |f| over (y +- r) x [s, s + hs] holds the exact path from y in the box
+            # (Picard); inside it x(s + tau) - y is the integral of f over [0, tau], so the path lies
+            # in y + [0, hs] * [f_lo, f_hi] (f's range over the box): the tighter box returned
+            tiny = 1e-12 * (1.0 + jnp.abs(y))
+            r = 2.0 * hs * jnp.abs(f) + tiny
+            found = jnp.asarray(False)
+            blo, bhi = jnp.full_like(y, -jnp.inf), jnp.full_like(y, jnp.inf)
+            for _ in range(_PICARD_TRIES):
+                flo, fhi = sup_abs(y - r, y + r, s, s + hs, e, d)
+                F = jnp.maximum(jnp.abs(flo), jnp.abs(fhi))
+                ok = jnp.all(hs * F <= r) & jnp.all(jnp.isfinite(F)) & ~found
+                blo = jnp.where(ok, y + hs * jnp.minimum(flo, 0.0) - tiny, blo)
+                bhi = jnp.where(ok, y + hs * jnp.maximum(fhi, 0.0) + tiny, bhi)
+                r = jnp.where(found | ok, r, 2.0 * hs * F + tiny)
+                found = found | ok
+            return blo, bhi, found
 
         def one(x0, es, ds):
             def piece(carry, inp):
@@ -158,31 +236,120 @@ def _replay_program_general(dynamics, controller, failure, error, sched: PieceSc
                     (lambda y, s: dynamics(y, ctrl(y + e), s, d if kd else None))
 
                 def sub(c, j):
-                    y, mm, mm2, okk = c
+                    y, mm, mm2 = c
                     s = t0 + j * hs
                     k1 = rhs(y, s)
                     k2 = rhs(y + 0.5 * hs * k1, s + 0.5 * hs)
                     k3 = rhs(y + 0.5 * hs * k2, s + 0.5 * hs)
                     k4 = rhs(y + hs * k3, s + hs)
+                    out = picard(y, k1, s, hs, e, d) if enclose else ()
+                    y_start = y
                     y = y + hs / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
                     ly = failure(y)
-                    if not zoh:  # the error is held while the state moves: admissible all along
-                        okk = okk & within(e, y, s + hs)
-                    return (y, jnp.fmin(mm, ly), jnp.where(j % 2 == 1, jnp.fmin(mm2, ly), mm2), okk), None
+                    rec = (y_start,) + tuple(out) if enclose else ()
+                    return (y, jnp.fmin(mm, ly), jnp.where(j % 2 == 1, jnp.fmin(mm2, ly), mm2)), rec
 
-                (x, m, m2, ok), _ = jax.lax.scan(sub, (x, m, m2, ok), jnp.arange(substeps))
-                return (x, m, m2, ok), None
+                (x, m, m2), rec = jax.lax.scan(sub, (x, m, m2), jnp.arange(substeps))
+                return (x, m, m2, ok), rec
 
             l0 = failure(x0)
-            (_, m, m2, ok), _ = jax.lax.scan(piece, (x0, l0, l0, jnp.asarray(True)),
-                                             (es, ds, jnp.asarray(starts), jnp.asarray(lengths)))
+            (_, m, m2, ok), rec = jax.lax.scan(piece, (x0, l0, l0, jnp.asarray(True)),
+                                               (es, ds, jnp.asarray(starts), jnp.asarray(lengths)))
+            if enclose:
+                ys, blo, bhi, found = rec
+                return m, m2, ok, blo.reshape(-1, ys.shape[-1]), bhi.reshape(-1, ys.shape[-1]), found.reshape(-1)
             return m, m2, ok
 
         return jax.jit(jax.vmap(one))
 
     objects = (dynamics, controller, failure) + ((error,) if sd else ())
-    settings = (float(sched.horizon), float(sched.dt), int(substeps), bool(zoh), sd)
+    settings = (float(sched.horizon), float(sched.dt), int(substeps), bool(zoh), sd, bool(enclose))
     return program("replay_general", objects, settings, build)
+
+
+def _box_inf(err, lo, hi, t0, t1) -> np.ndarray:
+    """A sound lower bound (N, n) of ebar over the boxes [lo, hi] (N, n) and [t0, t1] (s): the
+    bound's ``inf_box`` on the boxes inside its domain, 0 on the others (ebar says nothing
+    there: ``at`` is 0 outside the domain) and on non-finite boxes."""
+    out = np.zeros(lo.shape)
+    dlo, dhi = (np.broadcast_to(np.asarray(v, np.float64), lo.shape[-1:]) for v in err.domain)
+    grid = getattr(err, "grid", None)
+    per = np.array([bool(grid.is_periodic(i)) for i in range(lo.shape[-1])]) if grid is not None else \
+        np.zeros(lo.shape[-1], bool)
+    ok = np.all(np.isfinite(lo) & np.isfinite(hi), axis=1) & np.all(per | ((lo >= dlo) & (hi <= dhi)), axis=1)
+    if np.any(ok):
+        sel = np.flatnonzero(ok)
+        # padded to a power of two (repeating a box) so a bound compiled per batch shape compiles few
+        full = pad_indices(sel, 1 << max(3, (len(sel) - 1).bit_length()))
+        out[sel] = err.inf_box(lo[full], hi[full], t0, t1)[:len(sel)]
+        if grid is not None and hasattr(err, "values"):
+            out[sel] = np.maximum(out[sel], _grid_inf(err, lo[sel], hi[sel], t0, t1))
+    return out
+
+
+@jax.jit
+def _at_many(err, pts, ts):
+    """err.at at every state of pts (M, n) and time of ts (T,): (M, T, n)."""
+    return jax.vmap(lambda x: jax.vmap(lambda t: err.at(x, t))(ts))(pts)
+
+
+def _grid_inf(err, lo, hi, t0, t1) -> np.ndarray:
+    """A GridError's inf over the boxes [lo, hi] (N, n) and [t0, t1], tighter than its
+    ``inf_box`` (which takes every node of the cells a box touches): multilinear in x within a
+    cell and linear in t between time slices, ebar's inf over a box is attained where each
+    coordinate is a box end or a grid line inside the box, and t is t0, t1 or a time node
+    inside. Evaluated there (``at``, less its float32 rounding) for the boxes that cross at most
+    one grid line per axis; 0 (no information) for the others."""
+    g = err.grid
+    N, n = lo.shape
+    a0, dx = np.asarray(g.lo, np.float64), np.asarray(g.spacing, np.float64)
+    j0 = np.floor((lo - a0) / dx) + 1.0  # the first grid line above lo
+    line = a0 + j0 * dx
+    count = np.floor((hi - a0) / dx) - j0 + 1.0  # grid lines in (lo, hi]
+    simple = np.all(count <= 1, axis=1)
+    out = np.zeros((N, n))
+    if not np.any(simple):
+        return out
+    l, h = lo[simple], hi[simple]
+    mid = np.where(count[simple] >= 1, line[simple], l)
+    cands = np.stack([l, h, mid], axis=2)  # (S, n, 3)
+    combo = np.stack(np.meshgrid(*[np.arange(3)] * n, indexing="ij"), -1).reshape(-1, n)  # (3^n, n)
+    pts = cands[:, np.arange(n)[None, :], combo]  # (S, 3^n, n)
+    ts = [t0, t1]
+    if err.times is not None:
+        ts += [float(t) for t in np.asarray(err.times, np.float64) if t0 < t < t1]
+    S, C = pts.shape[:2]
+    flat = pts.reshape(-1, n)
+    M = len(flat)
+    full = np.concatenate([flat, np.repeat(flat[:1], (1 << max(3, (M - 1).bit_length())) - M, 0)])
+    vals = np.asarray(_at_many(err, jnp.asarray(full), jnp.asarray(ts)), np.float64)[:M]
+    vals = vals.reshape(S, C, len(ts), n).min(axis=(1, 2))
+    top = float(np.max(np.abs(np.asarray(err.values, np.float64))))
+    out[simple] = np.maximum(vals - 64 * np.finfo(np.float32).eps * (1.0 + top), 0.0)
+    return out
+
+
+def _enclosed_admissible(err, errors, lo, hi, found, sched: PieceSchedule, substeps: int) -> np.ndarray:
+    """(b,) bool: every substep's path box [lo, hi] (found) has |e_k| <= inf of ebar over the
+    box and the substep's piece [t_k, t_k + h_k]. ``errors`` (b, K, n); ``lo``, ``hi``
+    (b, K * substeps, n); ``found`` (b, K * substeps)."""
+    b, K, n = errors.shape
+    good = found.astype(bool) & np.all(np.isfinite(lo) & np.isfinite(hi), axis=2)
+    lo = np.where(good[..., None], lo, np.nan)
+    hi = np.where(good[..., None], hi, np.nan)
+    inf = np.zeros((b, K * substeps, n))
+    if err.time_invariant:
+        t0, t1 = float(sched.starts[0]), float(sched.ends[-1])
+        inf = _box_inf(err, lo.reshape(-1, n), hi.reshape(-1, n), t0, t1).reshape(b, K * substeps, n)
+    else:
+        lo4, hi4 = lo.reshape(b, K, substeps, n), hi.reshape(b, K, substeps, n)
+        inf = inf.reshape(b, K, substeps, n)
+        for k, (a, c) in enumerate(zip(sched.starts, sched.ends)):
+            inf[:, k] = _box_inf(err, lo4[:, k].reshape(-1, n), hi4[:, k].reshape(-1, n), float(a),
+                                 float(c)).reshape(b, substeps, n)
+        inf = inf.reshape(b, K * substeps, n)
+    e_sub = np.repeat(np.abs(errors), substeps, axis=1)  # (b, K * substeps, n): e_k over its substeps
+    return np.all(good, axis=1) & np.all(e_sub <= inf, axis=(1, 2))
 
 
 def replay(dynamics, controller, error, failure, states, errors, *, dt: float, horizon: float, disturbances=None,
@@ -199,9 +366,14 @@ def replay(dynamics, controller, error, failure, states, errors, *, dt: float, h
     ebar(t) at ``admissibility_samples`` instants of the piece (its ends included).
     ``batch``: states per compiled call.
 
-    A state-dependent bound (``rovercore.state_error``): |e_k| <= ebar(x(s), s) at the fine
-    replay's own states, at the piece start and every substep end (the two resolutions
-    differ there by the error estimate; the finer one decides).
+    A state-dependent bound (``rovercore.state_error``), continuous loop: |e_k| <=
+    ebar(x(t_k), t_k) at each piece start, and for each fine substep [s, s + hs] from its
+    float64 state y, |e_k| <= a sound inf of ebar over a box enclosing the exact path from y
+    over the substep and over the piece's time interval: the box y + [0, hs] * [f_lo, f_hi],
+    [f_lo, f_hi] the interval range of the closed-loop right-hand side over an a-priori box
+    y +- r that passes the Picard check hs * sup |f| <= r (r from 2 hs |f(y)|, grown to
+    2 hs sup |f| up to 6 times; the control box [u_lo, u_hi] where the law has no interval
+    rule). A substep with no such box is not admissible.
 
     ``controller_period`` Δ (s; None: the continuous loop): the sampled-data loop, pieces
     of length Δ (the last ends at the horizon), u = clip(pi(x(t_k) + e_k)) sampled at each
@@ -275,16 +447,22 @@ def _replay_general(dynamics, controller, err, failure, states, errors, disturba
     if B:
         with jax.enable_x64(True):
             bound_obj = err if state_dep else None
-            fine = _replay_program_general(dynamics, controller, failure, bound_obj, sched, substeps, zoh)
+            enclose = state_dep and not zoh  # the error is held while the state moves: the whole path
+            fine = _replay_program_general(dynamics, controller, failure, bound_obj, sched, substeps, zoh, enclose)
             coarse = _replay_program_general(dynamics, controller, failure, bound_obj, sched, substeps // 2, zoh)
             for c in range(0, B, batch):
                 ids = np.arange(c, min(c + batch, B))
                 full = pad_indices(ids, min(batch, 1 << max(3, (len(ids) - 1).bit_length())))
                 args = (jnp.asarray(states[full]), jnp.asarray(errors[full]), jnp.asarray(disturbances[full]))
-                mf, mf2, ok = (np.asarray(a)[:len(ids)] for a in fine(*args))
+                outs = [np.asarray(a)[:len(ids)] for a in fine(*args)]
+                mf, mf2, ok = outs[:3]
                 mc = np.asarray(coarse(*args)[0], np.float64)[:len(ids)]
                 fine_m[ids], est[ids] = mf, np.abs(np.asarray(mf2, np.float64) - mc)
                 admissible[ids] &= ok.astype(bool)
+                if enclose:
+                    blo, bhi, found = outs[3:]
+                    admissible[ids] &= _enclosed_admissible(err, errors[ids], np.asarray(blo, np.float64),
+                                                            np.asarray(bhi, np.float64), found, sched, substeps)
     confirmed = admissible & np.isfinite(fine_m) & np.isfinite(est) & (fine_m + est <= -margin)
     return Replay(fine_m, est, admissible, confirmed, float(margin), int(substeps))
 
