@@ -38,6 +38,7 @@ import numpy as np
 from ._util import pad_indices
 from .dynamics import PieceSchedule, check_controller_period, disturbance_count, loop_pieces, piece_schedule, \
     zero_disturbance
+from .interval import UnsupportedPrimitive, interval_bounds
 from .perception import as_error, error_bound
 from .programs import program
 
@@ -145,7 +146,6 @@ def _closed_loop_sup(dynamics, controller, kd):
     traceable). The closed-loop right-hand side by interval inclusion
     (``rovercore.interval``); where the law has no interval rule, u ranges over the control
     box [u_lo, u_hi] (an infinite box gives an infinite sup: no enclosure). Built at trace time."""
-    from .interval import UnsupportedPrimitive, interval_bounds
     u_lo = np.asarray(dynamics.u_lo, np.float64).reshape(-1)
     u_hi = np.asarray(dynamics.u_hi, np.float64).reshape(-1)
     m = len(u_lo)
