@@ -31,6 +31,20 @@ class _NoBar:
         pass
 
 
+def bisect_last_true(f: Callable[[float], float], lo: float, hi: float, v_lo, v_hi,
+                     done: Callable[[float, float], bool]):
+    """Bisection of [lo, hi] (f(lo) > 0 >= f(hi)) until ``done(lo, hi)``: (lo, hi, f(lo), f(hi))
+    with f(lo) > 0 >= f(hi) kept; ``v_lo`` / ``v_hi`` the values already known at the ends."""
+    while not done(lo, hi):
+        mid = 0.5 * (lo + hi)
+        v_mid = f(mid)
+        if v_mid > 0:
+            lo, v_lo = mid, v_mid
+        else:
+            hi, v_hi = mid, v_mid
+    return lo, hi, v_lo, v_hi
+
+
 def progress_bar(total: int, enabled: bool, desc: str):
     """A tqdm bar over ``total`` steps that appears only after 2 s (short work shows none),
     or a silent stand-in when ``enabled`` is False."""

@@ -92,6 +92,23 @@ class Rollout:
             "replay_min_l": self.replay_min_l, "controller_period": self.controller_period}
 
 
+def _policy_error(policy, t: float, xf, n: int) -> np.ndarray:
+    """The error policy's e (n,) at forward time t (s) and the state xf, checked: n finite values."""
+    e = np.asarray(policy(t, xf), float)
+    if e.shape != (n,) or not np.all(np.isfinite(e)):
+        raise ValueError(f"the error policy returned {e.tolist()} at t={t}; it must give {n} finite values")
+    return e
+
+
+def _admissible_error(e, ebar, t: float, h: float, which: str) -> np.ndarray:
+    """e as float32, refused when it leaves the bound ``ebar`` (n,) of the piece [t, t + h] (s)."""
+    e32 = np.asarray(e, np.float32)
+    if np.any(np.abs(e32) > ebar):
+        raise ValueError(f"the error {e32.tolist()} on the piece [{t}, {t + h}] s lies outside the bound {which}, "
+                         f"{np.asarray(ebar).tolist()}")
+    return e32
+
+
 def saved_slice_indices(solver_times, ts, horizon: float) -> np.ndarray:
     """For forward times ts (s), the index of the saved slice at or after solver time
     s = t - horizon (time to go horizon - t): the value the worst-case policy uses."""
@@ -352,13 +369,8 @@ def rollout(dynamics, controller, error, failure: Callable, x0, horizon: float, 
                 d_lo, d_hi = np.asarray(dynamics.d_lo, float), np.asarray(dynamics.d_hi, float)
                 d = np.where(c >= 0, d_lo, d_hi) if dynamics.disturbance == "min" else np.where(c >= 0, d_hi, d_lo)
         else:
-            e = np.asarray(policy(t, xf), float)
-            if e.shape != (n,) or not np.all(np.isfinite(e)):
-                raise ValueError(f"the error policy returned {e.tolist()} at t={t}; it must give {n} finite values")
-        e32 = np.asarray(e, np.float32)
-        if np.any(np.abs(e32) > ebar):
-            raise ValueError(f"the error {e32.tolist()} on the piece [{t}, {t + h}] s lies outside the bound "
-                             f"admissible over the whole piece, {ebar.tolist()}")
+            e = _policy_error(policy, t, xf, n)
+        e32 = _admissible_error(e, ebar, t, h, "admissible over the whole piece")
         u = np.asarray(pi_j(x + e32), float)
         if not np.all(np.isfinite(u)):
             raise ValueError(f"the controller returned {u.tolist()} at the estimate {(xf + e32).tolist()} "
@@ -406,13 +418,7 @@ def _rollout_user(dynamics, controller, err, failure, x0, horizon, policy, dt, p
                 ebar = np.minimum(ebar, np.asarray(at(x, jnp.float32(t + h)), float))
         else:
             ebar = ebars[k]
-        e = np.asarray(policy(t, xf), float)
-        if e.shape != (n,) or not np.all(np.isfinite(e)):
-            raise ValueError(f"the error policy returned {e.tolist()} at t={t}; it must give {n} finite values")
-        e32 = np.asarray(e, np.float32)
-        if np.any(np.abs(e32) > ebar):
-            raise ValueError(f"the error {e32.tolist()} on the piece [{t}, {t + h}] s lies outside the bound at the "
-                             f"piece's start, {ebar.tolist()}")
+        e32 = _admissible_error(_policy_error(policy, t, xf, n), ebar, t, h, "at the piece's start")
         u = np.asarray(pi_j(x + e32), float)
         x, lx = step(x, jnp.float32(t), jnp.float32(h), jnp.asarray(e32))
         xhs.append(xf + e32)

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._util import bisect_last_true
 from .bounds.control_set import (MONOTONE_NOTE, ControlSet, check_controller, check_monotone_claim, check_provenance,
                                  control_limits)
 from .bounds.control_set import control_set as compute_control_set
@@ -582,11 +583,5 @@ def max_safe_scale(dynamics, controller, error, grid: Grid, failure, horizon, x0
     if v_hi > 0:
         return {"scale": float("inf"), "bracket": [hi, float("inf")], "value_x0": [v_hi, v_hi],
                 "note": f"x0 stays safe up to scale {s_max}"}
-    while hi - lo > tol * max(1.0, lo):
-        mid = 0.5 * (lo + hi)
-        v_mid = v_x0(mid)
-        if v_mid > 0:
-            lo, v_lo = mid, v_mid
-        else:
-            hi, v_hi = mid, v_mid
+    lo, hi, v_lo, v_hi = bisect_last_true(v_x0, lo, hi, v_lo, v_hi, lambda a, b: b - a <= tol * max(1.0, a))
     return {"scale": lo, "bracket": [lo, hi], "value_x0": [v_lo, v_hi]}

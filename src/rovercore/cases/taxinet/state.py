@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..._util import stage
+from ..._util import bisect_last_true, stage
 from ...bounds import state_sets
 from ...bounds.range import corner_range
 from ...closed_loop import closed_loop_hamiltonian
@@ -172,13 +172,7 @@ def error_budget(v_of_scale, tol: float = 1e-3, s_max: float = 64.0) -> dict:
         if hi is None:
             return {"scale": lo, "bracket": [lo, None], "value_x0": [v_lo, None],
                     "note": f"safe at every scale up to {s_max} (a lower bound)"}
-    while hi - lo > tol * max(hi, 1e-3):
-        mid = 0.5 * (lo + hi)
-        vm = v_of_scale(mid)
-        if vm > 0:
-            lo, v_lo = mid, vm
-        else:
-            hi, v_hi = mid, vm
+    lo, hi, v_lo, v_hi = bisect_last_true(v_of_scale, lo, hi, v_lo, v_hi, lambda a, b: b - a <= tol * max(b, 1e-3))
     if v_lo is None:
         v_lo = v_of_scale(lo)
     out = {"scale": lo, "bracket": [lo, hi], "value_x0": [float(v_lo), float(v_hi)]}
