@@ -43,6 +43,7 @@ from ..state_error import is_state_dependent
 from .range import corner_range
 from .state_sets import (MAX_LEVEL_BOXES, NEIGHBOURHOOD, STATE_LEVELS, StateProvenance, box_chunks, gather,
                          node_boxes, quantise_up)
+from .window import TableDomainError
 
 __all__ = ["ControlSet", "control_set", "box_min", "to_arrays", "from_arrays", "slice_boxes",
            "controller_fingerprint", "check_provenance", "refute_monotone", "refute_range", "check_monotone_claim",
@@ -525,9 +526,7 @@ def _gathered(controller, grid: Grid, quant, m, u_lo, u_hi, progress, parallel):
         try:
             rb = _checked_range_bounds(controller, grid, quant.boxes[k0:k1].astype(float), u_lo, u_hi, m, progress,
                                        parallel)
-        except ValueError as exc:
-            if "leaves the table" not in str(exc):
-                raise
+        except TableDomainError as exc:
             # the half-width a table names is a shared level box, not the node's own: say so
             top = ", ".join(f"{v:.6g}" for v in np.asarray(quant.boxes, float).max(0))
             raise ValueError(

@@ -35,7 +35,7 @@ from tqdm.auto import tqdm
 
 from ..grid import Grid
 from .range import RangeBounds
-from .window import axis_windows, variable_window_extremes, windowed_bounds
+from .window import axis_windows, table_domain_error, variable_window_extremes, windowed_bounds
 
 __all__ = ["AxisPlan", "axis_plan", "interpolant_range", "residue_classes", "interpolant_extreme_estimate",
            "interpolant_extreme_error", "plan_widths", "box_widths", "padded_table", "box_argmin",
@@ -118,11 +118,7 @@ def axis_plan(query_axis, table_lo: float, table_dx: float, n_table: int, ebar: 
         s_hi = (x + ebar - table_lo) / table_dx
         if not periodic and (s_lo.min() < -_SNAP or s_hi.max() > n_table - 1 + _SNAP):
             bad = x[(s_lo < -_SNAP) | (s_hi > n_table - 1 + _SNAP)][0]
-            raise ValueError(
-                f"axis {axis}: the error box around x = {bad:.6g} (half-width {ebar:.6g}) leaves the "
-                f"table's domain [{table_lo:.6g}, {table_lo + (n_table - 1) * table_dx:.6g}]; "
-                "tabulate the controller on a larger grid (a margin of at least the largest error) "
-                "or verify on a smaller one")
+            raise table_domain_error(axis, bad, ebar, table_lo, table_lo + (n_table - 1) * table_dx)
         first = np.ceil(s_lo - _SNAP).astype(np.int64)
         count = np.maximum(np.floor(s_hi + _SNAP).astype(np.int64) - first + 1, 0)
     need = max(int(count.max()), 1)
@@ -439,10 +435,7 @@ def _node_windows(table_grid: Grid, grid: Grid, boxes):
         elif j_lo.min() < 0 or j_hi.max() > N - 1:
             bad = (j_lo < 0) | (j_hi > N - 1)
             i = int(np.flatnonzero(bad)[0])
-            raise ValueError(
-                f"axis {k}: the error box around x = {x[i]:.6g} (half-width {e[i]:.6g}) leaves the table's domain "
-                f"[{lo0:.6g}, {lo0 + (N - 1) * dx:.6g}]; tabulate the controller on a larger grid (a margin of at "
-                "least the largest error) or verify on a smaller one")
+            raise table_domain_error(k, x[i], e[i], lo0, lo0 + (N - 1) * dx)
         firsts.append(j_lo)
         lasts.append(j_hi)
     return firsts, lasts

@@ -18,7 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["window_min_1d", "window_extreme_1d", "axis_windows", "windowed_bounds", "variable_window_extremes"]
+__all__ = ["TableDomainError", "table_domain_error", "window_min_1d", "window_extreme_1d", "axis_windows",
+           "windowed_bounds", "variable_window_extremes"]
 
 
 def _cum(x, axis, reverse, op):
@@ -80,6 +81,18 @@ def window_extreme_1d(a, length: int, axis: int, kind: str, index=None):
     return jnp.moveaxis(v, -1, axis), jnp.moveaxis(i, -1, axis)
 
 
+class TableDomainError(ValueError):
+    """An error box around a query node leaves a non-periodic table axis."""
+
+
+def table_domain_error(axis: int, x: float, half: float, table_lo: float, table_hi: float) -> TableDomainError:
+    """The refusal of an error box [x - half, x + half] leaving the table's domain on ``axis``."""
+    return TableDomainError(
+        f"axis {axis}: the error box around x = {x:.6g} (half-width {half:.6g}) leaves the table's domain "
+        f"[{table_lo:.6g}, {table_hi:.6g}]; tabulate the controller on a larger grid (a margin of at least the "
+        "largest error) or verify on a smaller one")
+
+
 def axis_windows(query_axis: np.ndarray, table_lo: float, table_dx: float, n_table: int, ebar: float,
                  periodic: bool, axis: int):
     """Per query node, the first table node of its window and the common window length.
@@ -107,11 +120,7 @@ def axis_windows(query_axis: np.ndarray, table_lo: float, table_dx: float, n_tab
         j_lo = np.minimum(j_lo, max(n_table - length, 0))
         if j_lo.min() < 0 or j_hi.max() > n_table - 1:
             bad = x[(j_lo < 0) | (j_hi > n_table - 1)][0]
-            raise ValueError(
-                f"axis {axis}: the error box around x = {bad:.6g} (half-width {ebar:.6g}) leaves the "
-                f"table's domain [{table_lo:.6g}, {table_lo + (n_table - 1) * table_dx:.6g}]; "
-                "tabulate the controller on a larger grid (a margin of at least the largest error) "
-                "or verify on a smaller one")
+            raise table_domain_error(axis, bad, ebar, table_lo, table_lo + (n_table - 1) * table_dx)
     return j_lo, length
 
 
